@@ -1,0 +1,29 @@
+# Two commands set everything up on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+IBR    := $(VENV)/bin/ibr
+STAMP  := $(VENV)/.ibr-installed
+
+.PHONY: demo test env clean-demo
+
+env: $(STAMP)
+
+# (Re)create the environment when it is missing or the dependencies changed.
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first and pinned: the CPU build on this machine's disk, not a CUDA download.
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[test,cluster,heic]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(IBR) sample demo/sample
+	$(IBR) run demo/sample --workdir demo/work
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+clean-demo:
+	rm -rf demo

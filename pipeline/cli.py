@@ -1,0 +1,331 @@
+"""The `ibr` command line.
+
+Exit codes: 0 done, 2 bad input or usage, 1 internal error. Every error message names
+the stage it came from and the cause.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from . import __version__
+from .cache import Cache, WorkdirLock, folder_size
+from .config import find_preset, merge, parse_set, read_toml
+from .dag import StageRecord, effective_config, execute, export_outputs, plan, write_run_json
+from .errors import IbrError, InputError, StageFailed
+from .progress import console
+from .workdir import check_workdir, default_workdir, last_run, resolve_existing
+
+
+def _fail(e: BaseException, verbose: bool) -> int:
+    if isinstance(e, StageFailed):
+        cause = e.cause
+        if isinstance(cause, IbrError):
+            console.print(f"[red]ibr: {e.stage}:[/] {cause}")
+        else:
+            console.print(f"[red]ibr: internal error in stage {e.stage}:[/] {type(cause).__name__}: {cause}")
+            tb = getattr(cause, "ibr_traceback", None)
+            if verbose and tb:
+                console.print(tb, markup=False)
+            elif tb:
+                console.print("[dim](run with --verbose for the traceback)[/]")
+        return e.exit_code
+    if isinstance(e, IbrError):
+        console.print(f"[red]ibr:[/] {e}")
+        return e.exit_code
+    console.print(f"[red]ibr: internal error:[/] {type(e).__name__}: {e}")
+    if verbose:
+        console.print(traceback.format_exc(), markup=False)
+    return 1
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="ibr")
+def cli():
+    """ibr: a folder of photos -> structure from motion -> an IBR proxy -> a fly-through MP4."""
+
+
+def build_config(preset: str | None, sets: tuple[str, ...], flags: dict) -> dict:
+    """Effective configuration: workflows/default.toml, the preset, flags, then --set."""
+    from .config import WORKFLOWS_DIR
+
+    cfg: dict = {}
+    default = WORKFLOWS_DIR / "default.toml"
+    if default.is_file():
+        cfg = read_toml(default)
+    if preset:
+        cfg = merge(cfg, read_toml(find_preset(preset)))
+    for (stage, param), value in flags.items():
+        if value is not None:
+            cfg = merge(cfg, {stage: {param: value}})
+    for item in sets:
+        stage, param, value = parse_set(item)
+        cfg = merge(cfg, {stage: {param: value}})
+    return cfg
+
+
+def _check_stage_names(cfg: dict) -> None:
+    from .stages import STAGES
+
+    for name, section in cfg.items():
+        if name == "run":
+            continue
+        if not isinstance(section, dict) or name not in STAGES:
+            raise InputError(f"configuration names unknown stage {name!r}; stages: {', '.join(STAGES)}")
+
+
+def run_pipeline(
+    photos: Path,
+    workdir: Path,
+    cfg: dict,
+    until: str | None = None,
+    with_eval: bool = False,
+    wait_lock: float = 0.0,
+    show_progress: bool = True,
+    extra_targets: tuple[str, ...] = (),
+) -> tuple[list[StageRecord], dict]:
+    """Plan and run one capture. Returns the stage records and the artifacts by stage."""
+    from .stages import EVAL_STAGE, FINAL_STAGE, METHODS, STAGES, available_methods
+
+    _check_stage_names(cfg)
+    method = cfg.get("run", {}).get("method", "planar")
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
+    proxy = METHODS[method]
+    if until:
+        if until not in STAGES and until not in METHODS:
+            raise InputError(f"--until {until!r}: no such stage; stages: {', '.join(STAGES)}")
+        targets = [METHODS.get(until, until)]
+    elif FINAL_STAGE in STAGES:
+        targets = [FINAL_STAGE]
+    else:  # until the video stage exists, a full run ends with the proxy
+        targets = [proxy]
+    needs_proxy = with_eval or any(t == proxy or _needs_proxy(STAGES, t) for t in targets)
+    if needs_proxy and proxy not in STAGES:
+        raise InputError(
+            f"method {method!r} is not built yet in ibr {__version__} (its stage {proxy!r} is missing); "
+            f"available: {', '.join(available_methods()) or 'none yet (use --until sfm)'}"
+        )
+    if with_eval:
+        if EVAL_STAGE not in STAGES:
+            raise InputError("--eval: the evaluate stage is not built yet in this version of ibr")
+        targets.append(EVAL_STAGE)
+    targets.extend(extra_targets)
+    steps = plan(STAGES, targets, cfg, photos, proxy)
+    cache = Cache(workdir)
+    with WorkdirLock(workdir, wait_lock):
+        records, artifacts = execute(steps, cache, photos, method, show_progress)
+        out = workdir / "out"
+        write_run_json(out, {"photos": str(photos), "method": method, **effective_config(steps, method)}, records)
+        export_outputs(steps, artifacts, out)
+    return records, artifacts
+
+
+def _needs_proxy(stages, name: str) -> bool:
+    from .dag import PROXY
+
+    st = stages.get(name)
+    return st is not None and any(d == PROXY or _needs_proxy(stages, d) for d in st.needs)
+
+
+def _summary_table(records: list[StageRecord]) -> Table:
+    t = Table(title="stages", title_justify="left", show_edge=False)
+    t.add_column("stage")
+    t.add_column("key")
+    t.add_column("result")
+    t.add_column("seconds", justify="right")
+    t.add_column("size", justify="right")
+    for r in records:
+        t.add_row(r.stage, r.key[:12], "computed" if r.computed else "cached", f"{r.seconds:.2f}", _human(r.size) if r.computed else "")
+    return t
+
+
+def _human(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return str(n)
+
+
+@cli.command()
+@click.argument("photos", type=click.Path(path_type=Path))
+@click.option("--workdir", "-w", type=click.Path(path_type=Path), help="cache and outputs [default: ./ibr-work/<photo folder name>]")
+@click.option("--method", "-m", type=str, help="proxy: planar, mesh, ldi or gs")
+@click.option("--config", "-c", "preset", help="a workflows/ preset name (default, fast, quality) or a .toml file")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="override one stage parameter (repeatable)")
+@click.option("--until", help="stop after this stage (e.g. sfm)")
+@click.option("--eval", "with_eval", is_flag=True, help="also score the held-out views (PSNR/SSIM)")
+@click.option("--max-size", type=int, help="downscale photos so the longest side is at most this many pixels")
+@click.option("--camera-model", help="COLMAP camera model (e.g. PINHOLE, SIMPLE_RADIAL, OPENCV)")
+@click.option("--intrinsics", help="known intrinsics fx,fy,cx,cy in pixels, or a K.txt file")
+@click.option("--wait-lock", type=float, default=0.0, show_default=True, help="seconds to wait for a workdir locked by another run")
+@click.option("--verbose", "-v", is_flag=True, help="show tracebacks of internal errors")
+def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camera_model, intrinsics, wait_lock, verbose):
+    """Run the pipeline on a folder of PHOTOS (or a COLMAP project with images/ and sparse/0/)."""
+    t0 = time.perf_counter()
+    try:
+        if not photos.is_dir():
+            raise InputError(f"photo folder {photos} does not exist" if not photos.exists() else f"{photos} is not a folder")
+        workdir = check_workdir(workdir or default_workdir(photos), photos)
+        flags = {
+            ("run", "method"): method,
+            ("ingest", "max_size"): max_size,
+            ("sfm", "camera_model"): camera_model,
+            ("sfm", "intrinsics"): str(Path(intrinsics).resolve()) if intrinsics and Path(intrinsics).is_file() else intrinsics,
+        }
+        cfg = build_config(preset, sets, flags)
+        records, artifacts = run_pipeline(photos, workdir, cfg, until, with_eval, wait_lock)
+    except Exception as e:  # noqa: BLE001 - turned into an exit code
+        sys.exit(_fail(e, verbose))
+    console.print(_summary_table(records))
+    n = sum(r.computed for r in records)
+    console.print(f"{n} of {len(records)} stages computed in {time.perf_counter() - t0:.1f} s; workdir {workdir}")
+    _print_outputs(workdir, artifacts)
+
+
+def _print_outputs(workdir: Path, artifacts: dict) -> None:
+    out = workdir / "out"
+    for name in ("flythrough.mp4", "metrics.json"):
+        if (out / name).is_file():
+            console.print(f"[green]{name}:[/] {out / name}")
+    if "sfm" in artifacts:
+        console.print(f"[green]sfm model:[/] {artifacts['sfm'].file('sparse/0')} (copy in {out / 'sparse' / '0'})")
+
+
+@cli.command()
+@click.argument("workdir", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="machine-readable output")
+def status(workdir, as_json):
+    """Show the stages of the last run in WORKDIR (or a photo folder's default workdir)."""
+    try:
+        wd = resolve_existing(workdir)
+        cache = Cache(wd)
+        run_doc = last_run(wd) or {"stages": []}
+        rows = []
+        listed = set()
+        for s in run_doc["stages"]:
+            state, detail = cache.verify(s["stage"], s["key"], deep=True)
+            path = cache.path(s["stage"], s["key"])
+            meta = {}
+            if state != "missing":
+                try:
+                    meta = json.loads((path / "artifact.json").read_text())
+                except (OSError, json.JSONDecodeError):
+                    pass
+            rows.append(
+                {
+                    "stage": s["stage"],
+                    "key": s["key"],
+                    "cached": state == "ok",
+                    "state": state,
+                    "detail": detail,
+                    "size": folder_size(path) if path.exists() else 0,
+                    "seconds": meta.get("seconds"),
+                }
+            )
+            listed.add((s["stage"], s["key"]))
+        others = [a for a in cache.entries() if (a.stage, a.key) not in listed]
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, False))
+    if as_json:
+        click.echo(json.dumps({"workdir": str(wd), "stages": rows, "other_artifacts": len(others)}, indent=2))
+        return
+    t = Table(title=f"{wd}", title_justify="left", show_edge=False)
+    for col in ("stage", "key", "state", "seconds", "size"):
+        t.add_column(col)
+    for r in rows:
+        state = r["state"] if r["state"] != "corrupt" else f"[red]corrupt: {r['detail']}[/]"
+        t.add_row(r["stage"], r["key"][:12], state, "" if r["seconds"] is None else f"{r['seconds']:.2f}", _human(r["size"]))
+    console.print(t)
+    if others:
+        console.print(f"{len(others)} other artifact(s) in the cache (earlier parameters); `ibr clean` removes them")
+
+
+@cli.command()
+@click.argument("workdir", type=click.Path(path_type=Path))
+@click.option("--stage", help="remove only this stage's artifacts")
+def clean(workdir, stage):
+    """Delete cached artifacts in WORKDIR (all, or one stage's)."""
+    try:
+        wd = resolve_existing(workdir)
+        with WorkdirLock(wd):
+            n = Cache(wd).remove(stage)
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, False))
+    console.print(f"removed {n} artifact(s) from {wd / 'cache'}" + (f" (stage {stage})" if stage else ""))
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--views", type=int, default=32, show_default=True)
+@click.option("--novel", type=int, default=8, show_default=True, help="novel test views off the capture path")
+@click.option("--size", default="480x360", show_default=True, help="WxH")
+@click.option("--seed", type=int, default=0, show_default=True)
+def sample(out, views, novel, size, seed):
+    """Write the synthetic sample capture (photos, true cameras, depth, novel views) to OUT."""
+    from sample_data_gen.scene import generate, parse_size
+
+    try:
+        w, h = parse_size(size)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--size")
+    t0 = time.perf_counter()
+    generate(out, views=views, novel=novel, width=w, height=h, seed=seed)
+    console.print(f"sample capture: {views} views + {novel} novel views at {w}x{h} in {out} ({time.perf_counter() - t0:.1f} s)")
+
+
+def _model_dir(path: Path) -> Path:
+    """A COLMAP model folder, or the sfm model of a workdir's last run."""
+    if (path / "cameras.bin").is_file() or (path / "cameras.txt").is_file():
+        return path
+    if (path / "sparse" / "0" / "cameras.bin").is_file():
+        return path / "sparse" / "0"
+    wd = resolve_existing(path)
+    doc = last_run(wd) or {"stages": []}
+    for s in doc["stages"]:
+        if s["stage"] == "sfm":
+            return Cache(wd).path("sfm", s["key"]) / "sparse" / "0"
+    raise InputError(f"{path}: no sfm model (not a COLMAP model folder, nor a workdir whose last run reached sfm)")
+
+
+@cli.command("eval-poses")
+@click.argument("model", type=click.Path(path_type=Path))
+@click.argument("gt", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True)
+def eval_poses_cmd(model, gt, as_json):
+    """Pose errors of a workdir's (or a model folder's) cameras against GT cameras JSON."""
+    from .colmap_io import model_cameras
+    from .eval_poses import load_gt_cameras, pose_errors
+
+    try:
+        res = pose_errors(model_cameras(_model_dir(model)), load_gt_cameras(gt))
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, False))
+    if as_json:
+        click.echo(json.dumps(res, indent=2))
+        return
+    for k in ("registered", "total", "median_rotation_deg", "max_rotation_deg", "median_center_error", "median_center_error_rel"):
+        v = res[k]
+        click.echo(f"{k:26s} {v:.6g}" if isinstance(v, float) else f"{k:26s} {v}")
+
+
+def main() -> None:
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    try:
+        cli.main(standalone_mode=True)
+    except KeyboardInterrupt:
+        console.print("[red]ibr: interrupted[/]")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,19 @@
+"""The stage registry and the methods (proxy families) built on it."""
+
+from __future__ import annotations
+
+from ..dag import Stage
+from . import ingest, sfm
+
+STAGES: dict[str, Stage] = {s.name: s for s in (ingest.STAGE, sfm.STAGE)}
+
+# Each method's proxy stage. A method whose stage is missing from STAGES is not built yet.
+METHODS: dict[str, str] = {"planar": "planar", "mesh": "mesh", "ldi": "ldi", "gs": "gaussians"}
+
+# The stage a plain `ibr run` ends with, and the one `--eval` adds.
+FINAL_STAGE = "video"
+EVAL_STAGE = "evaluate"
+
+
+def available_methods() -> list[str]:
+    return [m for m, stage in METHODS.items() if stage in STAGES]

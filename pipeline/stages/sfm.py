@@ -1,0 +1,398 @@
+"""sfm: structure from motion with pycolmap, undistorted to PINHOLE, plus a scene frame.
+
+Feature extraction (SIFT), matching (exhaustive up to `exhaustive_max_images`,
+sequential beyond it or when asked), incremental (default) or global mapping, the
+largest model kept. Unless the intrinsics are given, a final bundle adjustment also
+refines the principal point when it is well determined (pycolmap keeps it at the image
+centre, which costs ~0.5 deg of rotation on the Strecha scenes).
+
+An ingested COLMAP project (`images/` + `sparse/0/`) is imported instead of
+reconstructed.
+
+Output::
+
+    sparse/0/          undistorted PINHOLE model (COLMAP binary; opens in COLMAP's GUI)
+    images/            undistorted images, named as in the model
+    raw_sparse/0/      the model before undistortion
+    scene.json         normalized scene frame: centre, up, radius, normalized_from_world (4x4)
+    transforms.json    nerfstudio-style cameras (OpenGL camera axes)
+    report.json        registered / unregistered images, reprojection error, timings
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera, cameras_from_reconstruction, opengl_c2w
+from ..colmap_io import model_points
+from ..dag import Stage, StageContext
+from ..errors import InputError
+from .ingest import read_manifest
+
+MATCHERS = ("auto", "exhaustive", "sequential")
+MAPPERS = ("incremental", "global")
+PP_MODES = ("auto", "on", "off")
+
+
+@dataclass(frozen=True)
+class SfmParams:
+    """
+    camera_model: COLMAP camera model, or "auto" (PINHOLE when intrinsics are given, else SIMPLE_RADIAL).
+    intrinsics: "fx,fy,cx,cy" in pixels of the original photos, or a path to a K.txt
+      (3x3 matrix or the four numbers); fixes the camera. Empty: estimated.
+    matcher: "auto" (exhaustive up to exhaustive_max_images, else sequential), "exhaustive", "sequential".
+    mapper: "incremental" or "global" (GLOMAP).
+    refine_principal_point: "auto" (when well determined), "on" or "off".
+    max_features: SIFT features per image. accurate_features: affine shape + domain-size
+      pooling (DSP-SIFT), slower extraction, better poses. seed: RANSAC/mapping random seed.
+    """
+
+    camera_model: str = "auto"
+    intrinsics: str = ""
+    matcher: str = "auto"
+    exhaustive_max_images: int = 60
+    sequential_overlap: int = 10
+    mapper: str = "incremental"
+    refine_principal_point: str = "auto"
+    max_features: int = 8192
+    accurate_features: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        for name, allowed in (("matcher", MATCHERS), ("mapper", MAPPERS), ("refine_principal_point", PP_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"sfm.{name} = {getattr(self, name)!r}: expected one of {', '.join(allowed)}")
+        if self.max_features < 100:
+            raise ValueError("sfm.max_features must be >= 100")
+
+
+def parse_intrinsics(text: str) -> tuple[float, float, float, float] | None:
+    """'fx,fy,cx,cy' or a K.txt path -> (fx, fy, cx, cy); '' -> None."""
+    if not text:
+        return None
+    p = Path(text)
+    if p.suffix.lower() == ".txt" or p.is_file():
+        if not p.is_file():
+            raise InputError(f"intrinsics file {p} does not exist")
+        vals = [float(v) for v in p.read_text().replace(",", " ").split()]
+        if len(vals) == 9:
+            K = np.array(vals).reshape(3, 3)
+            return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        if len(vals) == 4:
+            return tuple(vals)  # type: ignore[return-value]
+        raise InputError(f"intrinsics file {p}: expected a 3x3 matrix or fx fy cx cy, found {len(vals)} numbers")
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"intrinsics {text!r}: expected fx,fy,cx,cy") from None
+    if len(vals) != 4 or min(vals[0], vals[1]) <= 0:
+        raise InputError(f"intrinsics {text!r}: expected fx,fy,cx,cy with positive focal lengths")
+    return tuple(vals)  # type: ignore[return-value]
+
+
+def _quiet_pycolmap():
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2  # glog: errors only; the stage reports what matters
+    pycolmap.logging.verbose_level = 0
+
+
+def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
+    import pycolmap
+
+    p: SfmParams = ctx.params
+    names = [e["name"] for e in manifest["images"]]
+    intr = parse_intrinsics(p.intrinsics)
+    reader = pycolmap.ImageReaderOptions()
+    model = p.camera_model if p.camera_model != "auto" else ("PINHOLE" if intr else "SIMPLE_RADIAL")
+    reader.camera_model = model
+    if intr:
+        if len(manifest["sizes"]) > 1:
+            raise InputError("--intrinsics fixes one camera, but the photos come in several sizes")
+        e0 = manifest["images"][0]
+        sx, sy = e0["width"] / e0["source_width"], e0["height"] / e0["source_height"]
+        fx, fy, cx, cy = intr[0] * sx, intr[1] * sy, intr[2] * sx, intr[3] * sy
+        if model == "PINHOLE":
+            reader.camera_params = f"{fx},{fy},{cx},{cy}"
+        elif model == "SIMPLE_PINHOLE":
+            reader.camera_params = f"{(fx + fy) / 2},{cx},{cy}"
+        else:
+            raise InputError(f"--intrinsics needs camera model PINHOLE or SIMPLE_PINHOLE, not {model}")
+    db = work / "database.db"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = p.max_features
+    # Affine-adapted, domain-size-pooled SIFT: more accurate keypoints, 0.54 -> 0.07 deg on Herz-Jesu-P8.
+    extraction.sift.estimate_affine_shape = p.accurate_features
+    extraction.sift.domain_size_pooling = p.accurate_features
+    # One camera per image size: COLMAP's AUTO mode would give each EXIF-less PNG its own.
+    groups: dict[tuple[int, int], list[str]] = {}
+    for e in manifest["images"]:
+        groups.setdefault((e["width"], e["height"]), []).append(e["name"])
+    task = ctx.progress.task("extracting features", len(names))
+    for group in groups.values():
+        pycolmap.extract_features(
+            db, images, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader, extraction_options=extraction
+        )
+        task.advance(len(group))
+    task.done()
+
+    matcher = p.matcher if p.matcher != "auto" else ("exhaustive" if len(names) <= p.exhaustive_max_images else "sequential")
+    task = ctx.progress.task(f"{matcher} matching", None)
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(db)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = p.sequential_overlap
+        pycolmap.match_sequential(db, pairing_options=pairing)
+    task.done()
+
+    out = work / "mapping"
+    out.mkdir()
+    if p.mapper == "incremental":
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = p.seed
+        if intr:
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+            opts.mapper.abs_pose_refine_focal_length = False
+            opts.mapper.abs_pose_refine_extra_params = False
+        reg = ctx.progress.task("registering images", len(names))
+        recs = pycolmap.incremental_mapping(db, images, out, options=opts, next_image_callback=lambda: reg.advance())
+        reg.done()
+    else:
+        opts = pycolmap.GlobalPipelineOptions()
+        opts.random_seed = p.seed
+        if intr:
+            opts.mapper.bundle_adjustment.refine_focal_length = False
+            opts.mapper.bundle_adjustment.refine_principal_point = False
+            opts.mapper.bundle_adjustment.refine_extra_params = False
+        task = ctx.progress.task("global mapping", None)
+        recs = pycolmap.global_mapping(db, images, out, options=opts)
+        task.done()
+    if not recs:
+        raise InputError(f"no model could be reconstructed from the {len(names)} photos (too few matches between them)")
+    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    if not intr and p.refine_principal_point != "off":
+        rec = _refine_principal_point(ctx, rec, forced=p.refine_principal_point == "on")
+    return rec, matcher
+
+
+# A principal-point shift below this share of the image diagonal is within the estimate's
+# noise on our captures (0.6 px on the sample capture, whose true point is the centre) and
+# is not kept; real lenses (Herz-Jesu-P8: 5.7 px) move it further.
+PP_MIN_SHIFT_REL = 0.004
+PP_MAX_SHIFT_REL = 0.1
+
+
+def _refine_principal_point(ctx: StageContext, rec, forced: bool):
+    """Bundle-adjust with the principal point free. In "auto" mode keep the result only
+    when it is well determined: >= 5 registered views per camera and a shift from the
+    image centre between PP_MIN_SHIFT_REL and PP_MAX_SHIFT_REL of the diagonal.
+    Returns the reconstruction to use."""
+    import pycolmap
+
+    views_per_cam: dict[int, int] = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            views_per_cam[im.camera_id] = views_per_cam.get(im.camera_id, 0) + 1
+    if not forced and min(views_per_cam.values(), default=0) < 5:
+        return rec
+    refined = pycolmap.Reconstruction(rec)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_principal_point = True
+    opts.print_summary = False
+    pycolmap.bundle_adjustment(refined, opts)
+    shifts = []
+    for cam in refined.cameras.values():
+        diag = np.hypot(cam.width, cam.height)
+        shifts.append(np.hypot(cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2) / diag)
+    if forced or all(PP_MIN_SHIFT_REL <= s <= PP_MAX_SHIFT_REL for s in shifts):
+        ctx.info(f"principal point refined (shift {max(shifts) * 100:.2f} % of the diagonal)")
+        return refined
+    if max(shifts) > PP_MAX_SHIFT_REL:
+        ctx.warn("the principal point is poorly determined by these photos; kept at the image centre")
+    else:
+        ctx.info(f"principal point kept at the image centre (estimated shift {max(shifts) * 100:.2f} % of the diagonal is within noise)")
+    return rec
+
+
+def _import_model(ctx: StageContext, manifest: dict, model_dir: Path):
+    """Read an ingested COLMAP project's model and rename/rescale it to the ingested images."""
+    from ..colmap_io import read_model
+
+    rec = read_model(model_dir)
+    by_source = {e["source"]: e for e in manifest["images"]}
+    rescaled: set[int] = set()
+    for image in list(rec.images.values()):
+        e = by_source.get(image.name)
+        if e is None:
+            continue
+        image.name = e["name"]
+        cam = rec.cameras[image.camera_id]
+        if image.camera_id not in rescaled and (cam.width, cam.height) != (e["width"], e["height"]):
+            cam.rescale(e["width"], e["height"])
+            rec.cameras[image.camera_id] = cam
+        rescaled.add(image.camera_id)
+    missing = sorted({im.name for im in rec.images.values()} - {e["name"] for e in manifest["images"]})
+    if missing:
+        ctx.warn(f"{len(missing)} image(s) of the imported model are not in images/: {', '.join(missing[:5])}")
+        for image_id in [i for i, im in rec.images.items() if im.name in missing]:
+            if rec.images[image_id].has_pose:
+                rec.deregister_frame(rec.images[image_id].frame_id)
+    return rec
+
+
+def scene_frame(cameras: list[Camera], points: np.ndarray) -> dict:
+    """A normalized frame: centre of interest, up vector and radius.
+
+    up: the mean of the cameras' up directions (-y in OpenCV axes). centre: the median
+    of the 3D points in front of the cameras (the camera centroid when there are none).
+    radius: the 90th percentile of camera distances from the centre.
+    normalized_from_world: (4, 4) similarity taking the centre to 0, up to +z, radius to 1.
+    """
+    centers = np.array([c.center for c in cameras])
+    up = -np.mean([c.R[1] for c in cameras], axis=0)
+    up /= max(np.linalg.norm(up), 1e-12)
+    center = np.median(points, axis=0) if len(points) >= 10 else centers.mean(axis=0)
+    radius = float(np.percentile(np.linalg.norm(centers - center, axis=1), 90))
+    if radius < 1e-9:
+        radius = float(np.percentile(np.linalg.norm(points - center, axis=1), 90)) if len(points) else 1.0
+    z = up
+    x = np.cross(np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0]), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    s = 1.0 / max(radius, 1e-12)
+    M = np.eye(4)
+    M[:3, :3] = s * R
+    M[:3, 3] = -s * R @ center
+    extent = float(np.max(np.linalg.norm(centers[:, None] - centers[None], axis=-1))) if len(centers) > 1 else 0.0
+    return {
+        "center": center.tolist(),
+        "up": up.tolist(),
+        "radius": radius,
+        "camera_extent": extent,
+        "normalized_from_world": M.tolist(),
+    }
+
+
+def transforms_json(cameras: list[Camera]) -> dict:
+    """nerfstudio-style transforms.json (OpenGL camera axes, per-frame intrinsics)."""
+    frames = []
+    for c in cameras:
+        frames.append(
+            {
+                "file_path": f"images/{c.name}",
+                "transform_matrix": opengl_c2w(c).tolist(),
+                "fl_x": c.K[0, 0],
+                "fl_y": c.K[1, 1],
+                "cx": c.K[0, 2],
+                "cy": c.K[1, 2],
+                "w": c.width,
+                "h": c.height,
+            }
+        )
+    c0 = cameras[0]
+    return {
+        "camera_model": "OPENCV",
+        "fl_x": c0.K[0, 0],
+        "fl_y": c0.K[1, 1],
+        "cx": c0.K[0, 2],
+        "cy": c0.K[1, 2],
+        "w": c0.width,
+        "h": c0.height,
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "frames": frames,
+    }
+
+
+def run(ctx: StageContext) -> dict:
+    import pycolmap
+
+    _quiet_pycolmap()
+    ingest = ctx.inputs["ingest"]
+    manifest = read_manifest(ingest)
+    images = ingest.file("images")
+    work = ctx.out / ".work"
+    work.mkdir()
+    t0 = time.perf_counter()
+    if manifest["source_kind"] == "colmap":
+        rec = _import_model(ctx, manifest, ingest.file("colmap_model"))
+        matcher = "imported"
+    else:
+        rec, matcher = _reconstruct(ctx, images, manifest, work)
+    t_map = time.perf_counter() - t0
+
+    names = [e["name"] for e in manifest["images"]]
+    registered = sorted(im.name for im in rec.images.values() if im.has_pose)
+    unregistered = sorted(set(names) - set(registered))
+    if len(registered) < 3:
+        raise InputError(
+            f"sfm: only {len(registered)} of {len(names)} photos could be registered; they may not overlap enough"
+        )
+    if unregistered:
+        msg = f"{len(unregistered)} of {len(names)} photos not registered: {', '.join(unregistered[:10])}" + (
+            " ..." if len(unregistered) > 10 else ""
+        )
+        if len(registered) < 0.8 * len(names):
+            ctx.warn(msg + " (under 80 % registered: do the photos show one scene?)")
+        else:
+            ctx.info(msg)
+
+    raw = ctx.out / "raw_sparse" / "0"
+    raw.mkdir(parents=True)
+    rec.write_binary(str(raw))
+    task = ctx.progress.task("undistorting", None)
+    und = work / "undistorted"
+    pycolmap.undistort_images(str(und), str(raw), str(images), image_names=registered)
+    task.done()
+    shutil.move(str(und / "images"), str(ctx.out / "images"))
+    sparse = ctx.out / "sparse" / "0"
+    sparse.mkdir(parents=True)
+    for f in (und / "sparse").iterdir():
+        shutil.move(str(f), str(sparse / f.name))
+    shutil.rmtree(work)
+
+    und_rec = pycolmap.Reconstruction()
+    und_rec.read(str(sparse))
+    cams = cameras_from_reconstruction(und_rec)
+    xyz, _, _ = model_points(und_rec)
+    frame = scene_frame(cams, xyz)
+    (ctx.out / "scene.json").write_text(json.dumps(frame, indent=1))
+    (ctx.out / "transforms.json").write_text(json.dumps(transforms_json(cams), indent=1))
+    report = {
+        "registered": registered,
+        "unregistered": unregistered,
+        "num_points3D": int(len(xyz)),
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "matcher": matcher,
+        "mapping_seconds": round(t_map, 3),
+        "cameras": [
+            {"camera_id": int(cid), "model": c.model_name, "params": [float(v) for v in c.params], "width": c.width, "height": c.height}
+            for cid, c in rec.cameras.items()
+        ],
+    }
+    (ctx.out / "report.json").write_text(json.dumps(report, indent=1))
+    ctx.info(f"{len(registered)}/{len(names)} photos registered, {len(xyz)} points, reprojection error {report['mean_reprojection_error_px']:.3f} px")
+    return {"registered": len(registered), "total": len(names), "points": int(len(xyz))}
+
+
+STAGE = Stage(
+    name="sfm",
+    version="1",
+    params=SfmParams,
+    needs=("ingest",),
+    run=run,
+    summary="pycolmap features, matching and mapping; undistorted PINHOLE model and scene frame",
+    exports=(("sparse", "sparse"), ("transforms.json", "transforms.json")),
+)

@@ -1,0 +1,5 @@
+"""Synthetic captures with ground truth: poses, depth and separate novel test views."""
+
+from .scene import generate
+
+__all__ = ["generate"]

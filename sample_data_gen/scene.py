@@ -1,0 +1,266 @@
+"""A synthetic room with textured objects, rendered by ray casting (Open3D RaycastingScene).
+
+World frame: metres, z up, the floor at z = 0. Objects stand near the origin in front of
+three walls; the training cameras move along a smooth arc in front of them, and the novel
+test views sit off that arc (other heights and distances).
+
+Textures are fractal noise without repetition (periodic textures defeat SIFT matching),
+applied by triplanar projection so every surface gets detail at all scales; shading is
+Lambertian with one directional light and cast shadows, so every view sees the same
+radiance (no view-dependent effects). Each pixel averages 2x2 rays (anti-aliasing);
+ground-truth depth is the z-depth of the ray through the pixel centre.
+
+Output of `generate(out)`::
+
+    out/images/view_000.png ...               training photos
+    out/ground_truth_cameras.json             {name: {width, height, K, R_world_to_cam, t_world_to_cam, center}}
+    out/depth/view_000.npy ...                (H, W) float32 z-depth in metres
+    out/novel/images/novel_000.png ...        test views off the capture path
+    out/novel/ground_truth_cameras.json
+    out/scene_mesh.ply                        the true geometry (for mesh accuracy)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.camera import Camera, intrinsics, look_at
+from pipeline.o3d import import_open3d
+
+LIGHT_DIR = np.array([0.45, -0.55, 0.70]) / np.linalg.norm([0.45, -0.55, 0.70])
+TEXTURE_SIZE = 2048
+TEXTURE_METRES = 12.0  # the texture spans 12 m, more than the room: no repetition
+TARGET = np.array([0.0, 0.4, 0.55])
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size {text!r}: expected WxH, e.g. 480x360") from None
+    if w < 16 or h < 16:
+        raise ValueError(f"size {text!r} is too small")
+    return w, h
+
+
+@dataclass
+class Surface:
+    mesh: object  # open3d.t.geometry.TriangleMesh
+    base: np.ndarray  # (3,) base albedo
+    mix: np.ndarray  # (3, 3) texture-to-colour mixing
+    offset: np.ndarray  # (3,) texture-space offset in metres
+    scale: float  # texture frequency multiplier
+
+
+def _fractal_texture(rng: np.random.Generator, size: int) -> np.ndarray:
+    """(size, size, 3) float32 fractal noise in about [0, 1], mean 0.5, no period."""
+    tex = np.zeros((size, size, 3), np.float32)
+    amp, total = 1.0, 0.0
+    cells = 4
+    while cells <= size // 2:
+        layer = rng.random((cells, cells, 3), dtype=np.float32)
+        tex += amp * cv2.resize(layer, (size, size), interpolation=cv2.INTER_CUBIC)
+        total += amp
+        amp *= 0.85
+        cells *= 2
+    tex /= total
+    tex = (tex - tex.mean()) / (tex.std() + 1e-6) * 0.18 + 0.5
+    return tex
+
+
+def _scene(rng: np.random.Generator) -> list[Surface]:
+    o3d = import_open3d()
+    g = o3d.geometry.TriangleMesh
+
+    def box(sx, sy, sz, x, y, z, rot_z=0.0):
+        m = g.create_box(sx, sy, sz)
+        m.translate((-sx / 2, -sy / 2, 0))
+        m.rotate(o3d.geometry.get_rotation_matrix_from_xyz((0, 0, rot_z)), center=(0, 0, 0))
+        return m.translate((x, y, z))
+
+    parts = [
+        # room: floor, back wall, side walls
+        (box(10.0, 12.0, 0.1, 0, -1.0, -0.1), (0.55, 0.50, 0.45)),
+        (box(10.0, 0.2, 6.0, 0, 3.6, 0), (0.62, 0.60, 0.55)),
+        (box(0.2, 12.0, 6.0, -4.0, -1.0, 0), (0.45, 0.55, 0.62)),
+        (box(0.2, 12.0, 6.0, 4.0, -1.0, 0), (0.60, 0.48, 0.42)),
+        # objects
+        (box(0.7, 0.7, 0.7, -1.1, 0.2, 0.0, 0.35), (0.75, 0.35, 0.25)),
+        (box(0.45, 0.45, 1.5, 1.2, 1.0, 0.0, -0.5), (0.30, 0.45, 0.70)),
+        (g.create_sphere(0.42, resolution=48).translate((0.15, -0.25, 0.42)), (0.35, 0.65, 0.35)),
+        (g.create_cylinder(0.3, 1.0, resolution=64).translate((-0.3, 1.3, 0.5)), (0.80, 0.70, 0.30)),
+        (g.create_torus(0.32, 0.1, 48, 24).translate((1.0, -0.45, 0.1)), (0.70, 0.30, 0.60)),
+        (g.create_cone(0.3, 0.8, resolution=64).translate((-1.7, -0.6, 0.0)), (0.25, 0.60, 0.65)),
+        (box(1.4, 0.5, 0.35, 0.1, 2.3, 0.0), (0.55, 0.40, 0.30)),
+    ]
+    surfaces = []
+    for mesh, base in parts:
+        mix = np.full((3, 3), 0.3) + rng.normal(0, 0.18, (3, 3)) + np.eye(3) * 0.25
+        surfaces.append(
+            Surface(
+                o3d.t.geometry.TriangleMesh.from_legacy(mesh),
+                np.asarray(base),
+                mix,
+                rng.uniform(-2.0, 2.0, 3),
+                float(rng.uniform(0.8, 1.3)),
+            )
+        )
+    return surfaces
+
+
+def _cameras(views: int, novel: int, width: int, height: int) -> tuple[list[Camera], list[Camera]]:
+    K = intrinsics(0.9 * width, 0.9 * width, width / 2, height / 2)
+    up = np.array([0.0, 0.0, 1.0])
+
+    def cam(angle_deg, radius, z, name, target_shift=(0.0, 0.0, 0.0)):
+        a = np.radians(angle_deg)
+        eye = TARGET + np.array([radius * np.sin(a), -radius * np.cos(a), 0.0])
+        eye[2] = z
+        R = look_at(eye, TARGET + np.asarray(target_shift), up)
+        return Camera(K, R, -R @ eye, width, height, name)
+
+    train = []
+    for i in range(views):
+        s = i / max(views - 1, 1)
+        angle = -45.0 + 90.0 * s
+        z = 1.45 + 0.25 * np.sin(2 * np.pi * s)
+        shift = (0.25 * np.sin(3 * np.pi * s), 0.0, 0.1 * np.cos(2 * np.pi * s))
+        train.append(cam(angle, 4.2 + 0.3 * np.cos(np.pi * s), z, f"view_{i:03d}.png", shift))
+    test = []
+    for i in range(novel):
+        s = (i + 0.5) / max(novel, 1)
+        angle = -38.0 + 76.0 * s
+        z = 1.0 if i % 2 == 0 else 2.05
+        test.append(cam(angle, 3.6 + 0.5 * (i % 3 == 0), z, f"novel_{i:03d}.png", (0.0, 0.0, -0.05)))
+    return train, test
+
+
+def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Sample (H, W, C) `image` at (N,) texel coordinates; returns (N, C)."""
+    n = len(u)
+    cols = 1024
+    rows = -(-n // cols)
+    pad = rows * cols - n
+    mu = np.pad(u.astype(np.float32), (0, pad)).reshape(rows, cols)
+    mv = np.pad(v.astype(np.float32), (0, pad)).reshape(rows, cols)
+    out = cv2.remap(image, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+    return out.reshape(rows * cols, -1)[:n]
+
+
+class Renderer:
+    """Ray-casts the scene: colour with 2x2 anti-aliasing and z-depth at pixel centres."""
+
+    def __init__(self, surfaces: list[Surface], texture: np.ndarray):
+        o3d = import_open3d()
+        self.surfaces = surfaces
+        self.texture = texture
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.ids = [self.scene.add_triangles(s.mesh) for s in surfaces]
+        self._o3d = o3d
+
+    def _cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
+        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+        ans = self.scene.cast_rays(self._o3d.core.Tensor(rays))
+        return {k: ans[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_normals")}
+
+    def _shade(self, points: np.ndarray, normals: np.ndarray, geom: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        flip = np.sum(normals * dirs, axis=1) > 0
+        normals = np.where(flip[:, None], -normals, normals)
+        albedo = np.zeros_like(points)
+        for sid, surf in zip(self.ids, self.surfaces):
+            sel = geom == sid
+            if not sel.any():
+                continue
+            albedo[sel] = self._albedo(points[sel], normals[sel], surf)
+        # hard shadows from one directional light
+        eps = 1e-3
+        origin = points + normals * eps
+        shadow = self._cast(origin, np.broadcast_to(LIGHT_DIR, origin.shape))
+        lit = ~np.isfinite(shadow["t_hit"])
+        lambert = np.clip(normals @ LIGHT_DIR, 0.0, 1.0) * lit
+        return albedo * (0.32 + 0.68 * lambert)[:, None]
+
+    def _albedo(self, p: np.ndarray, n: np.ndarray, surf: Surface) -> np.ndarray:
+        q = (p + surf.offset) * surf.scale
+        w = np.abs(n) ** 4
+        w /= w.sum(axis=1, keepdims=True)
+        tex = np.zeros_like(p)
+        for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
+            u = (q[:, a] / TEXTURE_METRES + 0.5) * TEXTURE_SIZE
+            v = (q[:, b] / TEXTURE_METRES + 0.5) * TEXTURE_SIZE
+            sample = _bilinear(self.texture, u, v)
+            tex += w[:, axis : axis + 1] * sample
+        return np.clip(surf.base + (tex - 0.5) @ surf.mix.T * 1.4, 0.02, 0.98)
+
+    def render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """Returns (H, W, 3) uint8 RGB and (H, W) float32 z-depth in metres (inf where empty)."""
+        H, W = cam.height, cam.width
+        Kinv = np.linalg.inv(cam.K)
+        center = cam.center
+        # 4 anti-aliasing samples per pixel, then the pixel centres for depth, in one cast
+        offsets = ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75), (0.5, 0.5))
+        j, i = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        pix = np.concatenate(
+            [np.stack([(j + dx).ravel(), (i + dy).ravel(), np.ones(H * W)], axis=1) for dx, dy in offsets]
+        )
+        dirs = (pix @ Kinv.T) @ cam.R  # camera z = 1, so t_hit is the z-depth
+        hit = self._cast(np.broadcast_to(center, dirs.shape), dirs)
+        n_aa = 4 * H * W
+        t = hit["t_hit"][:n_aa]
+        ok = np.isfinite(t)
+        color = np.zeros((n_aa, 3))
+        if ok.any():
+            d = dirs[:n_aa][ok]
+            pts = center + d * t[ok, None]
+            normals = hit["primitive_normals"][:n_aa][ok].astype(np.float64)
+            color[ok] = self._shade(pts, normals, hit["geometry_ids"][:n_aa][ok], d)
+        color = color.reshape(4, H, W, 3).mean(axis=0)
+        depth = hit["t_hit"][n_aa:].reshape(H, W).astype(np.float32)
+        rgb = np.clip(np.round(color * 255), 0, 255).astype(np.uint8)
+        return rgb, depth
+
+
+def _write_set(folder: Path, cams: list[Camera], renderer: Renderer, depth_dir: Path | None) -> None:
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    if depth_dir is not None:
+        depth_dir.mkdir(parents=True, exist_ok=True)
+    doc = {}
+    with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+        rendered = list(pool.map(renderer.render, cams))
+    for cam, (rgb, depth) in zip(cams, rendered):
+        cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        if depth_dir is not None:
+            np.save(depth_dir / (Path(cam.name).stem + ".npy"), depth)
+        d = cam.to_json()
+        d.pop("name")
+        doc[cam.name] = d
+    (folder / "ground_truth_cameras.json").write_text(json.dumps(doc, indent=1))
+
+
+def generate(out, views: int = 32, novel: int = 8, width: int = 480, height: int = 360, seed: int = 0) -> Path:
+    """Write a synthetic capture to `out` (see the module docstring). Deterministic for a seed."""
+    if views < 3:
+        raise ValueError("views must be >= 3")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    texture = _fractal_texture(rng, TEXTURE_SIZE)
+    surfaces = _scene(rng)
+    renderer = Renderer(surfaces, texture)
+    train, test = _cameras(views, novel, width, height)
+    _write_set(out, train, renderer, out / "depth")
+    if novel > 0:
+        _write_set(out / "novel", test, renderer, None)
+    o3d = import_open3d()
+    legacy = o3d.geometry.TriangleMesh()
+    for s in surfaces:
+        legacy += s.mesh.to_legacy()
+    o3d.io.write_triangle_mesh(str(out / "scene_mesh.ply"), legacy)
+    return out

@@ -1,0 +1,109 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from pipeline.camera import Camera, camera_from_opengl_c2w, intrinsics, look_at, opengl_c2w
+from pipeline.geometry import is_rotation, matrix_from_quat, quat_from_matrix, rotation_angle_deg, umeyama
+
+
+def _camera(seed=0):
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(random_state=seed).as_matrix()
+    t = rng.normal(size=3)
+    return Camera(intrinsics(500, 480, 320.5, 240.25), R, t, 640, 480, "c")
+
+
+def test_project_unproject_roundtrip():
+    cam = _camera()
+    rng = np.random.default_rng(1)
+    uv = rng.uniform([0, 0], [640, 480], size=(100, 2))
+    depth = rng.uniform(0.5, 10, 100)
+    pts = cam.unproject(uv, depth)
+    uv2, z = cam.project(pts)
+    assert np.allclose(uv, uv2, atol=1e-8)
+    assert np.allclose(z, depth)
+
+
+def test_pixel_centre_convention():
+    # COLMAP: the centre of the top-left pixel is at (0.5, 0.5)
+    cam = Camera(intrinsics(100, 100, 2.0, 2.0), np.eye(3), np.zeros(3), 4, 4)
+    rays = cam.pixel_rays()
+    assert np.allclose(rays[0, 0], [(0.5 - 2) / 100, (0.5 - 2) / 100, 1])
+    uv, _ = cam.project(rays[1, 2][None] * 3.0)
+    assert np.allclose(uv[0], [2.5, 1.5])
+
+
+def test_camera_centre_and_matrices():
+    cam = _camera(3)
+    assert np.allclose(cam.world_to_camera @ np.append(cam.center, 1), [0, 0, 0, 1])
+    assert np.allclose(cam.world_to_camera @ cam.camera_to_world, np.eye(4))
+    again = Camera.from_camera_to_world(cam.camera_to_world, cam.K, cam.width, cam.height)
+    assert np.allclose(again.R, cam.R) and np.allclose(again.t, cam.t)
+
+
+def test_opengl_conversion_roundtrip():
+    cam = _camera(4)
+    gl = opengl_c2w(cam)
+    # OpenGL camera looks along -z: the third column is minus the viewing direction
+    assert np.allclose(gl[:3, 2], -cam.forward)
+    back = camera_from_opengl_c2w(gl, cam.K, cam.width, cam.height)
+    assert np.allclose(back.R, cam.R) and np.allclose(back.t, cam.t)
+
+
+def test_look_at_points_the_camera():
+    eye, target = np.array([1.0, -4.0, 1.5]), np.array([0.0, 0.5, 0.3])
+    R = look_at(eye, target, np.array([0, 0, 1.0]))
+    assert is_rotation(R)
+    cam = Camera(intrinsics(100, 100, 50, 50), R, -R @ eye, 100, 100)
+    uv, z = cam.project(target[None])
+    assert np.allclose(uv[0], [50, 50]) and z[0] > 0
+    # world up appears upward in the image (smaller v)
+    uv_up, _ = cam.project((target + [0, 0, 0.5])[None])
+    assert uv_up[0, 1] < 50
+    with pytest.raises(ValueError):
+        look_at(np.zeros(3), np.array([0, 0, 1.0]), np.array([0, 0, 1.0]))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    scale=st.floats(0.01, 100.0),
+    n=st.integers(3, 40),
+)
+def test_umeyama_recovers_similarity(seed, scale, n):
+    rng = np.random.default_rng(seed)
+    src = rng.normal(size=(n, 3)) * 3
+    if np.linalg.svd(src - src.mean(0), compute_uv=False)[1] < 1e-3:
+        return  # (near-)collinear draws have no unique rotation
+    R = Rotation.random(random_state=seed).as_matrix()
+    t = rng.normal(size=3) * 10
+    dst = scale * src @ R.T + t
+    sim = umeyama(src, dst)
+    assert np.isclose(sim.scale, scale, rtol=1e-6)
+    assert rotation_angle_deg(sim.R, R) < 1e-5
+    assert np.allclose(sim.apply(src), dst, atol=1e-6 * max(1, scale) * 10)
+
+
+def test_umeyama_rejects_degenerate():
+    with pytest.raises(ValueError):
+        umeyama(np.zeros((5, 3)), np.zeros((5, 3)))
+    line = np.outer(np.arange(5.0), [1, 2, 3])
+    with pytest.raises(ValueError):
+        umeyama(line, line)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_quaternion_roundtrip(seed):
+    R = Rotation.random(random_state=seed).as_matrix()
+    q = quat_from_matrix(R)
+    assert q[0] >= 0 and np.isclose(np.linalg.norm(q), 1)
+    assert np.allclose(matrix_from_quat(q), R, atol=1e-10)
+
+
+def test_rotation_angle():
+    R = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    assert np.isclose(rotation_angle_deg(np.eye(3), R), 30)
+    assert not is_rotation(np.diag([1, 1, -1.0]))
