@@ -124,6 +124,7 @@ def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
             reader.camera_params = f"{(fx + fy) / 2},{cx},{cy}"
         else:
             raise InputError(f"--intrinsics needs camera model PINHOLE or SIMPLE_PINHOLE, not {model}")
+    pycolmap.set_random_seed(p.seed)  # RANSAC in two-view verification
     db = work / "database.db"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.sift.max_num_features = p.max_features
@@ -184,42 +185,63 @@ def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
     return rec, matcher
 
 
-# A principal-point shift below this share of the image diagonal is within the estimate's
-# noise on our captures (0.6 px on the sample capture, whose true point is the centre) and
-# is not kept; real lenses (Herz-Jesu-P8: 5.7 px) move it further.
-PP_MIN_SHIFT_REL = 0.004
-PP_MAX_SHIFT_REL = 0.1
+# The refined principal point is kept when its shift from the image centre is this many
+# standard deviations squared (Mahalanobis, 2 dof) from zero. BA covariances are
+# optimistic: on the synthetic captures, whose true point is the centre, the spurious
+# shift scores 12; Herz-Jesu-P8's real offset scores 64.
+PP_MIN_MAHALANOBIS2 = 25.0
+
+
+def _pp_covariance(rec, options):
+    """(camera_id -> (2, 2) covariance of the principal point in px^2), scaled by the
+    reprojection error; None where pycolmap cannot estimate it."""
+    import pycolmap
+
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id, image in rec.images.items():
+        if image.has_pose:
+            config.add_image(image_id)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
+    cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
+    if cov is None:
+        return None
+    sigma2 = rec.compute_mean_reprojection_error() ** 2
+    out = {}
+    for cid, cam in rec.cameras.items():
+        c = cov.get_other_params_cov(cam.params)
+        idx = list(cam.principal_point_idxs())
+        if c is None or c.shape[0] < max(idx) + 1:
+            return None
+        out[cid] = c[np.ix_(idx, idx)] * sigma2
+    return out
 
 
 def _refine_principal_point(ctx: StageContext, rec, forced: bool):
     """Bundle-adjust with the principal point free. In "auto" mode keep the result only
-    when it is well determined: >= 5 registered views per camera and a shift from the
-    image centre between PP_MIN_SHIFT_REL and PP_MAX_SHIFT_REL of the diagonal.
+    when the shift from the image centre is well determined (PP_MIN_MAHALANOBIS2).
     Returns the reconstruction to use."""
     import pycolmap
 
-    views_per_cam: dict[int, int] = {}
-    for im in rec.images.values():
-        if im.has_pose:
-            views_per_cam[im.camera_id] = views_per_cam.get(im.camera_id, 0) + 1
-    if not forced and min(views_per_cam.values(), default=0) < 5:
-        return rec
     refined = pycolmap.Reconstruction(rec)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_principal_point = True
     opts.print_summary = False
     pycolmap.bundle_adjustment(refined, opts)
-    shifts = []
-    for cam in refined.cameras.values():
-        diag = np.hypot(cam.width, cam.height)
-        shifts.append(np.hypot(cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2) / diag)
-    if forced or all(PP_MIN_SHIFT_REL <= s <= PP_MAX_SHIFT_REL for s in shifts):
-        ctx.info(f"principal point refined (shift {max(shifts) * 100:.2f} % of the diagonal)")
+    if forced:
+        ctx.info("principal point refined")
         return refined
-    if max(shifts) > PP_MAX_SHIFT_REL:
-        ctx.warn("the principal point is poorly determined by these photos; kept at the image centre")
-    else:
-        ctx.info(f"principal point kept at the image centre (estimated shift {max(shifts) * 100:.2f} % of the diagonal is within noise)")
+    covs = _pp_covariance(refined, opts)
+    if covs is None:
+        ctx.info("principal point kept at the image centre (its uncertainty could not be estimated)")
+        return rec
+    scores = []
+    for cid, cam in refined.cameras.items():
+        d = np.array([cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2])
+        scores.append(float(d @ np.linalg.solve(covs[cid], d)))
+    if min(scores) >= PP_MIN_MAHALANOBIS2:
+        ctx.info(f"principal point refined (offset from the centre at {np.sqrt(min(scores)):.1f} sigma)")
+        return refined
+    ctx.info(f"principal point kept at the image centre (estimated offset only {np.sqrt(min(scores)):.1f} sigma)")
     return rec
 
 
@@ -389,7 +411,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="sfm",
-    version="1",
+    version="2",
     params=SfmParams,
     needs=("ingest",),
     run=run,
