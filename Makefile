@@ -20,8 +20,8 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(IBR) sample demo/sample
-	$(IBR) run demo/sample --workdir demo/work --until sfm
-	@echo "SfM model: demo/work/out/sparse/0 (open it in COLMAP: File > Import model)"
+	$(IBR) run demo/sample --workdir demo/work --method planar --eval
+	@echo "fly-through: demo/work/out/flythrough.mp4"
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -122,7 +122,7 @@ def run_pipeline(
     steps = plan(STAGES, targets, cfg, photos, proxy)
     cache = Cache(workdir)
     with WorkdirLock(workdir, wait_lock):
-        records, artifacts = execute(steps, cache, photos, method, show_progress)
+        records, artifacts = execute(steps, cache, photos, method, show_progress, proxy)
         out = workdir / "out"
         write_run_json(out, {"photos": str(photos), "method": method, **effective_config(steps, method)}, records)
         export_outputs(steps, artifacts, out)
@@ -192,13 +192,65 @@ def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camer
     _print_outputs(workdir, artifacts)
 
 
+def _metrics_table(metrics: dict) -> Table:
+    t = Table(title=f"{metrics.get('method')}: view quality", title_justify="left", show_edge=False)
+    for col in ("views", "count", "PSNR (dB)", "SSIM"):
+        t.add_column(col)
+    for kind in ("heldout", "novel"):
+        m = metrics.get(kind)
+        if m:
+            t.add_row(kind, str(m["count"]), f"{m['psnr']:.2f}", f"{m['ssim']:.4f}")
+    return t
+
+
 def _print_outputs(workdir: Path, artifacts: dict) -> None:
+    if "evaluate" in artifacts:
+        console.print(_metrics_table(json.loads(artifacts["evaluate"].file("metrics.json").read_text())))
     out = workdir / "out"
     for name in ("flythrough.mp4", "metrics.json"):
         if (out / name).is_file():
             console.print(f"[green]{name}:[/] {out / name}")
     if "sfm" in artifacts:
         console.print(f"[green]sfm model:[/] {artifacts['sfm'].file('sparse/0')} (copy in {out / 'sparse' / '0'})")
+
+
+@cli.command()
+@click.argument("photos", type=click.Path(path_type=Path))
+@click.option("--methods", required=True, help="comma-separated methods, e.g. planar,mesh,ldi,gs")
+@click.option("--workdir", "-w", type=click.Path(path_type=Path), help="[default: ./ibr-work/<photo folder name>]")
+@click.option("--config", "-c", "preset", help="a workflows/ preset or a .toml file")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE")
+@click.option("--wait-lock", type=float, default=0.0)
+@click.option("--verbose", "-v", is_flag=True)
+def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
+    """Run several methods on one capture (shared stages once): a metrics table and a side-by-side MP4."""
+    from .compare import side_by_side, write_report
+
+    try:
+        if not photos.is_dir():
+            raise InputError(f"photo folder {photos} does not exist")
+        names = [m.strip() for m in methods.split(",") if m.strip()]
+        if not names:
+            raise InputError("--methods: name at least one method")
+        workdir = check_workdir(workdir or default_workdir(photos), photos)
+        rows, videos = [], []
+        for m in names:
+            t0 = time.perf_counter()
+            cfg = build_config(preset, sets, {("run", "method"): m})
+            records, arts = run_pipeline(photos, workdir, cfg, with_eval=True, wait_lock=wait_lock)
+            metrics = json.loads(arts["evaluate"].file("metrics.json").read_text())
+            rows.append({"method": m, "heldout": metrics["heldout"], "novel": metrics["novel"], "seconds": time.perf_counter() - t0,
+                         "computed": [r.stage for r in records if r.computed]})
+            videos.append((m, arts["video"].file("flythrough.mp4")))
+            fps = json.loads(arts["path"].file("path.json").read_text())["fps"]
+        out = workdir / "out"
+        md, js = write_report(out, [{k: v for k, v in r.items()} for r in rows])
+        mp4 = out / "compare.mp4"
+        side_by_side(videos, mp4, fps)
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, verbose))
+    console.print(md.read_text(), markup=False)
+    console.print(f"[green]table:[/] {md} and {js}\n[green]side by side:[/] {mp4}")
 
 
 @cli.command()

@@ -30,8 +30,8 @@ PROXY = "proxy"
 class Stage:
     """Declaration of one stage.
 
-    fingerprint(source, params) -> JSON value: for stages that read outside the cache
-    (ingest reads the photo folder), what of the source decides the output.
+    fingerprint(source, params, method) -> JSON value: what outside the cache decides the
+    output (ingest: the photos' hashes; video/evaluate: the method's renderer version).
     exports: (file in the artifact, path under <workdir>/out/) copied after each run.
     """
 
@@ -41,7 +41,7 @@ class Stage:
     needs: tuple[str, ...]
     run: Callable[["StageContext"], dict | None]
     summary: str = ""
-    fingerprint: Callable[[Path, object], object] | None = None
+    fingerprint: Callable[[Path, object, str | None], object] | None = None
     exports: tuple[tuple[str, str], ...] = ()
 
 
@@ -61,7 +61,8 @@ class StageContext:
     out: Path
     source: Path | None
     progress: StageProgress
-    method: str | None = None
+    method: str | None = None  # the run's method (planar, mesh, ldi, gs)
+    proxy: str | None = None  # its proxy stage (planar, mesh, ldi, gaussians)
 
     def warn(self, message: str) -> None:
         self.progress.warn(message)
@@ -131,7 +132,7 @@ def plan(
         params = build_params(name, st.params, config.get(name, {}))
         roles = {dep: (proxy if dep == PROXY else dep) for dep in st.needs}
         input_keys = {real: planned[real].key for real in roles.values()}
-        fp = st.fingerprint(source, params) if st.fingerprint else None
+        fp = st.fingerprint(source, params, proxy) if st.fingerprint else None
         key = stage_key(name, st.version, params_dict(params), input_keys, fp)
         planned[name] = PlannedStage(st, params, key, roles, input_keys, fp)
     return list(planned.values())
@@ -154,6 +155,7 @@ def execute(
     source: Path | None,
     method: str | None = None,
     show_progress: bool = True,
+    proxy: str | None = None,
     on_stage: Callable[[StageRecord], None] | None = None,
 ) -> tuple[list[StageRecord], dict[str, Artifact]]:
     """Run each planned stage unless its artifact is cached and intact. Hold the lock."""
@@ -168,7 +170,7 @@ def execute(
         else:
             if reason not in ("", "not computed"):
                 StageProgress(name).warn(f"cached artifact {step.key[:12]} is damaged ({reason}); recomputing")
-            art, rec = _run_stage(step, cache, artifacts, source, method, show_progress)
+            art, rec = _run_stage(step, cache, artifacts, source, method, proxy, show_progress)
         artifacts[name] = art
         records.append(rec)
         if on_stage:
@@ -176,13 +178,13 @@ def execute(
     return records, artifacts
 
 
-def _run_stage(step, cache, artifacts, source, method, show_progress):
+def _run_stage(step, cache, artifacts, source, method, proxy, show_progress):
     name = step.stage.name
     inputs = {role: artifacts[real] for role, real in step.inputs.items()}
     inputs.update({real: artifacts[real] for real in step.inputs.values()})
     tmp = cache.begin(name)
     progress = StageProgress(name, enabled=show_progress)
-    ctx = StageContext(name, step.params, inputs, tmp, source, progress, method)
+    ctx = StageContext(name, step.params, inputs, tmp, source, progress, method, proxy)
     t0 = time.perf_counter()
     try:
         data = step.stage.run(ctx) or {}

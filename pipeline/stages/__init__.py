@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from ..dag import Stage
-from . import ingest, sfm
+from . import evaluate, ingest, path, planar, sfm, split, video
 
-STAGES: dict[str, Stage] = {s.name: s for s in (ingest.STAGE, sfm.STAGE)}
+STAGES: dict[str, Stage] = {
+    s.name: s for s in (ingest.STAGE, sfm.STAGE, split.STAGE, planar.STAGE, path.STAGE, video.STAGE, evaluate.STAGE)
+}
 
 # Each method's proxy stage. A method whose stage is missing from STAGES is not built yet.
 METHODS: dict[str, str] = {"planar": "planar", "mesh": "mesh", "ldi": "ldi", "gs": "gaussians"}

@@ -92,7 +92,7 @@ def _candidates(folder: Path) -> list[Path]:
     return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes), key=lambda p: p.name)
 
 
-def fingerprint(source_path: Path, params: IngestParams) -> dict:
+def fingerprint(source_path: Path, params: IngestParams, proxy=None) -> dict:
     """Content of the source that decides the output: names and sha256 of every file."""
     src = find_source(source_path)
     fp = {"images": [[p.name, sha256_file(p)] for p in _candidates(src.images)]}
