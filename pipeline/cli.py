@@ -370,6 +370,36 @@ def eval_poses_cmd(model, gt, as_json):
         click.echo(f"{k:26s} {v:.6g}" if isinstance(v, float) else f"{k:26s} {v}")
 
 
+@cli.command("eval-depth")
+@click.argument("workdir", type=click.Path(path_type=Path))
+@click.argument("gt_depth_dir", type=click.Path(path_type=Path))
+@click.option("--gt-cameras", type=click.Path(path_type=Path), help="[default: GT_DEPTH_DIR/../ground_truth_cameras.json]")
+@click.option("--json", "as_json", is_flag=True)
+def eval_depth_cmd(workdir, gt_depth_dir, gt_cameras, as_json):
+    """Depth accuracy of a workdir's depth stage against true depth maps (<stem>.npy, metres)."""
+    from .eval_depth import depth_errors
+    from .eval_poses import load_gt_cameras
+    from .stages.depth import load_depths
+
+    try:
+        wd = resolve_existing(workdir)
+        doc = last_run(wd) or {"stages": []}
+        key = next((s["key"] for s in doc["stages"] if s["stage"] == "depth"), None)
+        if key is None:
+            raise InputError(f"{wd}: the last run has no depth stage (run with --until depth or a mesh/ldi method)")
+        art = Cache(wd).load("depth", key)
+        cams, depths = load_depths(art)
+        gt = load_gt_cameras(gt_cameras or Path(gt_depth_dir).parent / "ground_truth_cameras.json")
+        res = depth_errors(cams, depths, gt, gt_depth_dir)
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, False))
+    if as_json:
+        click.echo(json.dumps(res, indent=2))
+        return
+    for k in ("accuracy_1pct", "completeness", "median_rel_error", "views"):
+        click.echo(f"{k:18s} {res[k]:.4g}" if isinstance(res[k], float) else f"{k:18s} {res[k]}")
+
+
 def main() -> None:
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     try:

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
 from ..camera import Camera, cameras_from_reconstruction
 from ..colmap_io import read_model
@@ -39,6 +38,8 @@ class EvaluateParams:
 
 def score(rendered: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """PSNR (dB) and SSIM of two (H, W, 3) float images in [0, 1]."""
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
     psnr = peak_signal_noise_ratio(truth, rendered, data_range=1.0)
     ssim = structural_similarity(
         truth, rendered, channel_axis=2, data_range=1.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False

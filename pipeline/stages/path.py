@@ -26,8 +26,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-from scipy.spatial.transform import Rotation, RotationSpline
 
 from ..camera import Camera, OPENGL_FROM_OPENCV, cameras_from_reconstruction, intrinsics, look_at
 from ..cache import sha256_file
@@ -134,6 +132,9 @@ def _eased_samples(n: int, ease: float) -> np.ndarray:
 def interp_path(cams: list[Camera], frames: int, p: PathParams, keep_order: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(F, 3) positions and (F, 3, 3) world-to-camera rotations along the views
     (in `order_views` order, or as given with keep_order)."""
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import Rotation, RotationSpline
+
     order = list(range(len(cams))) if keep_order else order_views(cams)
     centers = _smooth(np.array([cams[i].center for i in order]), p.smoothing)
     rots = Rotation.from_matrix(np.array([cams[i].R.T for i in order]))  # camera-to-world

@@ -1,0 +1,132 @@
+"""Multi-view stereo: the COLMAP format, accuracy on a textured plane, textureless regions,
+and a view without source views."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera, intrinsics, look_at
+from pipeline.colmap_dense import read_colmap_array, write_colmap_array
+from pipeline.mvs import SweepOptions, geometric_filter, normals_from_depth, plane_sweep
+
+
+def test_colmap_bin_roundtrip_and_pycolmap_reads_it(tmp_path):
+    import pycolmap
+
+    a = np.random.default_rng(0).random((5, 7)).astype(np.float32)
+    write_colmap_array(tmp_path / "d.bin", a)
+    assert np.array_equal(read_colmap_array(tmp_path / "d.bin"), a)
+    dm = pycolmap.DepthMap()
+    dm.read(str(tmp_path / "d.bin"))
+    assert np.array_equal(dm.to_array(), a)
+    n = np.random.default_rng(1).random((5, 7, 3)).astype(np.float32)
+    write_colmap_array(tmp_path / "n.bin", n)
+    assert np.array_equal(read_colmap_array(tmp_path / "n.bin"), n)
+
+
+W, H = 160, 120
+K = intrinsics(150, 150, W / 2, H / 2)
+PLANE_Z = 5.0
+
+
+def _texture(seed=0, size=512):
+    rng = np.random.default_rng(seed)
+    tex = np.zeros((size, size), np.float32)
+    for cells, amp in ((8, 1.0), (32, 0.7), (128, 0.5)):
+        tex += amp * cv2.resize(rng.random((cells, cells), dtype=np.float32), (size, size), interpolation=cv2.INTER_CUBIC)
+    tex = (tex - tex.min()) / (tex.max() - tex.min())
+    tex[200:320, 200:320] = 0.5  # a constant-colour (textureless) patch
+    return tex
+
+
+def _render_plane(cam: Camera, tex: np.ndarray, extent=8.0) -> np.ndarray:
+    """Gray image of the plane z = PLANE_Z textured over [-extent/2, extent/2]^2."""
+    rays = cam.pixel_rays()
+    c = cam.center
+    t = (PLANE_Z - c[2]) / rays[..., 2]
+    p = c + rays * t[..., None]
+    u = ((p[..., 0] / extent + 0.5) * tex.shape[1] - 0.5).astype(np.float32)
+    v = ((p[..., 1] / extent + 0.5) * tex.shape[0] - 0.5).astype(np.float32)
+    return cv2.remap(tex, u, v, cv2.INTER_LINEAR)
+
+
+def _cam(x):
+    eye = np.array([x, 0.0, 0.0])
+    R = look_at(eye, np.array([x * 0.3, 0.0, PLANE_Z]), np.array([0, -1.0, 0]))
+    return Camera(K, R, -R @ eye, W, H, f"c{x}")
+
+
+def test_plane_sweep_is_accurate_and_leaves_textureless_regions_empty():
+    tex = _texture()
+    cams = [_cam(x) for x in (0.0, -0.6, 0.6, -1.2)]
+    imgs = [_render_plane(c, tex) for c in cams]
+    ref = cams[0]
+    depth, ncc = plane_sweep(ref, imgs[0], list(zip(cams[1:], imgs[1:])), (3.0, 9.0), SweepOptions(num_depths=96))
+    true = PLANE_Z / ref.pixel_rays()[..., 2]  # z-depth of the plane along each ray
+    true = (ref.pixel_rays() * true[..., None]) @ ref.R.T  # camera-frame points
+    true_z = true[..., 2]
+    # the textureless patch, as seen in the reference view (away from its edges by a window)
+    rays = ref.pixel_rays()
+    p = ref.center + rays * ((PLANE_Z - ref.center[2]) / rays[..., 2])[..., None]
+    tu = (p[..., 0] / 8.0 + 0.5) * 512
+    tv = (p[..., 1] / 8.0 + 0.5) * 512
+    flat = (tu > 210) & (tu < 310) & (tv > 210) & (tv < 310)
+    assert flat.sum() > 200
+    assert np.count_nonzero(depth[flat]) <= 0.02 * flat.sum(), "textureless region must be filtered, not filled"
+    textured = (~flat) & (depth > 0)
+    rel = np.abs(depth[textured] - true_z[textured]) / true_z[textured]
+    assert textured.mean() > 0.5
+    assert np.mean(rel < 0.01) > 0.9
+
+
+def test_geometric_filter_drops_inconsistent_depths():
+    cams = {n: _cam(x) for n, x in (("a", 0.0), ("b", 0.6), ("c", -0.6))}
+    depths = {}
+    for n, c in cams.items():
+        rays = c.pixel_rays()
+        t = (PLANE_Z - c.center[2]) / rays[..., 2]
+        cam_pts = (rays * t[..., None]) @ c.R.T
+        depths[n] = cam_pts[..., 2].astype(np.float32)  # R (X - C): the offset from the centre
+    noisy = depths["a"].copy()
+    noisy[40:60, 40:60] *= 1.2  # wrong by 20 %
+    depths["a"] = noisy
+    nb = {n: [o for o in cams if o != n] for n in cams}
+    out, counts = geometric_filter(cams, depths, nb, 1.0, 0.01, 2)
+    assert np.all(out["a"][42:58, 42:58] == 0)
+    assert np.mean(out["a"][80:, 100:] > 0) > 0.9
+    n = normals_from_depth(cams["a"], out["a"])
+    good = np.linalg.norm(n, axis=-1) > 0.5
+    # the plane z = 5 seen by camera a: normals face the camera
+    assert np.all(n[good][:, 2] < 0)
+
+
+def test_view_without_sources_is_skipped_with_a_warning(small_run, tmp_path, monkeypatch):
+    import shutil
+
+    from pipeline.cli import build_config, run_pipeline
+    from pipeline.stages import depth as depth_stage
+
+    photos, wd, _ = small_run
+    wd2 = tmp_path / "w"
+    shutil.copytree(wd, wd2)
+    real = depth_stage.select_sources
+
+    def lonely(rec, names, cams, p):
+        out = real(rec, names, cams, p)
+        out["view_001.png"] = []
+        return out
+
+    monkeypatch.setattr(depth_stage, "select_sources", lonely)
+    cfg = build_config(None, ("depth.scale=0.5", "depth.num_depths=48"), {})
+    records, arts = run_pipeline(photos, wd2, cfg, until="depth", show_progress=False)
+    art = arts["depth"]
+    assert any("view_001.png: no usable source views" in w for w in art.meta["warnings"])
+    assert not art.file("stereo/depth_maps/view_001.png.geometric.bin").exists()
+    maps = list(art.file("stereo/depth_maps").glob("*.geometric.bin"))
+    assert len(maps) == 9  # 10 training views, one without sources
+    info = json.loads(art.file("depth.json").read_text())
+    assert info["views"]["view_001.png"]["skipped"] is True
+    assert info["kept_share"] > 0.2 and art.file("fused.ply").stat().st_size > 0
+    assert len(list(art.file("preview").glob("*.png"))) == 9
