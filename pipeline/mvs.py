@@ -35,32 +35,32 @@ class SweepOptions:
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
-    return F.avg_pool2d(x, k, stride=1, padding=k // 2, count_include_pad=False)
+    """Mean over a k x k window (clipped at the borders), as two 1-D passes."""
+    x = F.avg_pool2d(x, (1, k), stride=1, padding=(0, k // 2), count_include_pad=False)
+    return F.avg_pool2d(x, (k, 1), stride=1, padding=(k // 2, 0), count_include_pad=False)
 
 
-def _homography_grid(ref: Camera, src: Camera, depths: torch.Tensor) -> torch.Tensor:
-    """(D, H, W, 2) grid_sample coordinates in src of ref's pixels on the planes z = d."""
+def _homography_grid(ref: Camera, src: Camera, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """grid_sample coordinates (D, H, W, 2) in src of ref's pixels on the planes z = d, and
+    (D, 1, H, W) bool: the point is in front of src and inside its image."""
     H, W = ref.height, ref.width
     R = src.R @ ref.R.T
     t = src.t - R @ ref.t
     Kr_inv = np.linalg.inv(ref.K)
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5, torch.arange(W, dtype=torch.float64) + 0.5, indexing="ij")
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32) + 0.5, torch.arange(W, dtype=torch.float32) + 0.5, indexing="ij")
     pix = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(-1, 3)  # (HW, 3)
-    rays = pix @ torch.from_numpy(Kr_inv.T)  # camera rays with z = 1
-    A = torch.from_numpy(src.K @ R)  # (3, 3)
-    b = torch.from_numpy(src.K @ t)  # (3,)
-    base = rays @ A.T  # (HW, 3)
+    base = pix @ torch.from_numpy((src.K @ R @ Kr_inv).T.astype(np.float32))  # (HW, 3)
+    b = torch.from_numpy((src.K @ t).astype(np.float32))
     # x_src ~ K_s (R d ray + t) = d * base + b
-    p = depths.double()[:, None, None] * base[None] + b[None, None]
-    z = p[..., 2].clamp(min=1e-9)
-    xs = p[..., 0] / z
-    ys = p[..., 1] / z
+    p = depths.float()[:, None, None] * base[None] + b[None, None]
+    z = p[..., 2]
+    zs = z.clamp(min=1e-6)
     # align_corners=False: -1 is the left edge of pixel 0, pixel centres at +0.5
-    gx = xs / src.width * 2 - 1
-    gy = ys / src.height * 2 - 1
-    invalid = p[..., 2] <= 1e-9
-    gx = torch.where(invalid, torch.full_like(gx, -2.0), gx)
-    return torch.stack([gx, gy], dim=-1).reshape(len(depths), H, W, 2).float()
+    gx = p[..., 0] / zs * (2.0 / src.width) - 1
+    gy = p[..., 1] / zs * (2.0 / src.height) - 1
+    valid = (z > 1e-6) & (gx.abs() <= 1) & (gy.abs() <= 1)
+    grid = torch.stack([gx, gy], dim=-1).reshape(len(depths), H, W, 2)
+    return grid, valid.reshape(len(depths), 1, H, W)
 
 
 def plane_sweep(
@@ -87,15 +87,14 @@ def plane_sweep(
         d = depths[start : start + opt.batch]
         per_src = []
         for cam, img in srcs:
-            grid = _homography_grid(ref, cam, d)
-            warped = F.grid_sample(img.expand(len(d), 1, *img.shape[2:]), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-            valid = F.grid_sample(torch.ones_like(img).expand(len(d), 1, *img.shape[2:]), grid, mode="nearest", padding_mode="zeros", align_corners=False)
+            grid, valid = _homography_grid(ref, cam, d)
+            warped = F.grid_sample(img.expand(len(d), 1, *img.shape[2:]), grid, mode="bilinear", padding_mode="border", align_corners=False)
             mu_w = _box(warped, k)
             var_w = (_box(warped * warped, k) - mu_w**2).clamp(min=0)
             cov = _box(warped * r, k) - mu_w * mu_r
             ncc = cov / (var_w.sqrt() * std_r + 1e-6)
             c = (1.0 - ncc).clamp(0, 2)
-            c = torch.where(valid > 0.5, c, torch.full_like(c, 2.0))
+            c = torch.where(valid, c, torch.full_like(c, 2.0))
             per_src.append(c[:, 0])
         stack = torch.stack(per_src, dim=0)  # (S, D_b, H, W)
         best = torch.topk(stack, n_best, dim=0, largest=False).values.mean(dim=0)
