@@ -43,7 +43,7 @@ class DepthParams:
     (pixels, odd). num_sources: source views per reference. min_triangulation_deg: sources
     seeing the shared points at a smaller median angle are not used. min_ncc,
     min_texture_std: photometric filter. max_reproj_px, max_rel_depth, min_consistent:
-    geometric-consistency filter. fuse: run pycolmap.stereo_fusion to fused.ply."""
+    geometric-consistency filter, checked against the consistency_views nearest views. fuse: run pycolmap.stereo_fusion to fused.ply."""
 
     backend: str = "auto"
     scale: float = 1.0
@@ -52,11 +52,12 @@ class DepthParams:
     window: int = 7
     num_sources: int = 5
     min_triangulation_deg: float = 2.0
-    min_ncc: float = 0.5
-    min_texture_std: float = 0.015
+    min_ncc: float = 0.3
+    min_texture_std: float = 0.004
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
-    min_consistent: int = 2
+    consistency_views: int = 10
+    min_consistent: int = 3
     fuse: bool = True
 
     def __post_init__(self):
@@ -222,8 +223,11 @@ def run(ctx: StageContext) -> dict:
             photometric[n] = d
             info[n] = {"sources": sources[n], "depth_range": list(rng)}
         task.done()
-        # consistency is checked against every view that shares the reference's sources
-        neighbours = {n: [s for s in sources[n] if s in photometric] for n in photometric}
+        # consistency is checked against the nearest views that have a depth map
+        neighbours = {
+            n: sorted((o for o in photometric if o != n), key=lambda o: np.linalg.norm(full[o].center - full[n].center))[: p.consistency_views]
+            for n in photometric
+        }
         filtered, counts = geometric_filter(cams, photometric, neighbours, p.max_reproj_px, p.max_rel_depth, p.min_consistent)
 
     (ctx.out / "preview").mkdir()
@@ -268,7 +272,7 @@ def load_depths(artifact) -> tuple[dict[str, Camera], dict[str, np.ndarray]]:
 
 STAGE = Stage(
     name="depth",
-    version="1",
+    version="2",
     params=DepthParams,
     needs=("sfm", "split"),
     run=run,
