@@ -370,6 +370,53 @@ def eval_poses_cmd(model, gt, as_json):
         click.echo(f"{k:26s} {v:.6g}" if isinstance(v, float) else f"{k:26s} {v}")
 
 
+@cli.command()
+@click.argument("batch_file", type=click.Path(path_type=Path))
+@click.option("--workers", "-j", type=int, help="local pool size [default: from cores and memory]")
+@click.option("--scheduler", help="a running Dask scheduler, e.g. tcp://host:8786 (one task per job)")
+@click.option("--retry", type=int, default=0, show_default=True, help="retry a failed job this many times")
+def batch(batch_file, workers, scheduler, retry):
+    """Run every job of a batch file (see workflows/batch.toml): a summary table and batch.json."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .batch import default_workers, load_batch, run_dask, run_local, write_summary
+
+    try:
+        jobs = load_batch(batch_file)
+        if workers is not None and workers < 1:
+            raise InputError("--workers must be >= 1")
+        if retry < 0:
+            raise InputError("--retry must be >= 0")
+        with Progress(TextColumn("batch"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console, transient=True) as prog:
+            task = prog.add_task("jobs", total=len(jobs))
+
+            def done(res):
+                prog.advance(task)
+                mark = "[green]done[/]" if res["status"] == "done" else f"[red]failed:[/] {res['error']}"
+                console.print(f"{res['name']}: {mark}")
+
+            if scheduler:
+                results = run_dask(jobs, scheduler, retry, done)
+            else:
+                results = run_local(jobs, workers or default_workers(), retry, done)
+        summary = write_summary(Path(jobs[0].workdir).parent / "batch.json", results)
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, False))
+    t = Table(title="batch", title_justify="left", show_edge=False)
+    for col in ("job", "status", "seconds", "computed", "held-out PSNR", "output / error"):
+        t.add_column(col)
+    for r in results:
+        methods = r.get("methods", {})
+        computed = sum(len(m["computed"]) for m in methods.values())
+        psnr = ", ".join(f"{k} {m['metrics']['heldout']['psnr']:.2f}" for k, m in methods.items() if m.get("metrics") and m["metrics"]["heldout"])
+        out = ", ".join(m["video"] for m in methods.values()) if r["status"] == "done" else r["error"]
+        t.add_row(r["name"], r["status"], "" if r.get("seconds") is None else f"{r['seconds']:.1f}", str(computed), psnr, out)
+    console.print(t)
+    console.print(f"summary: {summary}")
+    if any(r["status"] != "done" for r in results):
+        sys.exit(1)
+
+
 @cli.command("eval-depth")
 @click.argument("workdir", type=click.Path(path_type=Path))
 @click.argument("gt_depth_dir", type=click.Path(path_type=Path))
