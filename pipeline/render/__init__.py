@@ -29,7 +29,7 @@ class RenderResult:
 
 # Bump a proxy's renderer version when its images change: it is part of the keys of the
 # video and evaluate stages, which render with it.
-RENDERER_VERSIONS = {"planar": "2"}
+RENDERER_VERSIONS = {"planar": "2", "mesh": "1"}
 
 
 def renderer_fingerprint(source, params, proxy: str | None) -> dict:
@@ -44,6 +44,10 @@ def load_proxy(method: str, inputs: dict):
         from .planar import PlanarProxy
 
         return PlanarProxy.load(inputs["planar"], inputs["sfm"])
+    if method == "mesh":
+        from .mesh import MeshProxy
+
+        return MeshProxy.load(inputs["mesh"])
     raise KeyError(f"no renderer for method {method!r}")
 
 

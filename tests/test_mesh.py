@@ -1,0 +1,64 @@
+"""mesh (first version): TSDF fusion, decimation to the face budget, GLB export, the
+failure path of depth maps that cover almost nothing."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.cli import build_config, run_pipeline
+from pipeline.errors import StageFailed
+
+DEPTH = ("depth.scale=0.5", "depth.num_depths=48")
+
+
+@pytest.fixture(scope="module")
+def depth_run(small_run, tmp_path_factory):
+    photos, wd, _ = small_run
+    wd2 = tmp_path_factory.mktemp("mesh") / "w"
+    shutil.copytree(wd, wd2)
+    run_pipeline(photos, wd2, build_config(None, DEPTH, {}), until="depth", show_progress=False)
+    return photos, wd2
+
+
+def test_mesh_is_fused_decimated_and_exported(depth_run):
+    import trimesh
+
+    photos, wd = depth_run
+    cfg = build_config(None, DEPTH + ("mesh.max_faces=3000",), {})
+    records, arts = run_pipeline(photos, wd, cfg, until="mesh", show_progress=False)
+    info = arts["mesh"].data
+    assert info["faces_fused"] > 3000, "the fused mesh should exceed the budget"
+    assert info["faces"] <= 3000 and info["faces"] > 1000, "over the budget: decimated, not refused"
+    glb = trimesh.load(arts["mesh"].file("mesh.glb"), force="mesh")
+    assert len(glb.faces) == info["faces"]
+    # the surface lies where the true scene is: vertices close to the SfM points' extent
+    from pipeline.colmap_io import model_points, read_model
+
+    xyz, _, _ = model_points(read_model(arts["sfm"].file("sparse/0")))
+    lo, hi = np.percentile(xyz, 1, axis=0), np.percentile(xyz, 99, axis=0)
+    v = np.asarray(glb.vertices)
+    inside = np.all((v > lo - 0.2 * (hi - lo)) & (v < hi + 0.2 * (hi - lo)), axis=1)
+    assert inside.mean() > 0.9
+
+
+def test_depth_that_covers_almost_nothing_is_a_clear_error(depth_run, monkeypatch):
+    from pipeline.stages import mesh as mesh_stage
+
+    photos, wd = depth_run
+    real = mesh_stage.load_depths
+
+    def nearly_empty(art):
+        cams, depths = real(art)
+        out = {}
+        for n, d in depths.items():
+            e = np.zeros_like(d)
+            e[10:12, 10:12] = d[10:12, 10:12]
+            out[n] = e
+        return cams, out
+
+    monkeypatch.setattr(mesh_stage, "load_depths", nearly_empty)
+    with pytest.raises(StageFailed) as e:
+        run_pipeline(photos, wd, build_config(None, DEPTH + ("mesh.max_faces=2500",), {}), until="mesh", show_progress=False)
+    assert e.value.stage == "mesh" and e.value.exit_code == 2
+    assert "too little to fuse a surface" in str(e.value.cause)
