@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from pipeline.camera import Camera, intrinsics, look_at
+from pipeline.imaging import sample_bilinear
 from pipeline.o3d import import_open3d
 
 LIGHT_DIR = np.array([0.45, -0.55, 0.70]) / np.linalg.norm([0.45, -0.55, 0.70])
@@ -142,18 +143,6 @@ def _cameras(views: int, novel: int, width: int, height: int) -> tuple[list[Came
     return train, test
 
 
-def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Sample (H, W, C) `image` at (N,) texel coordinates; returns (N, C)."""
-    n = len(u)
-    cols = 1024
-    rows = -(-n // cols)
-    pad = rows * cols - n
-    mu = np.pad(u.astype(np.float32), (0, pad)).reshape(rows, cols)
-    mv = np.pad(v.astype(np.float32), (0, pad)).reshape(rows, cols)
-    out = cv2.remap(image, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-    return out.reshape(rows * cols, -1)[:n]
-
-
 class Renderer:
     """Ray-casts the scene: colour with 2x2 anti-aliasing and z-depth at pixel centres."""
 
@@ -195,7 +184,7 @@ class Renderer:
         for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
             u = (q[:, a] / TEXTURE_METRES + 0.5) * TEXTURE_SIZE
             v = (q[:, b] / TEXTURE_METRES + 0.5) * TEXTURE_SIZE
-            sample = _bilinear(self.texture, u, v)
+            sample = sample_bilinear(self.texture, u, v, cv2.BORDER_REFLECT_101)
             tex += w[:, axis : axis + 1] * sample
         return np.clip(surf.base + (tex - 0.5) @ surf.mix.T * 1.4, 0.02, 0.98)
 

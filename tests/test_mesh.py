@@ -62,3 +62,26 @@ def test_depth_that_covers_almost_nothing_is_a_clear_error(depth_run, monkeypatc
         run_pipeline(photos, wd, build_config(None, DEPTH + ("mesh.max_faces=2500",), {}), until="mesh", show_progress=False)
     assert e.value.stage == "mesh" and e.value.exit_code == 2
     assert "too little to fuse a surface" in str(e.value.cause)
+
+
+def test_view_dependent_rendering_reproduces_a_source_photo(depth_run):
+    import cv2
+
+    from pipeline.render import load_proxy, render
+    from pipeline.camera import cameras_from_reconstruction
+    from pipeline.colmap_io import read_model
+
+    photos, wd = depth_run
+    _, arts = run_pipeline(photos, wd, build_config(None, DEPTH + ("mesh.max_faces=20000",), {}), until="mesh", show_progress=False)
+    arts = dict(arts)
+    ulr = load_proxy("mesh", arts)
+    cams = {c.name: c for c in cameras_from_reconstruction(read_model(arts["sfm"].file("sparse/0")))}
+    cam = cams["view_005.png"]  # a training view: the ULR blend should return its own photo
+    photo = cv2.cvtColor(cv2.imread(str(arts["sfm"].file("images/view_005.png"))), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+    res = render(ulr, cam)
+    hit = res.alpha > 0.5
+    assert hit.mean() > 0.3
+    err_ulr = np.abs(res.rgb[hit] - photo[hit]).mean()
+    ulr.blend = "baked"
+    err_baked = np.abs(render(ulr, cam).rgb[hit] - photo[hit]).mean()
+    assert err_ulr < 0.6 * err_baked, (err_ulr, err_baked)

@@ -29,7 +29,7 @@ class RenderResult:
 
 # Bump a proxy's renderer version when its images change: it is part of the keys of the
 # video and evaluate stages, which render with it.
-RENDERER_VERSIONS = {"planar": "2", "mesh": "1"}
+RENDERER_VERSIONS = {"planar": "2", "mesh": "2"}
 
 
 def renderer_fingerprint(source, params, proxy: str | None) -> dict:
@@ -47,7 +47,7 @@ def load_proxy(method: str, inputs: dict):
     if method == "mesh":
         from .mesh import MeshProxy
 
-        return MeshProxy.load(inputs["mesh"])
+        return MeshProxy.load(inputs["mesh"], inputs["sfm"], inputs["split"])
     raise KeyError(f"no renderer for method {method!r}")
 
 

@@ -1,51 +1,144 @@
-"""Rendering the fused mesh by ray casting (Open3D RaycastingScene).
+"""Rendering the fused mesh: view-dependent texture mapping or its vertex colours.
 
-Per pixel of the camera: the first triangle hit, its barycentric-interpolated vertex
-colour, and the hit's z-depth. Pixels that miss the mesh get the background. (The
-view-dependent texture-mapping renderer is still to come; this is the baked look.)
+``blend = "ulr"`` (default): per pixel of the novel camera, the mesh surface point (Open3D
+RaycastingScene) is projected into the source photos nearest the camera; a photo counts
+only where that point is visible to it (its own ray-cast depth of the mesh agrees within
+`VISIBILITY_TOL`) and inside its frame. Weights are the unstructured lumigraph's (Buehler
+et al. 2001): penalty = angle between the novel and source rays + a resolution term
+(source farther from the point than the novel camera), w = (1 - p / p_(k+1)) / p for the k
+smallest penalties, times a fade to zero near each photo's border, normalized. Because the
+threshold is the (k+1)-th penalty, a photo's weight reaches zero before it leaves the set:
+weights change continuously along a path. Pixels no photo sees get the vertex colours.
+
+``blend = "baked"``: the vertex colours alone (view-independent).
 """
 
 from __future__ import annotations
 
+import json
+
+import cv2
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, cameras_from_reconstruction
+from ..colmap_io import read_model
+from ..imaging import sample_bilinear
 from ..o3d import import_open3d
 from . import BACKGROUND, RenderResult
 
+VISIBILITY_TOL = 0.01  # relative depth agreement for a source to see a surface point
+FEATHER_FRACTION = 0.06  # border fade, share of the smaller image side
+CANDIDATES = 8  # source photos considered per frame (nearest in view direction and position)
+
 
 class MeshProxy:
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray):
+    def __init__(self, vertices, faces, colors, blend: str = "ulr", sources=None, radius: float = 1.0, k: int = 4):
         o3d = import_open3d()
         self._o3d = o3d
         self.faces = faces.astype(np.int64)
         self.colors = colors.astype(np.float32)
+        self.blend = blend
+        self.k = k
+        self.radius = radius
         tmesh = o3d.t.geometry.TriangleMesh()
         tmesh.vertex.positions = o3d.core.Tensor(vertices.astype(np.float32))
         tmesh.triangle.indices = o3d.core.Tensor(faces.astype(np.int32))
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(tmesh)
+        self.sources: list[tuple[Camera, np.ndarray, np.ndarray]] = []
+        for cam, img in sources or []:
+            self.sources.append((cam, img, self._cast(cam)[0].reshape(cam.height, cam.width)))
 
     @classmethod
-    def load(cls, mesh_artifact) -> "MeshProxy":
+    def load(cls, mesh_artifact, sfm_artifact, split_artifact) -> "MeshProxy":
         o3d = import_open3d()
         m = o3d.io.read_triangle_mesh(str(mesh_artifact.file("mesh.ply")))
-        return cls(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors))
+        blend = mesh_artifact.meta.get("params", {}).get("blend", "ulr")
+        sources = []
+        if blend == "ulr":
+            train = set(json.loads(split_artifact.file("split.json").read_text())["train"])
+            for cam in cameras_from_reconstruction(read_model(sfm_artifact.file("sparse/0"))):
+                if cam.name in train:
+                    bgr = cv2.imread(str(sfm_artifact.file("images/" + cam.name)), cv2.IMREAD_COLOR)
+                    sources.append((cam, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0))
+        radius = json.loads(sfm_artifact.file("scene.json").read_text())["radius"]
+        return cls(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors), blend, sources, radius)
 
-    def render(self, camera: Camera) -> RenderResult:
-        H, W = camera.height, camera.width
+    def _cast(self, camera: Camera):
         dirs = camera.pixel_rays().reshape(-1, 3)  # camera z = 1: t_hit is the z-depth
         rays = np.concatenate([np.broadcast_to(camera.center, dirs.shape), dirs], axis=1).astype(np.float32)
         hit = self.scene.cast_rays(self._o3d.core.Tensor(rays))
-        t = hit["t_hit"].numpy()
-        prim = hit["primitive_ids"].numpy().astype(np.int64)
-        uv = hit["primitive_uvs"].numpy()
+        return hit["t_hit"].numpy(), hit["primitive_ids"].numpy().astype(np.int64), hit["primitive_uvs"].numpy(), dirs
+
+    def _candidates(self, camera: Camera) -> list[int]:
+        f = np.array([c.forward for c, _, _ in self.sources])
+        ang = np.arccos(np.clip(f @ camera.forward, -1, 1))
+        dist = np.linalg.norm(np.array([c.center for c, _, _ in self.sources]) - camera.center, axis=1)
+        return list(np.argsort(ang + dist / max(self.radius, 1e-12))[:CANDIDATES])
+
+    def render(self, camera: Camera) -> RenderResult:
+        H, W = camera.height, camera.width
+        t, prim, uv, dirs = self._cast(camera)
         ok = np.isfinite(t)
         rgb = np.broadcast_to(BACKGROUND, (H * W, 3)).copy()
         if ok.any():
             tri = self.faces[prim[ok]]
             w1, w2 = uv[ok, 0:1], uv[ok, 1:2]
-            c = (1 - w1 - w2) * self.colors[tri[:, 0]] + w1 * self.colors[tri[:, 1]] + w2 * self.colors[tri[:, 2]]
-            rgb[ok] = c
+            rgb[ok] = (1 - w1 - w2) * self.colors[tri[:, 0]] + w1 * self.colors[tri[:, 1]] + w2 * self.colors[tri[:, 2]]
+            if self.blend == "ulr" and self.sources:
+                pts = camera.center + dirs[ok] * t[ok, None]
+                blended, covered = self._ulr(camera, pts)
+                idx = np.flatnonzero(ok)
+                rgb[idx[covered]] = blended[covered]
         depth = np.where(ok, t, 0.0).astype(np.float32).reshape(H, W)
         return RenderResult(rgb.reshape(H, W, 3).astype(np.float32), ok.reshape(H, W).astype(np.float32), depth)
+
+    def _ulr(self, camera: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) surface points -> (N, 3) blended colours and (N,) bool: some photo sees it."""
+        cands = self._candidates(camera)
+        n = len(pts)
+        to_novel = camera.center - pts
+        d_novel = np.linalg.norm(to_novel, axis=1)
+        to_novel /= d_novel[:, None]
+        S = len(cands)
+        penalty = np.full((S, n), np.inf, np.float32)
+        fade = np.zeros((S, n), np.float32)
+        uvs = np.zeros((S, n, 2), np.float32)
+        for j, i in enumerate(cands):
+            cam, img, dmap = self.sources[i]
+            uvp, z = cam.project(pts)
+            inside = (z > 0) & (uvp[:, 0] >= 0) & (uvp[:, 0] < cam.width) & (uvp[:, 1] >= 0) & (uvp[:, 1] < cam.height)
+            ix = np.clip(uvp[:, 0].astype(int), 0, cam.width - 1)
+            iy = np.clip(uvp[:, 1].astype(int), 0, cam.height - 1)
+            surf = dmap[iy, ix]
+            visible = inside & np.isfinite(surf) & (np.abs(surf - z) < VISIBILITY_TOL * z)
+            to_src = cam.center - pts
+            d_src = np.linalg.norm(to_src, axis=1)
+            cos = np.sum(to_src * to_novel, axis=1) / np.maximum(d_src, 1e-12)
+            angle = np.arccos(np.clip(cos, -1, 1))
+            resolution = np.maximum(0.0, (d_src - d_novel) / np.maximum(d_src, 1e-12))
+            penalty[j] = np.where(visible, angle + 0.1 * resolution + 1e-4, np.inf)
+            feather = FEATHER_FRACTION * min(cam.width, cam.height)
+            edge = np.minimum(np.minimum(uvp[:, 0], cam.width - uvp[:, 0]), np.minimum(uvp[:, 1], cam.height - uvp[:, 1]))
+            fade[j] = np.clip(edge / feather, 0, 1)
+            uvs[j] = uvp
+        k = min(self.k, S)
+        order = np.sort(penalty, axis=0)
+        thresh = order[k] if S > k else np.where(np.isfinite(order[-1]), order[-1] * 1.5 + 1e-6, np.inf)
+        # with fewer than k+1 visible photos, the threshold falls back to 1.5x the largest finite penalty
+        finite_max = np.max(np.where(np.isfinite(penalty), penalty, 0), axis=0)
+        thresh = np.where(np.isfinite(thresh), thresh, finite_max * 1.5 + 1e-6)
+        w = np.where(penalty < thresh[None], (1 - penalty / thresh[None]) / penalty, 0.0) * fade
+        wsum = w.sum(axis=0)
+        covered = wsum > 1e-9
+        out = np.zeros((n, 3), np.float32)
+        for j, i in enumerate(cands):
+            sel = w[j] > 0
+            if not sel.any():
+                continue
+            img = self.sources[i][1]
+            m = uvs[j][sel] - 0.5  # COLMAP pixel centres -> cv2 sample positions
+            col = sample_bilinear(img, m[:, 0], m[:, 1])
+            out[sel] += w[j][sel, None] * col
+        out[covered] /= wsum[covered, None]
+        return out, covered

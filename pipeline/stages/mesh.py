@@ -37,16 +37,21 @@ class MeshParams:
     """voxel_size: TSDF voxel in scene units (0: scene radius x voxel_fraction).
     trunc_voxels: truncation distance in voxels. min_weight: fused weight a surface needs
     (about the number of views that saw it). min_piece_share: pieces with fewer
-    triangles than this share of the largest are removed. max_faces: decimation target."""
+    triangles than this share of the largest are removed. max_faces: decimation target.
+    blend: how the renderer colours the mesh, "ulr" (view-dependent texture mapping from the
+    photos) or "baked" (vertex colours)."""
 
     voxel_size: float = 0.0
     voxel_fraction: float = 0.004
     trunc_voxels: float = 4.0
-    min_weight: float = 2.0
+    min_weight: float = 1.0
     min_piece_share: float = 0.02
     max_faces: int = 300_000
+    blend: str = "ulr"
 
     def __post_init__(self):
+        if self.blend not in ("ulr", "baked"):
+            raise ValueError("mesh.blend must be 'ulr' (view-dependent) or 'baked' (vertex colours)")
         if self.voxel_size < 0 or self.voxel_fraction <= 0 or self.trunc_voxels <= 0:
             raise ValueError("mesh.voxel_size, voxel_fraction and trunc_voxels must be positive")
         if self.max_faces < MIN_FACES:
