@@ -24,8 +24,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.camera import cameras_from_reconstruction  # noqa: E402
-from pipeline.eval_poses import load_gt_cameras, pose_errors  # noqa: E402
 
 IBR = [sys.executable, "-m", "pipeline.cli"]
 

@@ -18,3 +18,16 @@ def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray, border=cv2.
     my = np.pad(np.asarray(y, np.float32), (0, pad)).reshape(rows, cols)
     out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=border)
     return out.reshape(rows * cols, -1)[:n]
+
+
+def read_rgb(path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an image file; FileNotFoundError if it cannot be read."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_rgb_float(path) -> np.ndarray:
+    """(H, W, 3) float32 RGB in [0, 1] of an image file."""
+    return read_rgb(path).astype(np.float32) / 255.0

@@ -22,7 +22,6 @@ import torch
 import torch.nn.functional as F
 
 from .camera import Camera
-from .colmap_dense import read_colmap_array, write_colmap_array  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,6 @@ import json
 
 import cv2
 import numpy as np
-import pytest
 
 from pipeline.camera import Camera, intrinsics, look_at
 from pipeline.colmap_dense import read_colmap_array, write_colmap_array

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from pipeline.camera import Camera, intrinsics, look_at
 from pipeline.errors import InputError

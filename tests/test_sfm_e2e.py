@@ -7,7 +7,6 @@ import subprocess
 import time
 
 import numpy as np
-import pytest
 from click.testing import CliRunner
 
 from conftest import ibr_cmd

@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import json
 
-import cv2
 import numpy as np
 
 from ..camera import Camera, cameras_from_reconstruction
 from ..colmap_io import read_model
-from ..imaging import sample_bilinear
+from ..imaging import read_rgb_float, sample_bilinear
 from ..o3d import import_open3d
 from . import BACKGROUND, RenderResult
 
@@ -59,8 +58,7 @@ class MeshProxy:
             train = set(json.loads(split_artifact.file("split.json").read_text())["train"])
             for cam in cameras_from_reconstruction(read_model(sfm_artifact.file("sparse/0"))):
                 if cam.name in train:
-                    bgr = cv2.imread(str(sfm_artifact.file("images/" + cam.name)), cv2.IMREAD_COLOR)
-                    sources.append((cam, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0))
+                    sources.append((cam, read_rgb_float(sfm_artifact.file("images/" + cam.name))))
         radius = json.loads(sfm_artifact.file("scene.json").read_text())["radius"]
         return cls(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors), blend, sources, radius)
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..imaging import read_rgb_float
 from ..camera import Camera, cameras_from_reconstruction
 from ..colmap_io import read_model
 from . import BACKGROUND, RenderResult
@@ -92,8 +93,7 @@ class PlanarProxy:
         views = []
         for v in planes:
             cam = cams[v["name"]]
-            bgr = cv2.imread(str(sfm_artifact.file("images/" + v["name"])), cv2.IMREAD_COLOR)
-            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+            img = read_rgb_float(sfm_artifact.file("images/" + v["name"]))
             feather_px = max(1.0, FEATHER_FRACTION * min(img.shape[:2]))
             views.append(PlanarView(cam, np.asarray(v["normal"]), float(v["offset"]), img, feather_px))
         return cls(views, radius, k)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..imaging import read_rgb_float
 from ..camera import Camera, cameras_from_reconstruction
 from ..colmap_io import read_model
 from ..dag import Stage, StageContext
@@ -45,13 +46,6 @@ def score(rendered: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
         truth, rendered, channel_axis=2, data_range=1.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
     )
     return float(psnr), float(ssim)
-
-
-def _read_rgb(path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise FileNotFoundError(path)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
 
 def _summary(rows: list[dict]) -> dict | None:
@@ -97,7 +91,7 @@ def run(ctx: StageContext) -> dict:
     if ctx.params.save_images:
         (ctx.out / "eval").mkdir()
     for kind, cam, img_path in ctx.progress.track(jobs, "rendering evaluation views"):
-        truth = _read_rgb(img_path)
+        truth = read_rgb_float(img_path)
         if truth.shape[:2] != (cam.height, cam.width):
             cam = cam.scaled(truth.shape[1], truth.shape[0])
         result = render(proxy, cam)

@@ -18,9 +18,9 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
+from ..imaging import read_rgb
 from ..camera import Camera
 from ..dag import Stage, StageContext
 from ..errors import InputError
@@ -135,7 +135,7 @@ def run(ctx: StageContext) -> dict:
         )
     radius = json.loads(ctx.inputs["sfm"].file("scene.json").read_text())["radius"]
     voxel = p.voxel_size or radius * p.voxel_fraction
-    images = {n: cv2.cvtColor(cv2.imread(str(dep.file("images/" + n))), cv2.COLOR_BGR2RGB) for n in depths}
+    images = {n: read_rgb(dep.file("images/" + n)) for n in depths}
     task = ctx.progress.task("TSDF fusion", len(depths))
     mesh = fuse(cams, depths, images, voxel, p.trunc_voxels, p.min_weight, progress=task.advance)
     task.done()
