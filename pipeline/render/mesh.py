@@ -27,7 +27,7 @@ from . import BACKGROUND, RenderResult
 
 VISIBILITY_TOL = 0.01  # relative depth agreement for a source to see a surface point
 FEATHER_FRACTION = 0.06  # border fade, share of the smaller image side
-CANDIDATES = 8  # source photos considered per frame (nearest in view direction and position)
+CANDIDATES = 6  # source photos considered per frame (nearest in view direction and position)
 
 
 class MeshProxy:
@@ -94,9 +94,10 @@ class MeshProxy:
     def _ulr(self, camera: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) surface points -> (N, 3) blended colours and (N,) bool: some photo sees it."""
         cands = self._candidates(camera)
+        pts = pts.astype(np.float32)
         n = len(pts)
-        to_novel = camera.center - pts
-        d_novel = np.linalg.norm(to_novel, axis=1)
+        to_novel = camera.center.astype(np.float32) - pts
+        d_novel = np.sqrt(np.einsum("ij,ij->i", to_novel, to_novel))
         to_novel /= d_novel[:, None]
         S = len(cands)
         penalty = np.full((S, n), np.inf, np.float32)
@@ -104,24 +105,29 @@ class MeshProxy:
         uvs = np.zeros((S, n, 2), np.float32)
         for j, i in enumerate(cands):
             cam, img, dmap = self.sources[i]
-            uvp, z = cam.project(pts)
-            inside = (z > 0) & (uvp[:, 0] >= 0) & (uvp[:, 0] < cam.width) & (uvp[:, 1] >= 0) & (uvp[:, 1] < cam.height)
-            ix = np.clip(uvp[:, 0].astype(int), 0, cam.width - 1)
-            iy = np.clip(uvp[:, 1].astype(int), 0, cam.height - 1)
+            pc = pts @ cam.R.T.astype(np.float32) + cam.t.astype(np.float32)
+            z = pc[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = cam.K[0, 0] * pc[:, 0] / z + cam.K[0, 2]
+                v = cam.K[1, 1] * pc[:, 1] / z + cam.K[1, 2]
+            inside = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+            ix = np.clip(np.nan_to_num(u).astype(np.int32), 0, cam.width - 1)
+            iy = np.clip(np.nan_to_num(v).astype(np.int32), 0, cam.height - 1)
             surf = dmap[iy, ix]
-            visible = inside & np.isfinite(surf) & (np.abs(surf - z) < VISIBILITY_TOL * z)
-            to_src = cam.center - pts
-            d_src = np.linalg.norm(to_src, axis=1)
-            cos = np.sum(to_src * to_novel, axis=1) / np.maximum(d_src, 1e-12)
+            visible = inside & (np.abs(surf - z) < VISIBILITY_TOL * z)  # inf surf (a miss) fails
+            to_src = cam.center.astype(np.float32) - pts
+            d_src = np.sqrt(np.einsum("ij,ij->i", to_src, to_src))
+            cos = np.einsum("ij,ij->i", to_src, to_novel) / np.maximum(d_src, 1e-12)
             angle = np.arccos(np.clip(cos, -1, 1))
             resolution = np.maximum(0.0, (d_src - d_novel) / np.maximum(d_src, 1e-12))
             penalty[j] = np.where(visible, angle + 0.1 * resolution + 1e-4, np.inf)
             feather = FEATHER_FRACTION * min(cam.width, cam.height)
-            edge = np.minimum(np.minimum(uvp[:, 0], cam.width - uvp[:, 0]), np.minimum(uvp[:, 1], cam.height - uvp[:, 1]))
-            fade[j] = np.clip(edge / feather, 0, 1)
-            uvs[j] = uvp
+            edge = np.minimum(np.minimum(u, cam.width - u), np.minimum(v, cam.height - v))
+            fade[j] = np.clip(np.nan_to_num(edge) / feather, 0, 1)
+            uvs[j, :, 0] = u
+            uvs[j, :, 1] = v
         k = min(self.k, S)
-        order = np.sort(penalty, axis=0)
+        order = np.partition(penalty, k, axis=0) if S > k else np.sort(penalty, axis=0)
         thresh = order[k] if S > k else np.where(np.isfinite(order[-1]), order[-1] * 1.5 + 1e-6, np.inf)
         # with fewer than k+1 visible photos, the threshold falls back to 1.5x the largest finite penalty
         finite_max = np.max(np.where(np.isfinite(penalty), penalty, 0), axis=0)
