@@ -186,16 +186,15 @@ class Cache:
 
     def remove(self, stage: str | None = None) -> int:
         """Delete the artifacts of one stage (or all); returns how many were removed."""
+        if not self.root.is_dir():
+            return 0
+        stage_dirs = [self.root / stage] if stage else [d for d in self.root.iterdir() if d.is_dir()]
         n = 0
-        targets = [self.root / stage] if stage else ([d for d in self.root.iterdir() if d.is_dir()] if self.root.is_dir() else [])
-        for stage_dir in targets:
+        for stage_dir in stage_dirs:
             if not stage_dir.is_dir():
                 continue
-            for d in stage_dir.iterdir():
-                if d.is_dir():
-                    n += 0 if d.name.startswith(".") else 1
-                    shutil.rmtree(d, ignore_errors=True)
-            stage_dir.rmdir() if not any(stage_dir.iterdir()) else None
+            n += sum(1 for d in stage_dir.iterdir() if d.is_dir() and not d.name.startswith("."))
+            shutil.rmtree(stage_dir, ignore_errors=True)
         return n
 
 

@@ -8,7 +8,6 @@ symbolic input ``"proxy"``, which the run's method resolves (planar, mesh, ldi, 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import platform
 import shutil
@@ -258,11 +257,3 @@ def write_run_json(out_dir: Path, config: dict, records: list[StageRecord]) -> P
 
 def effective_config(steps: list[PlannedStage], method: str | None) -> dict:
     return {"method": method, "params": {s.stage.name: params_dict(s.params) for s in steps}}
-
-
-def default_params(stage: Stage):
-    return stage.params()
-
-
-def dataclass_defaults(stage: Stage) -> dict:
-    return {f.name: f.default for f in dataclasses.fields(stage.params)}

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import sys
 import time
-from contextlib import contextmanager
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
@@ -31,7 +29,7 @@ class StageProgress:
     def _ensure(self) -> Progress | None:
         if not self.enabled:
             return None
-        if self._progress is None and time.monotonic() - self._started >= 0.0:
+        if self._progress is None:
             self._progress = Progress(
                 SpinnerColumn(),
                 TextColumn("[bold]{task.fields[stage]}[/] {task.description}"),
@@ -76,7 +74,6 @@ class _Task:
         self.total = total
         self.completed = 0.0
         self._id = None
-        self._created = time.monotonic()
 
     def _sync(self) -> None:
         if time.monotonic() - self.owner._started < self.owner.delay_s:
@@ -100,24 +97,3 @@ class _Task:
         self._sync()
         if self._id is not None and self.owner._progress is not None:
             self.owner._progress.remove_task(self._id)
-
-
-@contextmanager
-def quiet_stdout_fd():
-    """Silence C++ libraries that print to file descriptor 1/2 (COLMAP's glog)."""
-    import os
-
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = os.dup(1), os.dup(2)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        os.dup2(saved[0], 1)
-        os.dup2(saved[1], 2)
-        os.close(devnull)
-        os.close(saved[0])
-        os.close(saved[1])

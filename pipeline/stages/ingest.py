@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from ..cache import sha256_bytes, sha256_file
+from ..cache import sha256_file
 from ..dag import Stage, StageContext
 from ..errors import InputError
 
@@ -253,8 +253,3 @@ STAGE = Stage(
 
 def read_manifest(artifact) -> dict:
     return json.loads(artifact.file("manifest.json").read_text())
-
-
-def content_id(manifest: dict) -> str:
-    """A short id of the ingested photo set (for logs)."""
-    return sha256_bytes("".join(e["sha256"] for e in manifest["images"]).encode())[:12]
