@@ -37,6 +37,15 @@ def renderer_fingerprint(source, params, proxy: str | None) -> dict:
     return {"renderer": proxy, "version": RENDERER_VERSIONS.get(proxy or "", "0")}
 
 
+def view_costs(sources: list, target, radius: float) -> np.ndarray:
+    """(N,) cost of each source camera for rendering `target`: the angle between their
+    viewing directions (radians) + the distance between their centres / the scene radius."""
+    f = np.array([c.forward for c in sources])
+    ang = np.arccos(np.clip(f @ target.forward, -1.0, 1.0))
+    dist = np.linalg.norm(np.array([c.center for c in sources]) - target.center, axis=1)
+    return ang + dist / max(radius, 1e-12)
+
+
 def load_proxy(method: str, inputs: dict):
     """The proxy object of `method` (its proxy stage's name) from the artifacts of its
     stages, by stage name."""

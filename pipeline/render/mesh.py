@@ -23,7 +23,8 @@ from ..camera import Camera, cameras_from_reconstruction
 from ..colmap_io import read_model
 from ..imaging import read_rgb_float, sample_bilinear
 from ..o3d import import_open3d
-from . import BACKGROUND, RenderResult
+from ..stages.split import read_split
+from . import BACKGROUND, RenderResult, view_costs
 
 VISIBILITY_TOL = 0.01  # relative depth agreement for a source to see a surface point
 FEATHER_FRACTION = 0.06  # border fade, share of the smaller image side
@@ -55,7 +56,7 @@ class MeshProxy:
         blend = mesh_artifact.meta.get("params", {}).get("blend", "ulr")
         sources = []
         if blend == "ulr":
-            train = set(json.loads(split_artifact.file("split.json").read_text())["train"])
+            train = set(read_split(split_artifact)["train"])
             for cam in cameras_from_reconstruction(read_model(sfm_artifact.file("sparse/0"))):
                 if cam.name in train:
                     sources.append((cam, read_rgb_float(sfm_artifact.file("images/" + cam.name))))
@@ -69,10 +70,8 @@ class MeshProxy:
         return hit["t_hit"].numpy(), hit["primitive_ids"].numpy().astype(np.int64), hit["primitive_uvs"].numpy(), dirs
 
     def _candidates(self, camera: Camera) -> list[int]:
-        f = np.array([c.forward for c, _, _ in self.sources])
-        ang = np.arccos(np.clip(f @ camera.forward, -1, 1))
-        dist = np.linalg.norm(np.array([c.center for c, _, _ in self.sources]) - camera.center, axis=1)
-        return list(np.argsort(ang + dist / max(self.radius, 1e-12))[:CANDIDATES])
+        costs = view_costs([c for c, _, _ in self.sources], camera, self.radius)
+        return list(np.argsort(costs)[:CANDIDATES])
 
     def render(self, camera: Camera) -> RenderResult:
         H, W = camera.height, camera.width

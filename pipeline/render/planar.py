@@ -20,7 +20,7 @@ import numpy as np
 from ..imaging import read_rgb_float
 from ..camera import Camera, cameras_from_reconstruction
 from ..colmap_io import read_model
-from . import BACKGROUND, RenderResult
+from . import BACKGROUND, RenderResult, view_costs
 
 
 @dataclass
@@ -33,14 +33,6 @@ class PlanarView:
 
 
 FEATHER_FRACTION = 0.08  # of the smaller image side
-
-
-def view_costs(views_cams: list[Camera], target: Camera, radius: float) -> np.ndarray:
-    """(N,) cost of each source view for `target`: angle (rad) + distance / radius."""
-    f = np.array([c.forward for c in views_cams])
-    ang = np.arccos(np.clip(f @ target.forward, -1.0, 1.0))
-    dist = np.linalg.norm(np.array([c.center for c in views_cams]) - target.center, axis=1)
-    return ang + dist / max(radius, 1e-12)
 
 
 def blend_weights(costs: np.ndarray, k: int) -> dict[int, float]:
