@@ -62,6 +62,7 @@ class StageContext:
     progress: StageProgress
     method: str | None = None  # the run's method (planar, mesh, ldi, gs)
     proxy: str | None = None  # its proxy stage (planar, mesh, ldi, gaussians)
+    fingerprint: object = None  # what Stage.fingerprint returned for this run (in the key)
 
     def warn(self, message: str) -> None:
         self.progress.warn(message)
@@ -183,7 +184,7 @@ def _run_stage(step, cache, artifacts, source, method, proxy, show_progress):
     inputs.update({real: artifacts[real] for real in step.inputs.values()})
     tmp = cache.begin(name)
     progress = StageProgress(name, enabled=show_progress)
-    ctx = StageContext(name, step.params, inputs, tmp, source, progress, method, proxy)
+    ctx = StageContext(name, step.params, inputs, tmp, source, progress, method, proxy, step.fingerprint)
     t0 = time.perf_counter()
     try:
         data = step.stage.run(ctx) or {}

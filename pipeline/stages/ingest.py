@@ -177,10 +177,12 @@ def run(ctx: StageContext) -> dict:
     out_images = ctx.out / "images"
     out_images.mkdir()
     seen: dict[str, str] = {}
+    # the plan hashed every photo for the key already; hash again only what it did not see
+    planned = dict(ctx.fingerprint["images"]) if ctx.fingerprint else {}
     used: set[str] = set()
     entries, duplicates, unreadable = [], [], []
     for path in ctx.progress.track(candidates, "decoding photos"):
-        digest = sha256_file(path)
+        digest = planned.get(path.name) or sha256_file(path)
         if digest in seen:
             duplicates.append([path.name, seen[digest]])
             ctx.warn(f"{path.name} is identical to {seen[digest]}; using it once")
