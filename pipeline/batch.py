@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 import tomllib
 import traceback
@@ -130,20 +131,14 @@ def run_job(job: dict) -> dict:
         for m in j.methods:
             cfg = build_config(j.preset, j.set_args(), {("run", "method"): m})
             records, arts = run_pipeline(Path(j.photos), Path(j.workdir), cfg, with_eval=j.eval, wait_lock=600.0, show_progress=False)
-            entry = {
-                "computed": [r.stage for r in records if r.computed],
-                "keys": {r.stage: r.key for r in records},
-                "video": str(Path(j.workdir) / "out" / "flythrough.mp4"),
-            }
-            # keep each method's video and metrics beside the shared out/
-            out = Path(j.workdir) / "out"
+            entry = {"computed": [r.stage for r in records if r.computed], "keys": {r.stage: r.key for r in records}}
+            # out/flythrough.mp4 holds the last method's video: keep each method's beside it
             if "video" in arts:
-                dst = out / f"flythrough_{m}.mp4"
-                dst.write_bytes(arts["video"].file("flythrough.mp4").read_bytes())
+                dst = Path(j.workdir) / "out" / f"flythrough_{m}.mp4"
+                shutil.copyfile(arts["video"].file("flythrough.mp4"), dst)
                 entry["video"] = str(dst)
             if "evaluate" in arts:
-                metrics = json.loads(arts["evaluate"].file("metrics.json").read_text())
-                entry["metrics"] = {k: (None if metrics[k] is None else {"psnr": metrics[k]["psnr"], "ssim": metrics[k]["ssim"]}) for k in ("heldout", "novel")}
+                entry["metrics"] = arts["evaluate"].data  # {heldout, novel: {psnr, ssim, count} | None}
             result["methods"][m] = entry
     except IbrError as e:
         result.update(status="failed", error=str(e))
@@ -172,24 +167,20 @@ def run_local(jobs: list[Job], workers: int, retry: int = 0, on_done=None) -> li
     while pending:
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
             futs = {pool.submit(run_job, asdict(j)): (j, tries) for j, tries in pending.values()}
-            broken = False
             for fut in as_completed(futs):
                 j, tries = futs[fut]
                 try:
                     res = fut.result()
-                except BrokenProcessPool:
-                    broken = True
+                except BrokenProcessPool:  # a worker died: every job still in the pool lands here
                     res = {"name": j.name, "photos": j.photos, "workdir": j.workdir, "methods": {}, "status": "failed", "error": "worker process died", "seconds": None}
                 if res["status"] == "failed" and tries < retry:
-                    pending[j.name] = (j, tries + 1)
+                    pending[j.name] = (j, tries + 1)  # resubmitted on a fresh pool
                     continue
                 res["attempts"] = tries + 1
                 results[j.name] = res
-                pending.pop(j.name, None)
+                pending.pop(j.name)
                 if on_done:
                     on_done(res)
-            if not broken:
-                pending = {n: v for n, v in pending.items() if n not in results}
     return [results[j.name] for j in jobs]
 
 

@@ -7,7 +7,6 @@ the stage it came from and the cause.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 import traceback
@@ -244,7 +243,7 @@ def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
             videos.append((m, arts["video"].file("flythrough.mp4")))
             fps = json.loads(arts["path"].file("path.json").read_text())["fps"]
         out = workdir / "out"
-        md, js = write_report(out, [{k: v for k, v in r.items()} for r in rows])
+        md, js = write_report(out, rows)
         mp4 = out / "compare.mp4"
         side_by_side(videos, mp4, fps)
     except Exception as e:  # noqa: BLE001
@@ -409,7 +408,7 @@ def batch(batch_file, workers, scheduler, retry):
         methods = r.get("methods", {})
         computed = sum(len(m["computed"]) for m in methods.values())
         psnr = ", ".join(f"{k} {m['metrics']['heldout']['psnr']:.2f}" for k, m in methods.items() if m.get("metrics") and m["metrics"]["heldout"])
-        out = ", ".join(m["video"] for m in methods.values()) if r["status"] == "done" else r["error"]
+        out = ", ".join(m.get("video", "") for m in methods.values()) if r["status"] == "done" else r["error"]
         t.add_row(r["name"], r["status"], "" if r.get("seconds") is None else f"{r['seconds']:.1f}", str(computed), psnr, out)
     console.print(t)
     console.print(f"summary: {summary}")
@@ -448,7 +447,6 @@ def eval_depth_cmd(workdir, gt_depth_dir, gt_cameras, as_json):
 
 
 def main() -> None:
-    os.environ.setdefault("PYTHONUNBUFFERED", "1")
     try:
         cli.main(standalone_mode=True)
     except KeyboardInterrupt:

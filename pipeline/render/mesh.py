@@ -126,9 +126,8 @@ class MeshProxy:
             uvs[j, :, 0] = u
             uvs[j, :, 1] = v
         k = min(self.k, S)
-        order = np.partition(penalty, k, axis=0) if S > k else np.sort(penalty, axis=0)
-        thresh = order[k] if S > k else np.where(np.isfinite(order[-1]), order[-1] * 1.5 + 1e-6, np.inf)
-        # with fewer than k+1 visible photos, the threshold falls back to 1.5x the largest finite penalty
+        thresh = np.partition(penalty, k, axis=0)[k] if S > k else np.full(n, np.inf, np.float32)
+        # with fewer than k+1 visible photos, the threshold is 1.5x the largest finite penalty
         finite_max = np.max(np.where(np.isfinite(penalty), penalty, 0), axis=0)
         thresh = np.where(np.isfinite(thresh), thresh, finite_max * 1.5 + 1e-6)
         w = np.where(penalty < thresh[None], (1 - penalty / thresh[None]) / penalty, 0.0) * fade

@@ -82,9 +82,8 @@ def fronto_plane(camera: Camera, depth: float) -> tuple[np.ndarray, float]:
 
 
 def plane_for_view(camera: Camera, pts: np.ndarray, p: PlanarParams, rng: np.random.Generator) -> dict:
-    _, z = camera.project(pts) if len(pts) else (None, np.zeros(0))
-    pts = pts[z > 0] if len(pts) else pts
-    z = z[z > 0] if len(z) else z
+    _, z = camera.project(pts.reshape(-1, 3))
+    pts, z = pts.reshape(-1, 3)[z > 0], z[z > 0]
     median_depth = float(np.median(z)) if len(z) else 1.0
     result = {"points": int(len(pts)), "inliers": 0}
     fit = None
