@@ -156,7 +156,6 @@ def execute(
     method: str | None = None,
     show_progress: bool = True,
     proxy: str | None = None,
-    on_stage: Callable[[StageRecord], None] | None = None,
 ) -> tuple[list[StageRecord], dict[str, Artifact]]:
     """Run each planned stage unless its artifact is cached and intact. Hold the lock."""
     records: list[StageRecord] = []
@@ -173,8 +172,6 @@ def execute(
             art, rec = _run_stage(step, cache, artifacts, source, method, proxy, show_progress)
         artifacts[name] = art
         records.append(rec)
-        if on_stage:
-            on_stage(rec)
     return records, artifacts
 
 
