@@ -6,6 +6,7 @@ Layout::
         ...files written by the stage...
         artifact.json                        written last; its presence marks the artifact complete
     <workdir>/cache/<stage>/.tmp-<random>/   a stage run in progress (never trusted)
+    <workdir>/cache/<stage>/.resume-<key>/   checkpoints of an unfinished run of that key
     <workdir>/.lock                          held by the process that writes this workdir
 
 A stage writes into a temporary folder; `publish` records every file's size and sha256
@@ -159,6 +160,12 @@ class Cache:
         tmp = stage_dir / f".tmp-{secrets.token_hex(6)}"
         tmp.mkdir()
         return tmp
+
+    def resume_dir(self, stage: str, key: str) -> Path:
+        """A folder that outlives an interrupted run of (stage, key), for its checkpoints."""
+        d = self.root / stage / f".resume-{key}"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
 
     def publish(self, stage: str, key: str, tmp: Path, meta: dict) -> Artifact:
         """Record the files of `tmp`, write artifact.json last, and rename into place."""

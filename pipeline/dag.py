@@ -63,6 +63,7 @@ class StageContext:
     method: str | None = None  # the run's method (planar, mesh, ldi, gs)
     proxy: str | None = None  # its proxy stage (planar, mesh, ldi, gaussians)
     fingerprint: object = None  # what Stage.fingerprint returned for this run (in the key)
+    scratch: Path | None = None  # survives an interrupted run of this key (checkpoints); deleted on publish
 
     def warn(self, message: str) -> None:
         self.progress.warn(message)
@@ -181,7 +182,8 @@ def _run_stage(step, cache, artifacts, source, method, proxy, show_progress):
     inputs.update({real: artifacts[real] for real in step.inputs.values()})
     tmp = cache.begin(name)
     progress = StageProgress(name, enabled=show_progress)
-    ctx = StageContext(name, step.params, inputs, tmp, source, progress, method, proxy, step.fingerprint)
+    scratch = cache.resume_dir(name, step.key)
+    ctx = StageContext(name, step.params, inputs, tmp, source, progress, method, proxy, step.fingerprint, scratch)
     t0 = time.perf_counter()
     try:
         data = step.stage.run(ctx) or {}
@@ -206,6 +208,7 @@ def _run_stage(step, cache, artifacts, source, method, proxy, show_progress):
         "data": data,
     }
     art = cache.publish(name, step.key, tmp, meta)
+    shutil.rmtree(scratch, ignore_errors=True)
     return art, StageRecord(name, step.key, True, seconds, folder_size(art.path), progress.warnings)
 
 

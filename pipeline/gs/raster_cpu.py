@@ -1,0 +1,254 @@
+"""CPU kernels of the Gaussian rasterizer (numba, parallel over 16x16 pixel tiles).
+
+Conventions (as gsplat and the Inria code): pixel (row i, column j) is evaluated at
+(u, v) = (j + 0.5, i + 0.5); ``conic`` = (a, b, c) is the inverse of the 2D covariance
+[[a, b], [b, c]]; a Gaussian touches the tiles its 3-sigma bounding box overlaps.
+Per pixel, front to back: sigma = 0.5 (a dx^2 + c dy^2) + b dx dy with d = mean - pixel,
+alpha = min(0.99, opacity exp(-sigma)), skipped below 1/255; compositing stops before
+the Gaussian that would take the transmittance below 1e-4.
+
+The kernels are written over whatever float type they get: float32 in training, float64
+in the gradient tests. Gradients are written per tile-list entry (no two threads touch
+the same entry) and then summed per Gaussian.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+TILE = 16
+ALPHA_MAX = 0.99
+ALPHA_MIN = 1.0 / 255.0
+T_MIN = 1e-4
+
+
+@njit(cache=True)
+def bin_tiles(means2d, extents, order, tiles_x, tiles_y):
+    """Tile lists, each sorted front to back.
+
+    means2d (N, 2) pixels; extents (N, 2) int half-sizes of the bounding box in pixels
+    (0 = culled); order (N,) Gaussian indices sorted by depth. Returns offsets
+    (tiles_x * tiles_y + 1,) int64 and ids (M,) int32: tile t holds ids[offsets[t]:offsets[t+1]].
+    """
+    n_tiles = tiles_x * tiles_y
+    counts = np.zeros(n_tiles + 1, np.int64)
+    rects = np.zeros((order.shape[0], 4), np.int64)
+    for k in range(order.shape[0]):
+        g = order[k]
+        ex, ey = extents[g, 0], extents[g, 1]
+        if ex <= 0 or ey <= 0:
+            rects[k, 0] = 0
+            rects[k, 1] = 0
+            rects[k, 2] = 0
+            rects[k, 3] = 0
+            continue
+        x0 = max(0, int(np.floor((means2d[g, 0] - ex) / TILE)))
+        x1 = min(tiles_x, int(np.floor((means2d[g, 0] + ex) / TILE)) + 1)
+        y0 = max(0, int(np.floor((means2d[g, 1] - ey) / TILE)))
+        y1 = min(tiles_y, int(np.floor((means2d[g, 1] + ey) / TILE)) + 1)
+        if x1 <= x0 or y1 <= y0:
+            x0 = x1 = y0 = y1 = 0
+        rects[k, 0] = x0
+        rects[k, 1] = x1
+        rects[k, 2] = y0
+        rects[k, 3] = y1
+        for ty in range(y0, y1):
+            for tx in range(x0, x1):
+                counts[ty * tiles_x + tx + 1] += 1
+    offsets = np.cumsum(counts)
+    fill = offsets[:-1].copy()
+    ids = np.empty(offsets[-1], np.int32)
+    for k in range(order.shape[0]):
+        for ty in range(rects[k, 2], rects[k, 3]):
+            for tx in range(rects[k, 0], rects[k, 1]):
+                t = ty * tiles_x + tx
+                ids[fill[t]] = order[k]
+                fill[t] += 1
+    return offsets, ids
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def forward(means2d, conics, colors, opacities, background, offsets, ids, width, height, tiles_x):
+    """Composite every pixel. Returns image (H, W, 3), final transmittance (H, W) and
+    `last` (H, W) int64: one past the last tile-list entry the pixel used."""
+    dt = means2d.dtype
+    image = np.empty((height, width, 3), dt)
+    t_final = np.empty((height, width), dt)
+    last = np.empty((height, width), np.int64)
+    n_tiles = offsets.shape[0] - 1
+    for tile in prange(n_tiles):
+        ty, tx = tile // tiles_x, tile % tiles_x
+        npx = TILE * TILE
+        T = np.ones(npx, dt)
+        acc = np.zeros((npx, 3), dt)
+        end = np.full(npx, offsets[tile], np.int64)
+        done = np.zeros(npx, np.bool_)
+        pu = np.empty(npx, dt)
+        pv = np.empty(npx, dt)
+        n_active = 0
+        for p in range(npx):
+            x = tx * TILE + p % TILE
+            y = ty * TILE + p // TILE
+            pu[p] = x + 0.5
+            pv[p] = y + 0.5
+            if x >= width or y >= height:
+                done[p] = True
+            else:
+                n_active += 1
+        for e in range(offsets[tile], offsets[tile + 1]):
+            if n_active == 0:
+                break
+            g = ids[e]
+            mx, my = means2d[g, 0], means2d[g, 1]
+            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
+            op = opacities[g]
+            cr, cg, cbl = colors[g, 0], colors[g, 1], colors[g, 2]
+            for p in range(npx):
+                if done[p]:
+                    continue
+                dx = mx - pu[p]
+                dy = my - pv[p]
+                sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                if sigma < 0.0:
+                    continue
+                alpha = min(ALPHA_MAX, op * np.exp(-sigma))
+                if alpha < ALPHA_MIN:
+                    continue
+                t_next = T[p] * (1.0 - alpha)
+                if t_next < T_MIN:
+                    done[p] = True
+                    n_active -= 1
+                    continue
+                w = alpha * T[p]
+                acc[p, 0] += w * cr
+                acc[p, 1] += w * cg
+                acc[p, 2] += w * cbl
+                T[p] = t_next
+                end[p] = e + 1
+        for p in range(npx):
+            x = tx * TILE + p % TILE
+            y = ty * TILE + p // TILE
+            if x < width and y < height:
+                for ch in range(3):
+                    image[y, x, ch] = acc[p, ch] + T[p] * background[ch]
+                t_final[y, x] = T[p]
+                last[y, x] = end[p]
+    return image, t_final, last
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def backward(means2d, conics, colors, opacities, background, offsets, ids, width, height, tiles_x,
+             t_final, last, v_image, v_alpha):
+    """Gradients of a loss given v_image (H, W, 3) = dL/dimage and v_alpha (H, W) =
+    dL/d(1 - t_final). Returns per-Gaussian v_means2d (N, 2), v_conics (N, 3),
+    v_colors (N, 3), v_opacities (N,)."""
+    dt = means2d.dtype
+    m = ids.shape[0]
+    e_mean = np.zeros((m, 2), dt)
+    e_conic = np.zeros((m, 3), dt)
+    e_color = np.zeros((m, 3), dt)
+    e_opac = np.zeros(m, dt)
+    n_tiles = offsets.shape[0] - 1
+    for tile in prange(n_tiles):
+        start, stop = offsets[tile], offsets[tile + 1]
+        if stop == start:
+            continue
+        ty, tx = tile // tiles_x, tile % tiles_x
+        npx = TILE * TILE
+        T = np.ones(npx, dt)
+        S = np.zeros((npx, 3), dt)  # colour composited behind the current entry (weights alpha_j T_j)
+        tf = np.zeros(npx, dt)
+        end = np.full(npx, start, np.int64)
+        gC = np.zeros((npx, 3), dt)
+        gA = np.zeros(npx, dt)
+        pu = np.empty(npx, dt)
+        pv = np.empty(npx, dt)
+        max_end = start
+        for p in range(npx):
+            x = tx * TILE + p % TILE
+            y = ty * TILE + p // TILE
+            pu[p] = x + 0.5
+            pv[p] = y + 0.5
+            if x < width and y < height:
+                T[p] = t_final[y, x]
+                tf[p] = t_final[y, x]
+                end[p] = last[y, x]
+                for ch in range(3):
+                    gC[p, ch] = v_image[y, x, ch]
+                gA[p] = v_alpha[y, x]
+                if end[p] > max_end:
+                    max_end = end[p]
+        for e in range(max_end - 1, start - 1, -1):
+            g = ids[e]
+            mx, my = means2d[g, 0], means2d[g, 1]
+            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
+            op = opacities[g]
+            cr, cg, cbl = colors[g, 0], colors[g, 1], colors[g, 2]
+            g_mx = 0.0
+            g_my = 0.0
+            g_a = 0.0
+            g_b = 0.0
+            g_c = 0.0
+            g_r = 0.0
+            g_g = 0.0
+            g_bl = 0.0
+            g_o = 0.0
+            for p in range(npx):
+                if e >= end[p]:
+                    continue
+                dx = mx - pu[p]
+                dy = my - pv[p]
+                sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                if sigma < 0.0:
+                    continue
+                gauss = np.exp(-sigma)
+                raw = op * gauss
+                alpha = min(ALPHA_MAX, raw)
+                if alpha < ALPHA_MIN:
+                    continue
+                ra = 1.0 / (1.0 - alpha)
+                Ti = T[p] * ra  # transmittance in front of this Gaussian
+                w = alpha * Ti
+                g_r += w * gC[p, 0]
+                g_g += w * gC[p, 1]
+                g_bl += w * gC[p, 2]
+                dC0 = Ti * cr - (S[p, 0] + tf[p] * background[0]) * ra
+                dC1 = Ti * cg - (S[p, 1] + tf[p] * background[1]) * ra
+                dC2 = Ti * cbl - (S[p, 2] + tf[p] * background[2]) * ra
+                v_al = gC[p, 0] * dC0 + gC[p, 1] * dC1 + gC[p, 2] * dC2 + gA[p] * tf[p] * ra
+                S[p, 0] += w * cr
+                S[p, 1] += w * cg
+                S[p, 2] += w * cbl
+                T[p] = Ti
+                if raw < ALPHA_MAX:
+                    g_o += v_al * gauss
+                    v_sig = -v_al * alpha
+                    g_mx += v_sig * (ca * dx + cb * dy)
+                    g_my += v_sig * (cb * dx + cc * dy)
+                    g_a += v_sig * 0.5 * dx * dx
+                    g_b += v_sig * dx * dy
+                    g_c += v_sig * 0.5 * dy * dy
+            e_mean[e, 0] = g_mx
+            e_mean[e, 1] = g_my
+            e_conic[e, 0] = g_a
+            e_conic[e, 1] = g_b
+            e_conic[e, 2] = g_c
+            e_color[e, 0] = g_r
+            e_color[e, 1] = g_g
+            e_color[e, 2] = g_bl
+            e_opac[e] = g_o
+    n = means2d.shape[0]
+    v_means2d = np.zeros((n, 2), dt)
+    v_conics = np.zeros((n, 3), dt)
+    v_colors = np.zeros((n, 3), dt)
+    v_opac = np.zeros(n, dt)
+    for e in range(m):
+        g = ids[e]
+        v_means2d[g, 0] += e_mean[e, 0]
+        v_means2d[g, 1] += e_mean[e, 1]
+        for k in range(3):
+            v_conics[g, k] += e_conic[e, k]
+            v_colors[g, k] += e_color[e, k]
+        v_opac[g] += e_opac[e]
+    return v_means2d, v_conics, v_colors, v_opac

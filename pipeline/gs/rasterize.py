@@ -1,0 +1,151 @@
+"""Gaussian splatting rasterization: one function over plain tensors, gsplat's style.
+
+``rasterization(means, quats, scales, opacities, colors, viewmat, K, width, height)``
+projects (pipeline.gs.projection, torch autograd), evaluates spherical harmonics, bins
+the 2D Gaussians into 16x16 tiles, sorts them by depth and alpha-composites front to
+back with the CPU kernels of pipeline.gs.raster_cpu, whose backward pass is hand-written.
+With ``backend="gsplat"`` (the default where CUDA and gsplat are present) the whole call
+goes to ``gsplat.rasterization`` instead, with the same conventions.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from . import raster_cpu
+from .projection import project_gaussians
+from .sh import eval_sh
+
+BACKENDS = ("auto", "cpu", "gsplat")
+
+
+@lru_cache(maxsize=1)
+def gsplat_available() -> bool:
+    if not torch.cuda.is_available():
+        return False
+    try:
+        import gsplat  # noqa: F401
+    except Exception:  # noqa: BLE001 - any import failure means "not usable"
+        return False
+    return True
+
+
+def resolve_backend(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "auto":
+        return "gsplat" if gsplat_available() else "cpu"
+    if backend == "gsplat" and not gsplat_available():
+        raise RuntimeError("backend 'gsplat' needs CUDA and the gsplat package")
+    return backend
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().cpu().numpy())
+
+
+class TileBins:
+    """Tile lists of one projected view (depth-sorted Gaussian ids per 16x16 tile)."""
+
+    def __init__(self, means2d: torch.Tensor, extents: torch.Tensor, depths: torch.Tensor, width: int, height: int):
+        self.width, self.height = width, height
+        self.tiles_x = (width + raster_cpu.TILE - 1) // raster_cpu.TILE
+        self.tiles_y = (height + raster_cpu.TILE - 1) // raster_cpu.TILE
+        visible = (extents[:, 0] > 0).nonzero().squeeze(1)
+        order = visible[torch.argsort(depths.detach()[visible])]
+        self.offsets, self.ids = raster_cpu.bin_tiles(
+            _np(means2d), _np(extents), _np(order), self.tiles_x, self.tiles_y
+        )
+
+    @property
+    def intersections(self) -> int:
+        return int(self.ids.shape[0])
+
+
+class _CompositeCPU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, background, bins: TileBins):
+        arrays = [_np(means2d), _np(conics), _np(colors), _np(opacities), _np(background)]
+        image, t_final, last = raster_cpu.forward(*arrays, bins.offsets, bins.ids, bins.width, bins.height, bins.tiles_x)
+        ctx.arrays, ctx.bins, ctx.t_final, ctx.last = arrays, bins, t_final, last
+        ctx.dtype = means2d.dtype
+        return torch.from_numpy(image), torch.from_numpy(1.0 - t_final)
+
+    @staticmethod
+    def backward(ctx, v_image, v_alpha):
+        bins = ctx.bins
+        dt = ctx.arrays[0].dtype
+        v_img = np.ascontiguousarray(v_image.detach().numpy().astype(dt, copy=False)) if v_image is not None else np.zeros((bins.height, bins.width, 3), dt)
+        v_a = np.ascontiguousarray(v_alpha.detach().numpy().astype(dt, copy=False)) if v_alpha is not None else np.zeros((bins.height, bins.width), dt)
+        g_means, g_conics, g_colors, g_opac = raster_cpu.backward(
+            *ctx.arrays, bins.offsets, bins.ids, bins.width, bins.height, bins.tiles_x, ctx.t_final, ctx.last, v_img, v_a
+        )
+        return torch.from_numpy(g_means), torch.from_numpy(g_conics), torch.from_numpy(g_colors), torch.from_numpy(g_opac), None, None
+
+
+def composite_cpu(means2d, conics, colors, opacities, background, bins: TileBins):
+    """Front-to-back compositing of projected Gaussians (differentiable).
+
+    means2d (N, 2), conics (N, 3), colors (N, 3), opacities (N,), background (3,).
+    Returns image (H, W, 3) and alpha (H, W) = 1 - final transmittance.
+    """
+    return _CompositeCPU.apply(means2d, conics, colors, opacities, background, bins)
+
+
+def rasterization(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    sh_degree: int | None = None,
+    background: torch.Tensor | None = None,
+    near: float = 0.01,
+    backend: str = "auto",
+):
+    """Render one camera.
+
+    means (N, 3), quats (N, 4) (w, x, y, z; any norm), scales (N, 3) scene units,
+    opacities (N,) in [0, 1], colors (N, 3) RGB or, with `sh_degree`, (N, K, 3) SH
+    coefficients (degree <= 3), viewmat (4, 4) world-to-camera (OpenCV axes), K (3, 3) px,
+    background (3,) RGB (default black).
+    Returns image (H, W, 3), alpha (H, W) and info: means2d (N, 2) (retain_grad() on it
+    gives the screen-space gradient used by densification), extents (N, 2) px (0 = not
+    drawn), depths (N,), and for the CPU backend the tile bins.
+    """
+    backend = resolve_backend(backend)
+    if background is None:
+        background = torch.zeros(3, dtype=means.dtype, device=means.device)
+    if backend == "gsplat":
+        return _rasterization_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree, background, near)
+    means2d, conics, depths, extents = project_gaussians(means, quats, scales, viewmat, K, width, height, near)
+    if sh_degree is not None:
+        center = -viewmat[:3, :3].T @ viewmat[:3, 3]
+        dirs = means.detach() - center
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        rgb = (eval_sh(sh_degree, colors, dirs) + 0.5).clamp_min(0.0)
+    else:
+        rgb = colors
+    bins = TileBins(means2d, extents, depths, width, height)
+    image, alpha = composite_cpu(means2d, conics, rgb, opacities, background, bins)
+    return image, alpha, {"means2d": means2d, "extents": extents, "depths": depths, "bins": bins}
+
+
+def _rasterization_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree, background, near):
+    import gsplat
+
+    colors_out, alphas, meta = gsplat.rasterization(
+        means, quats, scales, opacities, colors, viewmat[None], K[None], width, height,
+        near_plane=near, sh_degree=sh_degree, backgrounds=background[None], packed=False,
+        rasterize_mode="classic", eps2d=0.3,
+    )
+    radii = meta["radii"][0]
+    extents = radii if radii.dim() == 2 else radii[:, None].expand(-1, 2)
+    return colors_out[0], alphas[0, ..., 0], {"means2d": meta["means2d"], "extents": extents, "depths": meta["depths"][0], "meta": meta}
