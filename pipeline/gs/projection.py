@@ -41,13 +41,16 @@ def project_gaussians(
     width: int,
     height: int,
     near: float = 0.01,
+    opacities: torch.Tensor | None = None,
 ):
     """EWA projection.
 
     means (N, 3), quats (N, 4), scales (N, 3), viewmat (4, 4), K (3, 3).
     Returns means2d (N, 2) px, conics (N, 3) = (a, b, c) of the inverse 2D covariance,
-    depths (N,) camera z, extents (N, 2) int64 half-size in px of the 3-sigma bounding box
-    (0 where culled: behind `near`, degenerate, or off screen).
+    depths (N,) camera z, extents (N, 2) int64 half-size in px of the bounding box (0 where
+    culled: behind `near`, degenerate, off screen or below alpha 1/255 everywhere).
+    The box is 3 sigma per axis, or less where `opacities` (N,) make alpha < 1/255
+    (opacity * exp(-r^2 / 2) < 1/255) inside 3 sigma.
     """
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     pc = means @ R.T + t
@@ -72,14 +75,17 @@ def project_gaussians(
     conics = torch.stack([c / det_s, -b / det_s, a / det_s], -1)
     means2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
     with torch.no_grad():
-        ext = torch.stack([3.0 * a.clamp_min(0).sqrt(), 3.0 * c.clamp_min(0).sqrt()], -1).ceil()
+        k = torch.full_like(a, 3.0)
+        if opacities is not None:
+            k = torch.minimum(k, torch.sqrt(2.0 * torch.log((255.0 * opacities.detach()).clamp_min(1.0))))
+        ext = (k[:, None] * torch.stack([a.clamp_min(0).sqrt(), c.clamp_min(0).sqrt()], -1)).ceil()
         on_screen = (
             (means2d[:, 0] + ext[:, 0] > 0)
             & (means2d[:, 0] - ext[:, 0] < width)
             & (means2d[:, 1] + ext[:, 1] > 0)
             & (means2d[:, 1] - ext[:, 1] < height)
         )
-        keep = valid & on_screen & torch.isfinite(ext).all(-1)
+        keep = valid & on_screen & torch.isfinite(ext).all(-1) & (k > 0)
         extents = torch.where(keep[:, None], ext, torch.zeros_like(ext)).to(torch.int64)
     return means2d, conics, z, extents
 

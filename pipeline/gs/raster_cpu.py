@@ -2,7 +2,8 @@
 
 Conventions (as gsplat and the Inria code): pixel (row i, column j) is evaluated at
 (u, v) = (j + 0.5, i + 0.5); ``conic`` = (a, b, c) is the inverse of the 2D covariance
-[[a, b], [b, c]]; a Gaussian touches the tiles its 3-sigma bounding box overlaps.
+[[a, b], [b, c]]; a Gaussian affects the pixels whose centres lie in its bounding box
+(half-sizes `extents`, from pipeline.gs.projection) and is listed in the tiles they are in.
 Per pixel, front to back: sigma = 0.5 (a dx^2 + c dy^2) + b dx dy with d = mean - pixel,
 alpha = min(0.99, opacity exp(-sigma)), skipped below 1/255; compositing stops before
 the Gaussian that would take the transmittance below 1e-4.
@@ -43,10 +44,11 @@ def bin_tiles(means2d, extents, order, tiles_x, tiles_y):
             rects[k, 2] = 0
             rects[k, 3] = 0
             continue
-        x0 = max(0, int(np.floor((means2d[g, 0] - ex) / TILE)))
-        x1 = min(tiles_x, int(np.floor((means2d[g, 0] + ex) / TILE)) + 1)
-        y0 = max(0, int(np.floor((means2d[g, 1] - ey) / TILE)))
-        y1 = min(tiles_y, int(np.floor((means2d[g, 1] + ey) / TILE)) + 1)
+        # Tiles holding a pixel centre of the box (same rule as _pixel_rect).
+        x0 = max(0, int(np.ceil(means2d[g, 0] - ex - 0.5)) // TILE)
+        x1 = min(tiles_x, int(np.floor(means2d[g, 0] + ex - 0.5)) // TILE + 1)
+        y0 = max(0, int(np.ceil(means2d[g, 1] - ey - 0.5)) // TILE)
+        y1 = min(tiles_y, int(np.floor(means2d[g, 1] + ey - 0.5)) // TILE + 1)
         if x1 <= x0 or y1 <= y0:
             x0 = x1 = y0 = y1 = 0
         rects[k, 0] = x0
@@ -68,11 +70,25 @@ def bin_tiles(means2d, extents, order, tiles_x, tiles_y):
     return offsets, ids
 
 
+@njit(inline="always")
+def _pixel_rect(mx, my, ex, ey, tx, ty):
+    """Pixels of tile (tx, ty), as in-tile [x_lo, x_hi) x [y_lo, y_hi), whose centres lie
+    within the Gaussian's box |u - mx| <= ex, |v - my| <= ey."""
+    x_lo = max(0, int(np.ceil(mx - ex - 0.5)) - tx * TILE)
+    x_hi = min(TILE, int(np.floor(mx + ex - 0.5)) + 1 - tx * TILE)
+    y_lo = max(0, int(np.ceil(my - ey - 0.5)) - ty * TILE)
+    y_hi = min(TILE, int(np.floor(my + ey - 0.5)) + 1 - ty * TILE)
+    return x_lo, x_hi, y_lo, y_hi
+
+
 @njit(parallel=True, fastmath=True, cache=True)
-def forward(means2d, conics, colors, opacities, background, offsets, ids, width, height, tiles_x):
+def forward(means2d, conics, colors, opacities, extents, background, offsets, ids, width, height, tiles_x):
     """Composite every pixel. Returns image (H, W, 3), final transmittance (H, W) and
     `last` (H, W) int64: one past the last tile-list entry the pixel used."""
     dt = means2d.dtype
+    # Constants of the array's float type, so that float32 inputs are computed in float32
+    # (expf, not exp): a bare 0.5 would promote every expression to float64.
+    half, one, a_max, a_min, t_min = dt.type(0.5), dt.type(1.0), dt.type(ALPHA_MAX), dt.type(ALPHA_MIN), dt.type(T_MIN)
     image = np.empty((height, width, 3), dt)
     t_final = np.empty((height, width), dt)
     last = np.empty((height, width), np.int64)
@@ -90,8 +106,8 @@ def forward(means2d, conics, colors, opacities, background, offsets, ids, width,
         for p in range(npx):
             x = tx * TILE + p % TILE
             y = ty * TILE + p // TILE
-            pu[p] = x + 0.5
-            pv[p] = y + 0.5
+            pu[p] = x + half
+            pv[p] = y + half
             if x >= width or y >= height:
                 done[p] = True
             else:
@@ -104,28 +120,34 @@ def forward(means2d, conics, colors, opacities, background, offsets, ids, width,
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             op = opacities[g]
             cr, cg, cbl = colors[g, 0], colors[g, 1], colors[g, 2]
-            for p in range(npx):
-                if done[p]:
-                    continue
-                dx = mx - pu[p]
-                dy = my - pv[p]
-                sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                if sigma < 0.0:
-                    continue
-                alpha = min(ALPHA_MAX, op * np.exp(-sigma))
-                if alpha < ALPHA_MIN:
-                    continue
-                t_next = T[p] * (1.0 - alpha)
-                if t_next < T_MIN:
-                    done[p] = True
-                    n_active -= 1
-                    continue
-                w = alpha * T[p]
-                acc[p, 0] += w * cr
-                acc[p, 1] += w * cg
-                acc[p, 2] += w * cbl
-                T[p] = t_next
-                end[p] = e + 1
+            # alpha >= 1/255 needs sigma <= log(255 opacity): most pixels of the box fail
+            # this test and need no exp().
+            sig_max = np.log(op / a_min) if op > 0 else -one
+            x_lo, x_hi, y_lo, y_hi = _pixel_rect(mx, my, extents[g, 0], extents[g, 1], tx, ty)
+            for py in range(y_lo, y_hi):
+                for px in range(x_lo, x_hi):
+                    p = py * TILE + px
+                    if done[p]:
+                        continue
+                    dx = mx - pu[p]
+                    dy = my - pv[p]
+                    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0 or sigma > sig_max:
+                        continue
+                    alpha = min(a_max, op * np.exp(-sigma))
+                    if alpha < a_min:
+                        continue
+                    t_next = T[p] * (one - alpha)
+                    if t_next < t_min:
+                        done[p] = True
+                        n_active -= 1
+                        continue
+                    w = alpha * T[p]
+                    acc[p, 0] += w * cr
+                    acc[p, 1] += w * cg
+                    acc[p, 2] += w * cbl
+                    T[p] = t_next
+                    end[p] = e + 1
         for p in range(npx):
             x = tx * TILE + p % TILE
             y = ty * TILE + p // TILE
@@ -138,12 +160,13 @@ def forward(means2d, conics, colors, opacities, background, offsets, ids, width,
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def backward(means2d, conics, colors, opacities, background, offsets, ids, width, height, tiles_x,
+def backward(means2d, conics, colors, opacities, extents, background, offsets, ids, width, height, tiles_x,
              t_final, last, v_image, v_alpha):
     """Gradients of a loss given v_image (H, W, 3) = dL/dimage and v_alpha (H, W) =
     dL/d(1 - t_final). Returns per-Gaussian v_means2d (N, 2), v_conics (N, 3),
     v_colors (N, 3), v_opacities (N,)."""
     dt = means2d.dtype
+    half, one, zero, a_max, a_min = dt.type(0.5), dt.type(1.0), dt.type(0.0), dt.type(ALPHA_MAX), dt.type(ALPHA_MIN)
     m = ids.shape[0]
     e_mean = np.zeros((m, 2), dt)
     e_conic = np.zeros((m, 3), dt)
@@ -168,8 +191,8 @@ def backward(means2d, conics, colors, opacities, background, offsets, ids, width
         for p in range(npx):
             x = tx * TILE + p % TILE
             y = ty * TILE + p // TILE
-            pu[p] = x + 0.5
-            pv[p] = y + 0.5
+            pu[p] = x + half
+            pv[p] = y + half
             if x < width and y < height:
                 T[p] = t_final[y, x]
                 tf[p] = t_final[y, x]
@@ -185,50 +208,54 @@ def backward(means2d, conics, colors, opacities, background, offsets, ids, width
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             op = opacities[g]
             cr, cg, cbl = colors[g, 0], colors[g, 1], colors[g, 2]
-            g_mx = 0.0
-            g_my = 0.0
-            g_a = 0.0
-            g_b = 0.0
-            g_c = 0.0
-            g_r = 0.0
-            g_g = 0.0
-            g_bl = 0.0
-            g_o = 0.0
-            for p in range(npx):
-                if e >= end[p]:
-                    continue
-                dx = mx - pu[p]
-                dy = my - pv[p]
-                sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                if sigma < 0.0:
-                    continue
-                gauss = np.exp(-sigma)
-                raw = op * gauss
-                alpha = min(ALPHA_MAX, raw)
-                if alpha < ALPHA_MIN:
-                    continue
-                ra = 1.0 / (1.0 - alpha)
-                Ti = T[p] * ra  # transmittance in front of this Gaussian
-                w = alpha * Ti
-                g_r += w * gC[p, 0]
-                g_g += w * gC[p, 1]
-                g_bl += w * gC[p, 2]
-                dC0 = Ti * cr - (S[p, 0] + tf[p] * background[0]) * ra
-                dC1 = Ti * cg - (S[p, 1] + tf[p] * background[1]) * ra
-                dC2 = Ti * cbl - (S[p, 2] + tf[p] * background[2]) * ra
-                v_al = gC[p, 0] * dC0 + gC[p, 1] * dC1 + gC[p, 2] * dC2 + gA[p] * tf[p] * ra
-                S[p, 0] += w * cr
-                S[p, 1] += w * cg
-                S[p, 2] += w * cbl
-                T[p] = Ti
-                if raw < ALPHA_MAX:
-                    g_o += v_al * gauss
-                    v_sig = -v_al * alpha
-                    g_mx += v_sig * (ca * dx + cb * dy)
-                    g_my += v_sig * (cb * dx + cc * dy)
-                    g_a += v_sig * 0.5 * dx * dx
-                    g_b += v_sig * dx * dy
-                    g_c += v_sig * 0.5 * dy * dy
+            g_mx = zero
+            g_my = zero
+            g_a = zero
+            g_b = zero
+            g_c = zero
+            g_r = zero
+            g_g = zero
+            g_bl = zero
+            g_o = zero
+            sig_max = np.log(op / a_min) if op > 0 else -one
+            x_lo, x_hi, y_lo, y_hi = _pixel_rect(mx, my, extents[g, 0], extents[g, 1], tx, ty)
+            for py in range(y_lo, y_hi):
+                for px in range(x_lo, x_hi):
+                    p = py * TILE + px
+                    if e >= end[p]:
+                        continue
+                    dx = mx - pu[p]
+                    dy = my - pv[p]
+                    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0 or sigma > sig_max:
+                        continue
+                    gauss = np.exp(-sigma)
+                    raw = op * gauss
+                    alpha = min(a_max, raw)
+                    if alpha < a_min:
+                        continue
+                    ra = one / (one - alpha)
+                    Ti = T[p] * ra  # transmittance in front of this Gaussian
+                    w = alpha * Ti
+                    g_r += w * gC[p, 0]
+                    g_g += w * gC[p, 1]
+                    g_bl += w * gC[p, 2]
+                    dC0 = Ti * cr - (S[p, 0] + tf[p] * background[0]) * ra
+                    dC1 = Ti * cg - (S[p, 1] + tf[p] * background[1]) * ra
+                    dC2 = Ti * cbl - (S[p, 2] + tf[p] * background[2]) * ra
+                    v_al = gC[p, 0] * dC0 + gC[p, 1] * dC1 + gC[p, 2] * dC2 + gA[p] * tf[p] * ra
+                    S[p, 0] += w * cr
+                    S[p, 1] += w * cg
+                    S[p, 2] += w * cbl
+                    T[p] = Ti
+                    if raw < a_max:
+                        g_o += v_al * gauss
+                        v_sig = -v_al * alpha
+                        g_mx += v_sig * (ca * dx + cb * dy)
+                        g_my += v_sig * (cb * dx + cc * dy)
+                        g_a += v_sig * half * dx * dx
+                        g_b += v_sig * dx * dy
+                        g_c += v_sig * half * dy * dy
             e_mean[e, 0] = g_mx
             e_mean[e, 1] = g_my
             e_conic[e, 0] = g_a

@@ -52,13 +52,12 @@ class TileBins:
 
     def __init__(self, means2d: torch.Tensor, extents: torch.Tensor, depths: torch.Tensor, width: int, height: int):
         self.width, self.height = width, height
+        self.extents = _np(extents)
         self.tiles_x = (width + raster_cpu.TILE - 1) // raster_cpu.TILE
         self.tiles_y = (height + raster_cpu.TILE - 1) // raster_cpu.TILE
         visible = (extents[:, 0] > 0).nonzero().squeeze(1)
         order = visible[torch.argsort(depths.detach()[visible])]
-        self.offsets, self.ids = raster_cpu.bin_tiles(
-            _np(means2d), _np(extents), _np(order), self.tiles_x, self.tiles_y
-        )
+        self.offsets, self.ids = raster_cpu.bin_tiles(_np(means2d), self.extents, _np(order), self.tiles_x, self.tiles_y)
 
     @property
     def intersections(self) -> int:
@@ -68,7 +67,7 @@ class TileBins:
 class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, background, bins: TileBins):
-        arrays = [_np(means2d), _np(conics), _np(colors), _np(opacities), _np(background)]
+        arrays = [_np(means2d), _np(conics), _np(colors), _np(opacities), bins.extents, _np(background)]
         image, t_final, last = raster_cpu.forward(*arrays, bins.offsets, bins.ids, bins.width, bins.height, bins.tiles_x)
         ctx.arrays, ctx.bins, ctx.t_final, ctx.last = arrays, bins, t_final, last
         ctx.dtype = means2d.dtype
@@ -125,7 +124,7 @@ def rasterization(
         background = torch.zeros(3, dtype=means.dtype, device=means.device)
     if backend == "gsplat":
         return _rasterization_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree, background, near)
-    means2d, conics, depths, extents = project_gaussians(means, quats, scales, viewmat, K, width, height, near)
+    means2d, conics, depths, extents = project_gaussians(means, quats, scales, viewmat, K, width, height, near, opacities)
     if sh_degree is not None:
         center = -viewmat[:3, :3].T @ viewmat[:3, 3]
         dirs = means.detach() - center

@@ -1,7 +1,7 @@
 """A dense pure-torch rasterizer: the specification the CPU kernels are tested against.
 
 Every pixel against every Gaussian (O(N * H * W) memory): for tiny scenes only. It makes
-the same decisions as the kernels (tile membership of the 3-sigma box, alpha cap and
+the same decisions as the kernels (the pixels of each Gaussian's box, alpha cap and
 cut-off, the transmittance stop) and autograd gives its exact gradients.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from .raster_cpu import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE
+from .raster_cpu import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 
 def composite_reference(means2d, conics, colors, opacities, background, extents, depths, width, height):
@@ -21,16 +21,8 @@ def composite_reference(means2d, conics, colors, opacities, background, extents,
     ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     pu = (xs.reshape(-1) + 0.5).to(m.dtype)
     pv = (ys.reshape(-1) + 0.5).to(m.dtype)
-    tile_x = xs.reshape(-1) // TILE
-    tile_y = ys.reshape(-1) // TILE
-    with torch.no_grad():
-        x0 = torch.floor((m[:, 0] - ext[:, 0]) / TILE).clamp_min(0)
-        x1 = torch.floor((m[:, 0] + ext[:, 0]) / TILE) + 1
-        y0 = torch.floor((m[:, 1] - ext[:, 1]) / TILE).clamp_min(0)
-        y1 = torch.floor((m[:, 1] + ext[:, 1]) / TILE) + 1
-        member = (
-            (tile_x[:, None] >= x0) & (tile_x[:, None] < x1) & (tile_y[:, None] >= y0) & (tile_y[:, None] < y1)
-        )  # (P, N)
+    with torch.no_grad():  # pixel centres inside each Gaussian's box
+        member = ((pu[:, None] - m[None, :, 0]).abs() <= ext[None, :, 0]) & ((pv[:, None] - m[None, :, 1]).abs() <= ext[None, :, 1])
     dx = m[None, :, 0] - pu[:, None]
     dy = m[None, :, 1] - pv[:, None]
     sigma = 0.5 * (con[None, :, 0] * dx * dx + con[None, :, 2] * dy * dy) + con[None, :, 1] * dx * dy
