@@ -197,7 +197,7 @@ class Trainer:
         s = self.step
         if s < c.densify_until:
             if s > c.densify_from and s % c.densify_every == 0:
-                self.densify_and_prune(prune_large=s > c.opacity_reset_every)
+                self.densify_and_prune(prune_large=0 < c.opacity_reset_every < s)
             if c.opacity_reset_every > 0 and s % c.opacity_reset_every == 0:
                 self.reset_opacity()
         t5 = time.perf_counter()

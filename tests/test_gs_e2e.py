@@ -1,0 +1,98 @@
+"""--method gs end to end on the small capture: training, the exported Inria .ply, the
+video and the evaluation with the same rasterizer, and resumption after kill -9."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ibr_cmd
+from pipeline.cli import build_config, run_pipeline
+
+GS = (
+    "gaussians.iterations=300",
+    "gaussians.densify_from=100",
+    "gaussians.densify_every=50",
+    "gaussians.densify_until=250",
+    "gaussians.sh_increase_every=100",
+    "gaussians.opacity_reset_every=0",
+)
+
+
+@pytest.fixture(scope="module")
+def gs_workdir(small_run, tmp_path_factory):
+    photos, wd, _ = small_run
+    wd2 = tmp_path_factory.mktemp("gs") / "w"
+    shutil.copytree(wd, wd2)
+    return photos, wd2
+
+
+@pytest.mark.slow
+def test_gs_trains_exports_renders_and_evaluates(gs_workdir):
+    from plyfile import PlyData
+
+    photos, wd = gs_workdir
+    cfg = build_config(None, GS + ("path.duration=2", "path.fps=10"), {("run", "method"): "gs"})
+    records, arts = run_pipeline(photos, wd, cfg, with_eval=True, show_progress=False)
+    stages = [r.stage for r in records]
+    assert "gaussians" in stages and "depth" not in stages, "gs needs no depth maps"
+    info = json.loads(arts["gaussians"].file("gaussians.json").read_text())
+    assert info["iterations"] == 300 and info["count"] > 1000
+    ply = PlyData.read(str(wd / "out" / "gaussians.ply"))["vertex"]
+    assert len(ply.data) == info["count"] and "f_rest_44" in ply.data.dtype.names
+    assert (wd / "out" / "flythrough.mp4").stat().st_size > 10_000
+    metrics = json.loads((wd / "out" / "metrics.json").read_text())
+    held = metrics["heldout"]["mean"]
+    assert held["psnr"] > 21.0, metrics["heldout"]
+
+
+@pytest.mark.slow
+def test_killed_training_resumes_from_its_checkpoint(gs_workdir, tmp_path):
+    photos, base = gs_workdir
+    args = [a for s in GS for a in ("--set", s)]
+    wd = tmp_path / "killed"
+    for stage in ("ingest", "sfm"):
+        shutil.copytree(base / "cache" / stage, wd / "cache" / stage)
+    env = dict(os.environ, IBR_CHECKPOINT_SECONDS="0.3")
+    proc = subprocess.Popen(
+        ibr_cmd("run", photos, "--workdir", wd, "--method", "gs", "--until", "gaussians", *args),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+    )
+    gdir = wd / "cache" / "gaussians"
+    deadline = time.time() + 300
+    ckpt_step = 0
+    while time.time() < deadline and proc.poll() is None:
+        ckpts = list(gdir.glob(".resume-*/checkpoint.npz")) if gdir.is_dir() else []
+        if ckpts:
+            try:
+                with np.load(ckpts[0]) as z:
+                    ckpt_step = int(z["step"])
+            except (OSError, ValueError, KeyError):
+                pass
+            if ckpt_step >= 60:
+                break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt_step >= 60, "training should have written a checkpoint before the kill"
+    assert not [d for d in gdir.iterdir() if not d.name.startswith(".")], "nothing published"
+    cfg = build_config(None, GS, {("run", "method"): "gs"})
+    _, arts = run_pipeline(photos, wd, cfg, until="gaussians", show_progress=False)
+    resumed = arts["gaussians"].data["resumed_from"]
+    assert 60 <= resumed < 300
+    assert not list(gdir.glob(".resume-*")), "the checkpoint folder goes once the artifact is published"
+    # The same key trained without interruption gives the same Gaussians.
+    _, ref = run_pipeline(photos, base, cfg, until="gaussians", show_progress=False)
+    assert ref["gaussians"].key == arts["gaussians"].key
+    from pipeline.gs.model import read_ply
+
+    a, _ = read_ply(arts["gaussians"].file("point_cloud.ply"))
+    b, _ = read_ply(ref["gaussians"].file("point_cloud.ply"))
+    assert a["means"].shape == b["means"].shape
+    for k in a:
+        np.testing.assert_allclose(a[k].numpy(), b[k].numpy(), atol=1e-5, err_msg=k)

@@ -1,0 +1,173 @@
+"""The Gaussian rasterizer: projection geometry, SH, and the CPU kernels' forward and
+backward against the dense pure-torch reference (float64, exact gradients by autograd)."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.camera import Camera, intrinsics, look_at
+from pipeline.gs.projection import DILATION, covariances, project_gaussians, quat_to_rotmat
+from pipeline.gs.rasterize import TileBins, composite_cpu, rasterization
+from pipeline.gs.reference import composite_reference
+from pipeline.gs.sh import eval_sh, num_sh_bases, rgb_to_sh
+
+F64 = torch.float64
+
+
+def scene(seed: int, n: int, opacity=(0.05, 0.95), dtype=F64):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=dtype) * 0.4 + torch.tensor([0.0, 0.0, 3.0], dtype=dtype)
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    scales = torch.rand(n, 3, generator=g, dtype=dtype) * 0.1 + 0.02
+    lo, hi = opacity
+    opac = torch.rand(n, generator=g, dtype=dtype) * (hi - lo) + lo
+    coeffs = torch.randn(n, 16, 3, generator=g, dtype=dtype) * 0.3
+    return means, quats, scales, opac, coeffs
+
+
+def view(width=40, height=30, dtype=F64):
+    K = torch.tensor([[40.0, 0, width / 2], [0, 40.0, height / 2], [0, 0, 1]], dtype=dtype)
+    return torch.eye(4, dtype=dtype), K, width, height
+
+
+def render_both(means, quats, scales, opac, colors, bg, viewmat, K, W, H):
+    out = {}
+    for name in ("cpu", "reference"):
+        m2, con, d, ext = project_gaussians(means, quats, scales, viewmat, K, W, H, 0.01, opac)
+        if name == "cpu":
+            out[name] = composite_cpu(m2, con, colors, opac, bg, TileBins(m2, ext, d, W, H))
+        else:
+            out[name] = composite_reference(m2, con, colors, opac, bg, ext, d, W, H)
+    return out
+
+
+@pytest.mark.parametrize("seed,opacity", [(0, (0.05, 0.95)), (1, (0.9, 1.0)), (2, (0.002, 0.05))])
+def test_cpu_backward_matches_autograd_through_the_reference(seed, opacity):
+    means, quats, scales, opac, coeffs = scene(seed, 60, opacity)
+    colors = torch.rand(60, 3, dtype=F64)
+    leaves = [t.requires_grad_() for t in (means, quats, scales, opac, colors)]
+    bg = torch.tensor([0.2, 0.3, 0.4], dtype=F64)
+    viewmat, K, W, H = view()
+    wi = torch.randn(H, W, 3, dtype=F64, generator=torch.Generator().manual_seed(9))
+    wa = torch.randn(H, W, dtype=F64, generator=torch.Generator().manual_seed(10))
+    out = render_both(means, quats, scales, opac, colors, bg, viewmat, K, W, H)
+    grads = {}
+    for name, (img, alpha) in out.items():
+        grads[name] = torch.autograd.grad((img * wi).sum() + (alpha * wa).sum(), leaves)
+    torch.testing.assert_close(out["cpu"][0], out["reference"][0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(out["cpu"][1], out["reference"][1], rtol=0, atol=1e-12)
+    for a, b, what in zip(grads["cpu"], grads["reference"], ("means", "quats", "scales", "opacities", "colors")):
+        assert b.abs().max() > 0, f"{what}: no gradient in this scene"
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12 * float(b.abs().max()), msg=what)
+
+
+def test_opaque_scene_stops_at_the_transmittance_floor():
+    means, quats, scales, opac, _ = scene(1, 60, (0.995, 1.0))
+    viewmat, K, W, H = view()
+    out = render_both(means, quats, scales, opac, torch.rand(60, 3, dtype=F64), torch.zeros(3, dtype=F64), viewmat, K, W, H)
+    t_final = 1 - out["cpu"][1]
+    assert t_final.min() < 1e-3, "the scene should be opaque somewhere"
+    assert t_final.min() >= 1e-4 * (1 - 1e-9), "compositing stops before T falls below 1e-4"
+    torch.testing.assert_close(out["cpu"][1], out["reference"][1], rtol=0, atol=1e-12)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 40))
+def test_float32_forward_matches_the_reference(seed, n):
+    means, quats, scales, opac, _ = scene(seed, n)
+    colors = torch.rand(n, 3, dtype=F64, generator=torch.Generator().manual_seed(seed))
+    viewmat, K, W, H = view(37, 29)  # partial tiles at the right and bottom edges
+    ref = render_both(means, quats, scales, opac, colors, torch.ones(3, dtype=F64), viewmat, K, W, H)["reference"]
+    f = [t.float() for t in (means, quats, scales, opac, colors)]
+    out = render_both(*f, torch.ones(3), viewmat.float(), K.float(), W, H)["cpu"]
+    assert torch.allclose(out[0].double(), ref[0], atol=2e-4)
+
+
+def test_full_rasterization_with_sh_degree_3_matches_reference_gradients():
+    means, quats, scales, opac, coeffs = scene(5, 30)
+    leaves = [t.requires_grad_() for t in (means, quats, scales, opac, coeffs)]
+    viewmat, K, W, H = view()
+    img, alpha, _ = rasterization(means, quats, scales, opac, coeffs, viewmat, K, W, H, sh_degree=3, backend="cpu")
+    g_cpu = torch.autograd.grad(img.square().sum(), leaves)
+    m2, con, d, ext = project_gaussians(means, quats, scales, viewmat, K, W, H, 0.01, opac)
+    dirs = means.detach() - 0
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    rgb = (eval_sh(3, coeffs, dirs) + 0.5).clamp_min(0)
+    ref, _ = composite_reference(m2, con, rgb, opac, torch.zeros(3, dtype=F64), ext, d, W, H)
+    g_ref = torch.autograd.grad(ref.square().sum(), leaves)
+    torch.testing.assert_close(img, ref, rtol=0, atol=1e-12)
+    for a, b in zip(g_cpu, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12 * float(b.abs().max()))
+
+
+# -- projection ---------------------------------------------------------------------
+
+
+@settings(max_examples=30, deadline=None)
+@given(q=st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: sum(v * v for v in q) > 1e-3))
+def test_quaternion_rotation_is_orthonormal(q):
+    R = quat_to_rotmat(torch.tensor([q], dtype=F64))[0]
+    torch.testing.assert_close(R @ R.T, torch.eye(3, dtype=F64), atol=1e-12, rtol=0)
+    assert torch.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_identity_quaternion_and_scales_give_diagonal_covariance():
+    cov = covariances(torch.tensor([[1.0, 0, 0, 0]], dtype=F64), torch.tensor([[0.1, 0.2, 0.3]], dtype=F64))[0]
+    torch.testing.assert_close(cov, torch.diag(torch.tensor([0.01, 0.04, 0.09], dtype=F64)))
+
+
+def test_projected_mean_and_covariance_agree_with_the_camera_and_sampling():
+    """The 2D mean is Camera.project of the 3D mean; the EWA covariance matches the
+    covariance of projected samples of a small Gaussian (plus the 0.3 px^2 dilation)."""
+    K = intrinsics(300.0, 310.0, 161.0, 119.0)
+    eye = np.array([0.3, -0.2, -2.0])
+    R = look_at(eye, np.zeros(3), np.array([0.0, -1.0, 0.0]))
+    cam = Camera(K, R, -R @ eye, 320, 240)
+    mean = np.array([[0.1, 0.05, 0.2]])
+    q = torch.tensor([[0.9, 0.2, -0.3, 0.1]], dtype=F64)
+    s = torch.tensor([[0.01, 0.004, 0.007]], dtype=F64)
+    m2, con, depth, ext = project_gaussians(
+        torch.tensor(mean), q, s, torch.tensor(cam.world_to_camera), torch.tensor(K), cam.width, cam.height
+    )
+    uv, z = cam.project(mean)
+    np.testing.assert_allclose(m2.numpy(), uv, atol=1e-9)
+    assert float(depth[0]) == pytest.approx(float(z[0]))
+    rng = np.random.default_rng(0)
+    cov3 = covariances(q, s)[0].numpy()
+    pts = rng.multivariate_normal(mean[0], cov3, size=200_000)
+    uv_s, _ = cam.project(pts)
+    cov2 = np.cov(uv_s.T) + DILATION * np.eye(2)
+    a, b, c = con[0].numpy()
+    np.testing.assert_allclose(np.linalg.inv([[a, b], [b, c]]), cov2, rtol=0.02)
+    assert abs(int(ext[0, 0]) - 3 * np.sqrt(cov2[0, 0])) < 1.5 and abs(int(ext[0, 1]) - 3 * np.sqrt(cov2[1, 1])) < 1.5
+
+
+def test_gaussians_behind_the_camera_or_off_screen_are_culled():
+    means = torch.tensor([[0.0, 0, -1.0], [0.0, 0, 2.0], [50.0, 0, 2.0]], dtype=F64)
+    quats = torch.tensor([[1.0, 0, 0, 0]] * 3, dtype=F64)
+    scales = torch.full((3, 3), 0.01, dtype=F64)
+    viewmat, K, W, H = view()
+    _, _, _, ext = project_gaussians(means, quats, scales, viewmat, K, W, H)
+    assert ext[0].tolist() == [0, 0] and ext[1, 0] > 0 and ext[2].tolist() == [0, 0]
+
+
+# -- spherical harmonics -----------------------------------------------------------
+
+
+def test_sh_dc_roundtrip_and_higher_bands_vanish_when_zero():
+    rgb = torch.rand(10, 3, dtype=F64)
+    coeffs = torch.zeros(10, num_sh_bases(3), 3, dtype=F64)
+    coeffs[:, 0] = rgb_to_sh(rgb)
+    dirs = torch.nn.functional.normalize(torch.randn(10, 3, dtype=F64), dim=-1)
+    for degree in range(4):
+        torch.testing.assert_close(eval_sh(degree, coeffs, dirs) + 0.5, rgb)
+
+
+def test_sh_band_one_is_linear_in_the_direction():
+    coeffs = torch.zeros(1, 4, 3, dtype=F64)
+    coeffs[0, 3, 0] = 1.0  # the x band: -C1 * x
+    d = torch.tensor([[1.0, 0, 0]], dtype=F64)
+    assert float(eval_sh(1, coeffs, d)[0, 0]) == pytest.approx(-0.4886025119029199)
+    assert float(eval_sh(1, coeffs, -d)[0, 0]) == pytest.approx(0.4886025119029199)
