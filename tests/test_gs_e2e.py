@@ -47,8 +47,7 @@ def test_gs_trains_exports_renders_and_evaluates(gs_workdir):
     assert len(ply.data) == info["count"] and "f_rest_44" in ply.data.dtype.names
     assert (wd / "out" / "flythrough.mp4").stat().st_size > 10_000
     metrics = json.loads((wd / "out" / "metrics.json").read_text())
-    held = metrics["heldout"]["mean"]
-    assert held["psnr"] > 21.0, metrics["heldout"]
+    assert metrics["heldout"]["psnr"] > 23.0, metrics["heldout"]  # 25.4 dB measured; planar gets about 22
 
 
 @pytest.mark.slow

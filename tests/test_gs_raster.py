@@ -171,3 +171,18 @@ def test_sh_band_one_is_linear_in_the_direction():
     d = torch.tensor([[1.0, 0, 0]], dtype=F64)
     assert float(eval_sh(1, coeffs, d)[0, 0]) == pytest.approx(-0.4886025119029199)
     assert float(eval_sh(1, coeffs, -d)[0, 0]) == pytest.approx(0.4886025119029199)
+
+
+def test_ssim_backward_matches_autograd():
+    from pipeline.gs.losses import ssim, ssim_autograd
+
+    g = torch.Generator().manual_seed(3)
+    ref = torch.rand(23, 31, 3, dtype=F64, generator=g)
+    img = (ref + 0.2 * torch.randn(23, 31, 3, dtype=F64, generator=g)).clamp(0, 1).requires_grad_()
+    a = ssim(img, ref)
+    b = ssim_autograd(img, ref)
+    assert float(a.detach()) == pytest.approx(float(b.detach()), abs=1e-12)
+    ga = torch.autograd.grad(a, img)[0]
+    gb = torch.autograd.grad(b, img)[0]
+    torch.testing.assert_close(ga, gb, rtol=1e-9, atol=1e-12)
+    assert float(ssim(ref, ref)) == pytest.approx(1.0, abs=1e-9)

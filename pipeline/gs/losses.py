@@ -26,16 +26,57 @@ def _blur(x: torch.Tensor) -> torch.Tensor:
     return F.conv2d(x, k.view(1, 1, -1, 1).expand(c, 1, WINDOW, 1), padding=(WINDOW // 2, 0), groups=c)
 
 
-def ssim(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """Mean SSIM of two (H, W, 3) images in [0, 1] (C1 = 0.01^2, C2 = 0.03^2)."""
+C1 = 0.01**2
+C2 = 0.03**2
+
+
+def ssim_autograd(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two (H, W, 3) images in [0, 1], differentiated by autograd (the
+    reference for `ssim`)."""
     x = img.permute(2, 0, 1)[None]
     y = ref.permute(2, 0, 1)[None]
     stats = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1))
     mx, my, exx, eyy, exy = stats.split(3, dim=1)
     vx, vy, cxy = exx - mx * mx, eyy - my * my, exy - mx * my
-    c1, c2 = 0.01**2, 0.03**2
-    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    s = ((2 * mx * my + C1) * (2 * cxy + C2)) / ((mx * mx + my * my + C1) * (vx + vy + C2))
     return s.mean()
+
+
+class _SSIM(torch.autograd.Function):
+    """SSIM with a hand-written backward: one blur of 15 maps forward, one of 9 backward
+    (autograd would blur the 15 maps' gradients and keep every intermediate)."""
+
+    @staticmethod
+    def forward(ctx, img, ref):
+        x = img.permute(2, 0, 1)[None]
+        y = ref.permute(2, 0, 1)[None]
+        mx, my, exx, eyy, exy = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1)).split(3, dim=1)
+        A = 2 * mx * my + C1
+        B = 2 * (exy - mx * my) + C2
+        C = mx * mx + my * my + C1
+        D = (exx - mx * mx) + (eyy - my * my) + C2
+        CD = C * D
+        S = A * B / CD
+        ctx.save_for_backward(x, y, mx, my, A, B, C, D, S)
+        return S.mean()
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y, mx, my, A, B, C, D, S = ctx.saved_tensors
+        g = grad / S.numel()
+        CD = C * D
+        d_mx = (2 * my * (B - A)) / CD - 2 * mx * S / C + 2 * mx * S / D
+        d_exx = -S / D
+        d_exy = 2 * A / CD
+        bm, be, bxy = _blur(torch.cat([d_mx, d_exx, d_exy], dim=1) * g).split(3, dim=1)
+        dx = bm + 2 * x * be + y * bxy
+        return dx[0].permute(1, 2, 0), None
+
+
+def ssim(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two (H, W, 3) images in [0, 1] (11x11 Gaussian window, sigma 1.5, zero
+    padding, C1 = 0.01^2, C2 = 0.03^2); differentiable in `img` only."""
+    return _SSIM.apply(img, ref)
 
 
 def training_loss(img: torch.Tensor, ref: torch.Tensor, lambda_dssim: float) -> torch.Tensor:

@@ -10,6 +10,7 @@ goes to ``gsplat.rasterization`` instead, with the same conventions.
 
 from __future__ import annotations
 
+import time
 from functools import lru_cache
 
 import numpy as np
@@ -20,6 +21,10 @@ from .projection import project_gaussians
 from .sh import eval_sh
 
 BACKENDS = ("auto", "cpu", "gsplat")
+
+# Seconds spent in each phase of the CPU backend since the process started (for the
+# training report and the benchmarks); a caller may reset it.
+PHASE_SECONDS = {"projection": 0.0, "binning": 0.0, "forward": 0.0, "backward": 0.0}
 
 
 @lru_cache(maxsize=1)
@@ -67,14 +72,17 @@ class TileBins:
 class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, background, bins: TileBins):
+        t0 = time.perf_counter()
         arrays = [_np(means2d), _np(conics), _np(colors), _np(opacities), bins.extents, _np(background)]
         image, t_final, last = raster_cpu.forward(*arrays, bins.offsets, bins.ids, bins.width, bins.height, bins.tiles_x)
+        PHASE_SECONDS["forward"] += time.perf_counter() - t0
         ctx.arrays, ctx.bins, ctx.t_final, ctx.last = arrays, bins, t_final, last
         ctx.dtype = means2d.dtype
         return torch.from_numpy(image), torch.from_numpy(1.0 - t_final)
 
     @staticmethod
     def backward(ctx, v_image, v_alpha):
+        t0 = time.perf_counter()
         bins = ctx.bins
         dt = ctx.arrays[0].dtype
         v_img = np.ascontiguousarray(v_image.detach().numpy().astype(dt, copy=False)) if v_image is not None else np.zeros((bins.height, bins.width, 3), dt)
@@ -82,6 +90,7 @@ class _CompositeCPU(torch.autograd.Function):
         g_means, g_conics, g_colors, g_opac = raster_cpu.backward(
             *ctx.arrays, bins.offsets, bins.ids, bins.width, bins.height, bins.tiles_x, ctx.t_final, ctx.last, v_img, v_a
         )
+        PHASE_SECONDS["backward"] += time.perf_counter() - t0
         return torch.from_numpy(g_means), torch.from_numpy(g_conics), torch.from_numpy(g_colors), torch.from_numpy(g_opac), None, None
 
 
@@ -124,6 +133,7 @@ def rasterization(
         background = torch.zeros(3, dtype=means.dtype, device=means.device)
     if backend == "gsplat":
         return _rasterization_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree, background, near)
+    t0 = time.perf_counter()
     means2d, conics, depths, extents = project_gaussians(means, quats, scales, viewmat, K, width, height, near, opacities)
     if sh_degree is not None:
         center = -viewmat[:3, :3].T @ viewmat[:3, 3]
@@ -132,7 +142,10 @@ def rasterization(
         rgb = (eval_sh(sh_degree, colors, dirs) + 0.5).clamp_min(0.0)
     else:
         rgb = colors
+    t1 = time.perf_counter()
     bins = TileBins(means2d, extents, depths, width, height)
+    PHASE_SECONDS["projection"] += t1 - t0
+    PHASE_SECONDS["binning"] += time.perf_counter() - t1
     image, alpha = composite_cpu(means2d, conics, rgb, opacities, background, bins)
     return image, alpha, {"means2d": means2d, "extents": extents, "depths": depths, "bins": bins}
 
