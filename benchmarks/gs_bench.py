@@ -2,7 +2,7 @@
 render speed.
 
     python benchmarks/gs_bench.py speed   [--counts 1500,12000,100000]
-    python benchmarks/gs_bench.py quality [--presets fast,default,quality] [--beer]
+    python benchmarks/gs_bench.py quality [--presets fast,default,quality] [--captures sample,beer]
     python benchmarks/gs_bench.py render  WORKDIR
 
 speed: a 24-view 480x360 synthetic capture (sample_data_gen, seed 0) through sfm; the SfM
@@ -11,7 +11,7 @@ iterations without densification to let opacities and scales settle, then 30 tim
 iterations, split into projection (+SH), binning, rasterizer forward, loss, rasterizer
 backward, the rest of the backward pass (loss and projection, by autograd) and the
 optimizer. quality: `ibr run --config PRESET --eval` on the 32-view sample capture (and
-../shared/data/beer with --beer) in a fresh workdir each; wall time, Gaussian count,
+../shared/data/beer with --captures sample,beer) in a fresh workdir each; wall time, Gaussian count,
 PSNR/SSIM and the peak resident memory of the run. render: frames per second of the
 trained Gaussians of WORKDIR at 640x360.
 """
@@ -82,7 +82,7 @@ def speed(counts: list[int], iterations: int = 30, warmup: int = 50) -> dict:
         radius = json.loads(arts["sfm"].file("scene.json").read_text())["radius"]
         rng = np.random.default_rng(0)
         for n in counts:
-            p = GaussiansParams(iterations=10**6, densify_from=10**6, opacity_reset_every=0, sh_increase_every=1)
+            p = GaussiansParams(iterations=10**6, densify_from=10**6, opacity_reset_every=0, sh_increase_every=1, coarse_levels=0)
             pts, cols = _points_at_count(xyz, rgb, n, rng)
             tr = Trainer(train_config(p), init_from_points(pts, cols, 3), cams, images, 1.1 * radius, BACKGROUND)
             for _ in range(warmup):
@@ -112,17 +112,20 @@ def speed(counts: list[int], iterations: int = 30, warmup: int = 50) -> dict:
     return out
 
 
-def quality(presets: list[str], beer: bool) -> dict:
+def quality(presets: list[str], names: list[str]) -> dict:
     out = {"machine": machine(), "runs": []}
     captures = []
     with tempfile.TemporaryDirectory() as tmp:
-        sample = Path(tmp) / "sample"
-        subprocess.run([sys.executable, "-m", "pipeline.cli", "sample", str(sample)], check=True, capture_output=True)
-        captures.append(("sample", sample))
-        if beer:
-            b = ROOT.parent / "shared" / "data" / "beer"
-            if b.is_dir():
-                captures.append(("beer", b))
+        if "sample" in names:
+            sample = Path(tmp) / "sample"
+            subprocess.run([sys.executable, "-m", "pipeline.cli", "sample", str(sample)], check=True, capture_output=True)
+            captures.append(("sample", sample))
+        for name in names:
+            if name != "sample":
+                b = ROOT.parent / "shared" / "data" / name
+                if not b.is_dir():
+                    raise SystemExit(f"{b} is absent")
+                captures.append((name, b))
         for name, photos in captures:
             for preset in presets:
                 wd = Path(tmp) / f"w-{name}-{preset}"
@@ -202,7 +205,7 @@ def main() -> None:
     s.add_argument("--counts", default="1500,12000,100000")
     q = sub.add_parser("quality")
     q.add_argument("--presets", default="fast,default,quality")
-    q.add_argument("--beer", action="store_true")
+    q.add_argument("--captures", default="sample", help="sample and/or names under ../shared/data, comma-separated")
     r = sub.add_parser("render")
     r.add_argument("workdir", type=Path)
     a = ap.parse_args()
@@ -210,7 +213,7 @@ def main() -> None:
     if a.cmd == "speed":
         res = speed([int(c) for c in a.counts.split(",")])
     elif a.cmd == "quality":
-        res = quality(a.presets.split(","), a.beer)
+        res = quality(a.presets.split(","), a.captures.split(","))
     else:
         res = render_speed(a.workdir)
     res["command"] = " ".join(["python", "benchmarks/gs_bench.py", *sys.argv[1:]])

@@ -29,7 +29,7 @@ class RenderResult:
 
 # Bump a proxy's renderer version when its images change: it is part of the keys of the
 # video and evaluate stages, which render with it.
-RENDERER_VERSIONS = {"planar": "2", "mesh": "4", "gaussians": "1"}
+RENDERER_VERSIONS = {"planar": "2", "mesh": "4", "ldi": "1", "gaussians": "1"}
 
 
 def renderer_fingerprint(source, params, proxy: str | None) -> dict:
@@ -57,6 +57,10 @@ def load_proxy(method: str, inputs: dict):
         from .mesh import MeshProxy
 
         return MeshProxy.load(inputs["mesh"], inputs["sfm"], inputs["split"])
+    if method == "ldi":
+        from .ldi import LdiProxy
+
+        return LdiProxy.load(inputs["ldi"], inputs["sfm"])
     if method == "gaussians":
         from .gaussians import GaussianProxy
 

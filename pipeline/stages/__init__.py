@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from ..dag import Stage
-from . import depth, evaluate, gaussians, ingest, mesh, path, planar, sfm, split, video
+from . import depth, evaluate, gaussians, ingest, ldi, mesh, path, planar, sfm, split, video
 
 STAGES: dict[str, Stage] = {
-    s.name: s for s in (ingest.STAGE, sfm.STAGE, split.STAGE, depth.STAGE, planar.STAGE, mesh.STAGE, gaussians.STAGE, path.STAGE, video.STAGE, evaluate.STAGE)
+    s.name: s for s in (ingest.STAGE, sfm.STAGE, split.STAGE, depth.STAGE, planar.STAGE, mesh.STAGE, ldi.STAGE, gaussians.STAGE, path.STAGE, video.STAGE, evaluate.STAGE)
 }
 
 # Each method's proxy stage. A method whose stage is missing from STAGES is not built yet.

@@ -1,0 +1,155 @@
+"""Rendering layered depth images by forward splatting (Shade et al. 1998).
+
+For a novel camera, the one or two reference LDIs nearest it (pipeline.render.view_costs)
+are warped: every layer sample is unprojected from its reference pixel and projected into
+the novel camera, then splatted as a square whose side is the sample's footprint (the
+reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
+z-buffer, so the nearest surface wins and no cracks open. The references are blended by
+proximity where they see the same surface (depths within DEPTH_AGREE), and the nearer
+surface wins where they disagree. Small holes left over are filled from the farthest
+(background) valid neighbour, repeatedly, never from the foreground; what stays empty
+gets the background colour and alpha 0.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from numba import njit
+
+from ..camera import Camera
+from . import BACKGROUND, RenderResult, view_costs
+
+DEPTH_AGREE = 0.03  # relative depth within which two references show the same surface
+FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
+
+
+@njit(cache=True)
+def splat(u, v, z, size, color, layer, width, height):
+    """Z-buffered square splats. u, v (N,) pixel coordinates, z (N,) depth, size (N,)
+    side in pixels, color (N, 3), layer (N,) int. Returns depth (H, W) (inf = empty),
+    rgb (H, W, 3), layer index (H, W) (-1 = empty)."""
+    zbuf = np.full((height, width), np.inf, np.float32)
+    rgb = np.zeros((height, width, 3), np.float32)
+    lay = np.full((height, width), -1, np.int32)
+    for k in range(u.shape[0]):
+        if not z[k] > 0:
+            continue
+        h = 0.5 * size[k]
+        x0 = max(0, int(np.floor(u[k] - h)))
+        x1 = min(width, int(np.floor(u[k] + h)) + 1)
+        y0 = max(0, int(np.floor(v[k] - h)))
+        y1 = min(height, int(np.floor(v[k] + h)) + 1)
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                if z[k] < zbuf[y, x]:
+                    zbuf[y, x] = z[k]
+                    rgb[y, x, 0] = color[k, 0]
+                    rgb[y, x, 1] = color[k, 1]
+                    rgb[y, x, 2] = color[k, 2]
+                    lay[y, x] = layer[k]
+    return zbuf, rgb, lay
+
+
+@njit(cache=True)
+def fill_holes(zbuf, rgb, passes):
+    """Fill empty pixels (zbuf = inf) from their farthest valid 8-neighbour, `passes` times."""
+    h, w = zbuf.shape
+    for _ in range(passes):
+        nz = zbuf.copy()
+        nrgb = rgb.copy()
+        changed = 0
+        for y in range(h):
+            for x in range(w):
+                if np.isfinite(zbuf[y, x]):
+                    continue
+                best = -1.0
+                by, bx = -1, -1
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        yy, xx = y + dy, x + dx
+                        if 0 <= yy < h and 0 <= xx < w and np.isfinite(zbuf[yy, xx]) and zbuf[yy, xx] > best:
+                            best = zbuf[yy, xx]
+                            by, bx = yy, xx
+                if by >= 0:
+                    nz[y, x] = best
+                    nrgb[y, x] = rgb[by, bx]
+                    changed += 1
+        zbuf[:] = nz
+        rgb[:] = nrgb
+        if changed == 0:
+            break
+    return zbuf, rgb
+
+
+class LayeredDepthImage:
+    """One reference LDI: its camera and flat layer arrays (see pipeline.stages.ldi)."""
+
+    def __init__(self, camera: Camera, offsets, depth, color, max_layers: int | None = None):
+        self.camera = camera
+        counts = np.diff(offsets)
+        pixel = np.repeat(np.arange(len(counts)), counts)
+        index = np.arange(len(depth)) - offsets[pixel]  # layer index within its pixel
+        keep = index < max_layers if max_layers else np.ones(len(depth), bool)
+        y, x = np.divmod(pixel[keep], camera.width)
+        uv = np.stack([x + 0.5, y + 0.5], axis=1)
+        self.points = camera.unproject(uv, depth[keep].astype(np.float64))
+        self.depth = depth[keep].astype(np.float64)
+        self.color = color[keep].astype(np.float32) / 255.0
+        self.layer = index[keep].astype(np.int32)
+        self.nbytes = int(offsets.nbytes + depth.nbytes + color.nbytes)
+
+    def warp(self, target: Camera):
+        uv, z = target.project(self.points)
+        f_ratio = np.sqrt(abs(np.linalg.det(target.K[:2, :2]) / np.linalg.det(self.camera.K[:2, :2])))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            size = np.maximum(1.0, f_ratio * self.depth / z) * 1.05
+        size = np.where(z > 0, np.minimum(size, 16.0), 0.0)
+        return splat(uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32), z.astype(np.float32),
+                     size.astype(np.float32), self.color, self.layer, target.width, target.height)
+
+
+class LdiProxy:
+    def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = 2):
+        self.ldis = ldis
+        self.radius = radius
+        self.blend = blend
+        self.last_layer: np.ndarray | None = None  # (H, W) layer index shown by the last render
+
+    @classmethod
+    def load(cls, ldi_artifact, sfm_artifact) -> "LdiProxy":
+        info = json.loads(ldi_artifact.file("ldi.json").read_text())
+        layers = ldi_artifact.meta.get("params", {}).get("layers")
+        ldis = []
+        for i, ref in enumerate(info["references"]):
+            with np.load(ldi_artifact.file(f"ldi_{i}.npz")) as z:
+                ldis.append(LayeredDepthImage(Camera.from_json(ref["camera"]), z["offsets"], z["depth"], z["color"], layers))
+        radius = json.loads(sfm_artifact.file("scene.json").read_text())["radius"]
+        return cls(ldis, radius)
+
+    def render(self, camera: Camera) -> RenderResult:
+        costs = view_costs([l.camera for l in self.ldis], camera, self.radius)
+        order = np.argsort(costs)[: self.blend]
+        warps = [self.ldis[i].warp(camera) for i in order]
+        w = 1.0 / np.maximum(costs[order], 1e-6)
+        zbuf, rgb, lay = warps[0]
+        zbuf, rgb, lay = zbuf.copy(), rgb.copy(), lay.copy()
+        if len(warps) > 1:
+            z2, rgb2, lay2 = warps[1]
+            f1, f2 = np.isfinite(zbuf), np.isfinite(z2)
+            both = f1 & f2
+            with np.errstate(invalid="ignore"):
+                same = both & (np.abs(zbuf - z2) <= DEPTH_AGREE * np.minimum(zbuf, z2))
+            a = w[0] / (w[0] + w[1])
+            rgb[same] = a * rgb[same] + (1 - a) * rgb2[same]
+            take2 = (f2 & ~f1) | (both & ~same & (z2 < zbuf))
+            rgb[take2], zbuf[take2], lay[take2] = rgb2[take2], z2[take2], lay2[take2]
+            lay[same] = np.minimum(lay[same], lay2[same])
+        covered = np.isfinite(zbuf)
+        self.last_layer = np.where(covered, lay, -1)
+        zbuf, rgb = fill_holes(zbuf, rgb, FILL_PASSES)
+        filled = np.isfinite(zbuf)
+        rgb[~filled] = BACKGROUND
+        depth = np.where(filled, zbuf, 0.0).astype(np.float32)
+        return RenderResult(rgb.astype(np.float32), filled.astype(np.float32), depth)

@@ -1,0 +1,200 @@
+"""ldi: layered depth images (Shade et al. 1998) built from the filtered depth maps.
+
+A few reference cameras are chosen among the training views, spread over the capture
+(farthest-point sampling of their centres). Every training view's depth map is
+unprojected with its colours and projected into each reference; per reference pixel the
+samples are sorted by depth and merged into layers: a sample within `depth_tolerance`
+(relative) of the current layer's front joins it (colour and depth averaged, weighted by
+the cosine between the sample's and the reference's viewing rays), a farther one starts
+the next layer. A pixel keeps its `layers` front-most layers with at least `min_support`
+samples. `layers = 1` keeps only the front surface: plain depth-image warping (Chen &
+Williams 1993) with every view's colour merged in.
+
+Output per reference r: `ldi_<r>.npz` with offsets (H*W + 1,) int64 (pixel p's layers are
+entries offsets[p]:offsets[p+1], front to back), depth (M,) float32 z in scene units,
+color (M, 3) uint8, support (M,) float32 (summed weights); `ldi.json`: the reference
+cameras, sizes and layer statistics.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ..camera import Camera
+from ..dag import Stage, StageContext
+from ..errors import InputError
+from ..imaging import read_rgb_float
+from .depth import load_depths
+from .split import read_split
+
+
+@dataclass(frozen=True)
+class LdiParams:
+    """references: number of reference LDIs. layers: layers kept per pixel (1 = depth-image
+    warping). depth_tolerance: relative depth gap that separates two surfaces.
+    min_support: samples (cosine-weighted) a layer needs to be kept."""
+
+    references: int = 4
+    layers: int = 4
+    depth_tolerance: float = 0.02
+    min_support: float = 1.0
+
+    def __post_init__(self):
+        if self.references < 1:
+            raise ValueError("ldi.references must be >= 1")
+        if self.layers < 1:
+            raise ValueError("ldi.layers must be >= 1")
+        if not 0 < self.depth_tolerance < 1:
+            raise ValueError("ldi.depth_tolerance must be in (0, 1)")
+
+
+def choose_references(cams: list[Camera], k: int) -> list[int]:
+    """Indices of k cameras spread over the capture: farthest-point sampling of the
+    centres, starting from the camera nearest their centroid."""
+    c = np.array([cam.center for cam in cams])
+    k = min(k, len(cams))
+    chosen = [int(np.argmin(np.linalg.norm(c - c.mean(axis=0), axis=1)))]
+    d = np.linalg.norm(c - c[chosen[0]], axis=1)
+    while len(chosen) < k:
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(c - c[i], axis=1))
+    return sorted(chosen)
+
+
+@njit(cache=True)
+def merge_layers(pix, z, color, weight, n_pixels, tol, max_layers, min_support):
+    """Samples sorted by (pixel, z) -> layers. pix (N,) int64, z (N,), color (N, 3),
+    weight (N,). Returns offsets (n_pixels + 1,), depth (M,), color (M, 3), support (M,)."""
+    n = pix.shape[0]
+    out_d = np.empty(n, np.float32)
+    out_c = np.empty((n, 3), np.float32)
+    out_w = np.empty(n, np.float32)
+    counts = np.zeros(n_pixels + 1, np.int64)
+    m = 0
+    i = 0
+    while i < n:
+        p = pix[i]
+        j = i
+        kept = 0
+        while j < n and pix[j] == p:
+            # one layer: samples within tol of its front sample
+            front = z[j]
+            sw = 0.0
+            sz = 0.0
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            while j < n and pix[j] == p and z[j] <= front * (1.0 + tol):
+                w = weight[j]
+                sw += w
+                sz += w * z[j]
+                s0 += w * color[j, 0]
+                s1 += w * color[j, 1]
+                s2 += w * color[j, 2]
+                j += 1
+            if kept < max_layers and sw >= min_support and sw > 0:
+                out_d[m] = sz / sw
+                out_c[m, 0] = s0 / sw
+                out_c[m, 1] = s1 / sw
+                out_c[m, 2] = s2 / sw
+                out_w[m] = sw
+                m += 1
+                kept += 1
+        counts[p + 1] = kept
+        i = j
+    return np.cumsum(counts), out_d[:m], out_c[:m], out_w[:m]
+
+
+def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
+    """One LDI for `ref` from views = [(camera, depth (H, W), rgb float (H, W, 3))]."""
+    pix_all, z_all, c_all, w_all = [], [], [], []
+    for cam, depth, rgb in views:
+        ok = depth > 0
+        if not ok.any():
+            continue
+        i, j = np.nonzero(ok)
+        uv = np.stack([j + 0.5, i + 0.5], axis=1)
+        pts = cam.unproject(uv, depth[ok].astype(np.float64))
+        uvr, zr = ref.project(pts)
+        inside = (zr > 0) & (uvr[:, 0] >= 0) & (uvr[:, 0] < ref.width) & (uvr[:, 1] >= 0) & (uvr[:, 1] < ref.height)
+        if not inside.any():
+            continue
+        pts, uvr, zr = pts[inside], uvr[inside], zr[inside]
+        d_src = pts - cam.center
+        d_ref = pts - ref.center
+        cos = np.sum(d_src * d_ref, axis=1) / (np.linalg.norm(d_src, axis=1) * np.linalg.norm(d_ref, axis=1) + 1e-12)
+        px = np.floor(uvr).astype(np.int64)
+        pix_all.append(px[:, 1] * ref.width + px[:, 0])
+        z_all.append(zr)
+        c_all.append(rgb[i[inside], j[inside]])
+        w_all.append(np.clip(cos, 0.05, 1.0))
+    if not pix_all:
+        return None
+    pix, z = np.concatenate(pix_all), np.concatenate(z_all)
+    order = np.lexsort((z, pix))
+    return merge_layers(
+        pix[order], z[order], np.concatenate(c_all)[order], np.concatenate(w_all)[order],
+        ref.width * ref.height, p.depth_tolerance, p.layers, p.min_support,
+    )
+
+
+def run(ctx: StageContext) -> dict:
+    p: LdiParams = ctx.params
+    depth_cams, depths = load_depths(ctx.inputs["depth"])
+    train = set(read_split(ctx.inputs["split"])["train"])
+    names = sorted(n for n in depths if n in train)
+    if not names:
+        raise InputError("ldi: the depth stage produced no depth maps for the training views")
+    sfm = ctx.inputs["sfm"]
+    views = []
+    for n in names:
+        cam = depth_cams[n]
+        rgb = read_rgb_float(sfm.file("images/" + n))
+        if rgb.shape[:2] != (cam.height, cam.width):
+            import cv2
+
+            rgb = cv2.resize(rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        views.append((cam, depths[n], rgb))
+    cams = [v[0] for v in views]
+    refs = choose_references(cams, p.references)
+    info = {"references": []}
+    for r in ctx.progress.track(refs, "building layered depth images"):
+        ref = cams[r]
+        res = build_ldi(ref, views, p)
+        if res is None:
+            ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
+            continue
+        offsets, depth, color, support = res
+        np.savez_compressed(
+            ctx.out / f"ldi_{len(info['references'])}.npz",
+            offsets=offsets, depth=depth.astype(np.float32),
+            color=np.clip(np.round(color * 255), 0, 255).astype(np.uint8), support=support.astype(np.float32),
+        )
+        per_pixel = np.diff(offsets)
+        info["references"].append({
+            "name": ref.name, "camera": ref.to_json(), "samples": int(len(depth)),
+            "covered": float(np.mean(per_pixel > 0)), "layered": float(np.mean(per_pixel > 1)),
+            "bytes": int(offsets.nbytes + len(depth) * (4 + 3 + 4)),
+        })
+    if not info["references"]:
+        raise InputError("ldi: no reference LDI could be built (the depth maps project into none of them)")
+    (ctx.out / "ldi.json").write_text(json.dumps(info, indent=1))
+    cov = np.mean([r["covered"] for r in info["references"]])
+    lay = np.mean([r["layered"] for r in info["references"]])
+    ctx.info(f"{len(info['references'])} reference LDIs: {cov:.0%} of pixels covered, {lay:.0%} with more than one layer")
+    return {"references": len(info["references"]), "covered": cov, "layered": lay}
+
+
+STAGE = Stage(
+    name="ldi",
+    version="1",
+    params=LdiParams,
+    needs=("depth", "sfm", "split"),
+    run=run,
+    summary="layered depth images in a few reference cameras from the filtered depth maps",
+)
