@@ -12,7 +12,7 @@ iterations, split into projection (+SH), binning, rasterizer forward, loss, rast
 backward, the rest of the backward pass (loss and projection, by autograd) and the
 optimizer. quality: `ibr run --config PRESET --eval` on the 32-view sample capture (and
 ../shared/data/beer with --captures sample,beer) in a fresh workdir each; wall time, Gaussian count,
-PSNR/SSIM and the peak resident memory of the run. render: frames per second of the
+PSNR/SSIM and the peak resident memory of the run (/usr/bin/time). render: frames per second of the
 trained Gaussians of WORKDIR at 640x360.
 """
 
@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -130,16 +129,14 @@ def quality(presets: list[str], names: list[str]) -> dict:
             for preset in presets:
                 wd = Path(tmp) / f"w-{name}-{preset}"
                 t0 = time.perf_counter()
-                before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-                res = subprocess.run(
-                    [sys.executable, "-m", "pipeline.cli", "run", str(photos), "--workdir", str(wd), "--config", preset, "--method", "gs", "--eval"],
-                    capture_output=True, text=True,
-                )
+                # /usr/bin/time -f %M: the run's own peak resident set size in KiB
+                cmd = [sys.executable, "-m", "pipeline.cli", "run", str(photos), "--workdir", str(wd), "--config", preset, "--method", "gs", "--eval"]
+                res = subprocess.run(["/usr/bin/time", "-f", "PEAK_KB %M", *cmd], capture_output=True, text=True)
                 wall = time.perf_counter() - t0
-                peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
                 if res.returncode != 0:
                     print(res.stdout[-2000:], res.stderr[-2000:])
                     raise SystemExit(f"{name}/{preset} failed")
+                peak = int(res.stderr.rsplit("PEAK_KB", 1)[1].split()[0])
                 metrics = json.loads((wd / "out" / "metrics.json").read_text())
                 run = json.loads((wd / "out" / "run.json").read_text())
                 g = next(s for s in run["stages"] if s["stage"] == "gaussians")
@@ -152,7 +149,7 @@ def quality(presets: list[str], names: list[str]) -> dict:
                     "seconds_per_iteration": info["seconds_per_iteration"],
                     "iterations": info["iterations"],
                     "gaussians": info["count"],
-                    "peak_rss_mb": round(max(peak, before) / 1024, 1) if peak > before else None,
+                    "peak_rss_mb": round(peak / 1024, 1),
                     "heldout": {k: metrics["heldout"][k] for k in ("psnr", "ssim", "count")},
                     "novel": {k: metrics["novel"][k] for k in ("psnr", "ssim", "count")} if metrics.get("novel") else None,
                     "stage_seconds": {s["stage"]: s["seconds"] for s in run["stages"]},

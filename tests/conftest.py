@@ -32,6 +32,23 @@ def small_run(small_capture, tmp_path_factory):
     return small_capture, wd, records
 
 
+SMALL_DEPTH = ("depth.scale=0.5", "depth.num_depths=48")
+
+
+@pytest.fixture(scope="session")
+def small_depth_run(small_run, tmp_path_factory):
+    """The small run with depth maps (at half resolution, SMALL_DEPTH): (photos, workdir)."""
+    import shutil
+
+    from pipeline.cli import build_config, run_pipeline
+
+    photos, wd, _ = small_run
+    wd2 = tmp_path_factory.mktemp("small_depth") / "w"
+    shutil.copytree(wd, wd2)
+    run_pipeline(photos, wd2, build_config(None, SMALL_DEPTH, {}), until="depth", show_progress=False)
+    return photos, wd2
+
+
 def ibr_cmd(*args) -> list[str]:
     """The ibr CLI as a subprocess command line in this environment."""
     return [sys.executable, "-m", "pipeline.cli", *map(str, args)]

@@ -186,3 +186,21 @@ def test_ssim_backward_matches_autograd():
     gb = torch.autograd.grad(b, img)[0]
     torch.testing.assert_close(ga, gb, rtol=1e-9, atol=1e-12)
     assert float(ssim(ref, ref)) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_cpu_and_gsplat_backends_agree():
+    from pipeline.gs.rasterize import gsplat_available
+
+    if not gsplat_available():
+        pytest.skip("gsplat backend needs CUDA and the gsplat package; this machine has neither")
+    means, quats, scales, opac, coeffs = scene(7, 200, dtype=torch.float32)
+    viewmat, K, W, H = view(64, 48, dtype=torch.float32)
+    cpu, a_cpu, _ = rasterization(means, quats, scales, opac, coeffs, viewmat, K, W, H, sh_degree=3, backend="cpu")
+    dev = torch.device("cuda")
+    gpu, a_gpu, _ = rasterization(
+        *(t.to(dev) for t in (means, quats, scales, opac, coeffs, viewmat, K)), W, H, sh_degree=3, backend="gsplat"
+    )
+    # gsplat bins by a square of 3 sigma of the largest eigenvalue, we by the per-axis box;
+    # pixels differ only where alpha < 1/255 was cut differently.
+    assert (cpu - gpu.cpu()).abs().max() < 0.02
+    assert (cpu - gpu.cpu()).abs().mean() < 1e-3

@@ -1,24 +1,17 @@
 """mesh (first version): TSDF fusion, decimation to the face budget, GLB export, the
 failure path of depth maps that cover almost nothing."""
 
-import shutil
-
 import numpy as np
 import pytest
 
+from conftest import SMALL_DEPTH as DEPTH
 from pipeline.cli import build_config, run_pipeline
 from pipeline.errors import StageFailed
 
-DEPTH = ("depth.scale=0.5", "depth.num_depths=48")
-
 
 @pytest.fixture(scope="module")
-def depth_run(small_run, tmp_path_factory):
-    photos, wd, _ = small_run
-    wd2 = tmp_path_factory.mktemp("mesh") / "w"
-    shutil.copytree(wd, wd2)
-    run_pipeline(photos, wd2, build_config(None, DEPTH, {}), until="depth", show_progress=False)
-    return photos, wd2
+def depth_run(small_depth_run):
+    return small_depth_run
 
 
 def test_mesh_is_fused_decimated_and_exported(depth_run):

@@ -41,7 +41,7 @@ class LdiParams:
     references: int = 4
     layers: int = 4
     depth_tolerance: float = 0.02
-    min_support: float = 1.0
+    min_support: float = 0.5
 
     def __post_init__(self):
         if self.references < 1:

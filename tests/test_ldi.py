@@ -1,0 +1,126 @@
+"""Layered depth images: layer merging, reference choice, z-buffered splatting, hole
+filling from the background only, the stage end to end and a camera far outside."""
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera, intrinsics, look_at
+from pipeline.render.ldi import LayeredDepthImage, LdiProxy, fill_holes, splat
+from pipeline.stages.ldi import LdiParams, build_ldi, choose_references, merge_layers
+
+
+def cam_at(eye, target=(0.0, 0.0, 0.0), w=40, h=30, f=40.0):
+    eye = np.asarray(eye, float)
+    R = look_at(eye, np.asarray(target, float), np.array([0.0, -1.0, 0.0]))
+    return Camera(intrinsics(f, f, w / 2, h / 2), R, -R @ eye, w, h)
+
+
+def test_merge_layers_separates_surfaces_and_averages_one_surface():
+    # pixel 0: two samples of one surface (z 2.0, 2.02) and one behind (z 3); pixel 2: one sample
+    pix = np.array([0, 0, 0, 2])
+    z = np.array([2.0, 2.02, 3.0, 5.0])
+    color = np.array([[1.0, 0, 0], [0.0, 0, 1], [0, 1, 0], [1, 1, 1]])
+    w = np.array([1.0, 3.0, 1.0, 1.0])
+    offsets, depth, col, support = merge_layers(pix, z, color, w, 3, 0.02, 4, 0.5)
+    assert offsets.tolist() == [0, 2, 2, 3]
+    np.testing.assert_allclose(depth, [(2.0 + 3 * 2.02) / 4, 3.0, 5.0], rtol=1e-6)
+    np.testing.assert_allclose(col[0], [0.25, 0, 0.75], rtol=1e-6)
+    np.testing.assert_allclose(support, [4, 1, 1])
+    # one layer: only the front surface stays (Chen & Williams)
+    offsets1, depth1, _, _ = merge_layers(pix, z, color, w, 3, 0.02, 1, 0.5)
+    assert offsets1.tolist() == [0, 1, 1, 2] and depth1[0] == pytest.approx(2.015)
+
+
+def test_references_are_spread_over_the_capture():
+    cams = [cam_at((np.cos(a) * 3, 0.0, np.sin(a) * 3)) for a in np.linspace(0, np.pi, 11)]
+    refs = choose_references(cams, 3)
+    assert len(refs) == 3 and 5 in refs, "the central camera first"
+    assert 0 in refs and 10 in refs, "then the two ends"
+
+
+def test_splat_keeps_the_nearest_surface_and_fill_uses_the_background():
+    u = np.array([10.5, 10.5], np.float32)
+    v = np.array([10.5, 10.5], np.float32)
+    z = np.array([5.0, 2.0], np.float32)
+    size = np.array([3.0, 1.0], np.float32)
+    color = np.array([[0, 0, 1], [1, 0, 0]], np.float32)
+    zbuf, rgb, lay = splat(u, v, z, size, color, np.array([1, 0], np.int32), 20, 20)
+    assert zbuf[10, 10] == 2.0 and rgb[10, 10, 0] == 1.0 and lay[10, 10] == 0, "near surface wins"
+    assert zbuf[9, 9] == 5.0 and rgb[9, 9, 2] == 1.0, "the far splat covers its footprint"
+    # a hole between a near (left) and a far (right) region is filled from the far one
+    zb = np.full((5, 5), np.inf, np.float32)
+    col = np.zeros((5, 5, 3), np.float32)
+    zb[:, :2], col[:, :2] = 1.0, (1, 0, 0)
+    zb[:, 3:], col[:, 3:] = 9.0, (0, 0, 1)
+    zb, col = fill_holes(zb, col, 1)
+    assert (zb[:, 2] == 9.0).all() and (col[:, 2] == (0, 0, 1)).all()
+
+
+def _plane_scene():
+    """A front square at z = 2 over a back plane at z = 4 (world), seen from two cameras."""
+    ref = cam_at((0.0, 0.0, -0.001), target=(0.0, 0.0, 1.0))
+    side = cam_at((1.2, 0.0, 0.0), target=(0.0, 0.0, 3.0))
+
+    def depth_for(cam):
+        rays = cam.pixel_rays()
+        c = cam.center
+        # intersect with the planes z = 2 (|x|, |y| < 0.3) and z = 4
+        t_front = (2.0 - c[2]) / (rays[..., 2] * 1.0)
+        p_front = c + rays * t_front[..., None]
+        front = (np.abs(p_front[..., 0]) < 0.3) & (np.abs(p_front[..., 1]) < 0.3)
+        t_back = (4.0 - c[2]) / rays[..., 2]
+        t = np.where(front, t_front, t_back)  # t is z-depth (camera z = 1 rays)
+        rgb = np.where(front[..., None], np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
+        return t.astype(np.float32), rgb.astype(np.float32)
+
+    return ref, side, depth_for
+
+
+def test_layers_recover_the_surface_hidden_in_the_reference():
+    ref, side, depth_for = _plane_scene()
+    views = [(c, *depth_for(c)) for c in (ref, side)]
+    offsets, depth, color, _ = build_ldi(ref, views, LdiParams(layers=4))
+    per_pixel = np.diff(offsets)
+    centre = (ref.height // 2) * ref.width + ref.width // 2
+    assert per_pixel[centre] == 2, "front square and the back plane behind it"
+    np.testing.assert_allclose(depth[offsets[centre]:offsets[centre + 1]], [2.001, 4.001], rtol=1e-3)
+    offsets1, _, _, _ = build_ldi(ref, views, LdiParams(layers=1))
+    assert np.diff(offsets1).max() == 1
+
+
+def test_a_camera_far_outside_renders_what_it_can():
+    ref, side, depth_for = _plane_scene()
+    views = [(c, *depth_for(c)) for c in (ref, side)]
+    offsets, depth, color, _ = build_ldi(ref, views, LdiParams())
+    color8 = np.clip(np.round(color * 255), 0, 255).astype(np.uint8)
+    proxy = LdiProxy([LayeredDepthImage(ref, offsets, depth, color8)], radius=1.0)
+    near = proxy.render(ref)
+    assert near.alpha.mean() > 0.95
+    away = cam_at((0.0, 0.0, -50.0), target=(0.0, 0.0, -100.0))  # looking away from the scene
+    res = proxy.render(away)
+    assert res.rgb.shape == (30, 40, 3) and res.alpha.mean() == 0.0
+    assert np.isfinite(res.rgb).all()
+
+
+@pytest.mark.slow
+def test_ldi_end_to_end_and_layers_one(small_depth_run):
+    import json
+
+    from conftest import SMALL_DEPTH
+    from pipeline.cli import build_config, run_pipeline
+
+    photos, wd = small_depth_run
+    fast = SMALL_DEPTH + ("path.duration=1", "path.fps=10")
+    scores = {}
+    for layers in (1, 4):
+        cfg = build_config(None, fast + (f"ldi.layers={layers}",), {("run", "method"): "ldi"})
+        records, arts = run_pipeline(photos, wd, cfg, with_eval=True, show_progress=False)
+        assert "ldi" in [r.stage for r in records]
+        info = json.loads(arts["ldi"].file("ldi.json").read_text())
+        assert info["references"] and all(r["covered"] > 0.5 for r in info["references"])
+        scores[layers] = (json.loads((wd / "out" / "metrics.json").read_text())["heldout"]["psnr"], info)
+        assert (wd / "out" / "flythrough.mp4").stat().st_size > 5_000
+    assert max(r["layered"] for r in scores[1][1]["references"]) == 0.0
+    assert max(r["layered"] for r in scores[4][1]["references"]) > 0.0
+    # depth at half resolution here: about 17.5 dB; the layers must not cost quality
+    assert scores[1][0] > 16.0 and scores[4][0] > scores[1][0] - 0.2, (scores[1][0], scores[4][0])
