@@ -20,7 +20,8 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(IBR) sample demo/sample
-	$(IBR) run demo/sample --workdir demo/work --method planar --eval
+	# 3D Gaussian Splatting, fast preset: about 5 minutes on 2 CPU cores
+	$(IBR) run demo/sample --workdir demo/work --config fast --eval
 	@echo "fly-through: demo/work/out/flythrough.mp4"
 
 test: $(STAMP)

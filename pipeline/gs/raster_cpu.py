@@ -74,6 +74,13 @@ def bin_tiles(means2d, extents, order, tiles_x, tiles_y):
     return offsets, ids
 
 
+def interleaved_order(n_tiles: int) -> np.ndarray:
+    """(n_tiles,) int64 tile order such that the contiguous block of a prange that each
+    thread gets holds tiles from all over the image (neighbouring tiles cost alike)."""
+    t = max(1, numba.get_num_threads())
+    return np.concatenate([np.arange(r, n_tiles, t) for r in range(t)]).astype(np.int64)
+
+
 @njit(inline="always")
 def _pixel_rect(mx, my, ex, ey, tx, ty):
     """Pixels of tile (tx, ty), as in-tile [x_lo, x_hi) x [y_lo, y_hi), whose centres lie
@@ -86,7 +93,7 @@ def _pixel_rect(mx, my, ex, ey, tx, ty):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def forward(means2d, conics, colors, opacities, extents, background, offsets, ids, width, height, tiles_x):
+def forward(means2d, conics, colors, opacities, extents, background, offsets, ids, order, width, height, tiles_x):
     """Composite every pixel. Returns image (H, W, 3), final transmittance (H, W) and
     `last` (H, W) int64: one past the last tile-list entry the pixel used."""
     dt = means2d.dtype
@@ -97,7 +104,8 @@ def forward(means2d, conics, colors, opacities, extents, background, offsets, id
     t_final = np.empty((height, width), dt)
     last = np.empty((height, width), np.int64)
     n_tiles = offsets.shape[0] - 1
-    for tile in prange(n_tiles):
+    for k in prange(n_tiles):
+        tile = order[k]
         ty, tx = tile // tiles_x, tile % tiles_x
         npx = TILE * TILE
         T = np.ones(npx, dt)
@@ -164,7 +172,7 @@ def forward(means2d, conics, colors, opacities, extents, background, offsets, id
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def backward(means2d, conics, colors, opacities, extents, background, offsets, ids, width, height, tiles_x,
+def backward(means2d, conics, colors, opacities, extents, background, offsets, ids, order, width, height, tiles_x,
              t_final, last, v_image, v_alpha):
     """Gradients of a loss given v_image (H, W, 3) = dL/dimage and v_alpha (H, W) =
     dL/d(1 - t_final). Returns per-Gaussian v_means2d (N, 2), v_conics (N, 3),
@@ -177,7 +185,8 @@ def backward(means2d, conics, colors, opacities, extents, background, offsets, i
     e_color = np.zeros((m, 3), dt)
     e_opac = np.zeros(m, dt)
     n_tiles = offsets.shape[0] - 1
-    for tile in prange(n_tiles):
+    for k in prange(n_tiles):
+        tile = order[k]
         start, stop = offsets[tile], offsets[tile + 1]
         if stop == start:
             continue

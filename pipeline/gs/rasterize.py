@@ -63,6 +63,7 @@ class TileBins:
         visible = (extents[:, 0] > 0).nonzero().squeeze(1)
         order = visible[torch.argsort(depths.detach()[visible])]
         self.offsets, self.ids = raster_cpu.bin_tiles(_np(means2d), self.extents, _np(order), self.tiles_x, self.tiles_y)
+        self.order = raster_cpu.interleaved_order(self.tiles_x * self.tiles_y)
 
     @property
     def intersections(self) -> int:
@@ -74,7 +75,7 @@ class _CompositeCPU(torch.autograd.Function):
     def forward(ctx, means2d, conics, colors, opacities, background, bins: TileBins):
         t0 = time.perf_counter()
         arrays = [_np(means2d), _np(conics), _np(colors), _np(opacities), bins.extents, _np(background)]
-        image, t_final, last = raster_cpu.forward(*arrays, bins.offsets, bins.ids, bins.width, bins.height, bins.tiles_x)
+        image, t_final, last = raster_cpu.forward(*arrays, bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x)
         PHASE_SECONDS["forward"] += time.perf_counter() - t0
         ctx.arrays, ctx.bins, ctx.t_final, ctx.last = arrays, bins, t_final, last
         ctx.dtype = means2d.dtype
@@ -88,7 +89,7 @@ class _CompositeCPU(torch.autograd.Function):
         v_img = np.ascontiguousarray(v_image.detach().numpy().astype(dt, copy=False)) if v_image is not None else np.zeros((bins.height, bins.width, 3), dt)
         v_a = np.ascontiguousarray(v_alpha.detach().numpy().astype(dt, copy=False)) if v_alpha is not None else np.zeros((bins.height, bins.width), dt)
         g_means, g_conics, g_colors, g_opac = raster_cpu.backward(
-            *ctx.arrays, bins.offsets, bins.ids, bins.width, bins.height, bins.tiles_x, ctx.t_final, ctx.last, v_img, v_a
+            *ctx.arrays, bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x, ctx.t_final, ctx.last, v_img, v_a
         )
         PHASE_SECONDS["backward"] += time.perf_counter() - t0
         return torch.from_numpy(g_means), torch.from_numpy(g_conics), torch.from_numpy(g_colors), torch.from_numpy(g_opac), None, None
