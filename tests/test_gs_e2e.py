@@ -95,3 +95,17 @@ def test_killed_training_resumes_from_its_checkpoint(gs_workdir, tmp_path):
     assert a["means"].shape == b["means"].shape
     for k in a:
         np.testing.assert_allclose(a[k].numpy(), b[k].numpy(), atol=1e-5, err_msg=k)
+
+
+def test_gsplat_backend_without_cuda_is_a_clear_error(gs_workdir):
+    from pipeline.errors import StageFailed
+    from pipeline.gs.rasterize import gsplat_available
+
+    if gsplat_available():
+        pytest.skip("this machine has CUDA and gsplat")
+    photos, wd = gs_workdir
+    cfg = build_config(None, GS + ("gaussians.backend=gsplat",), {("run", "method"): "gs"})
+    with pytest.raises(StageFailed) as e:
+        run_pipeline(photos, wd, cfg, until="gaussians", show_progress=False)
+    assert e.value.stage == "gaussians" and e.value.exit_code == 2
+    assert "needs CUDA" in str(e.value.cause)

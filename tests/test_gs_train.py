@@ -184,3 +184,12 @@ def test_ply_round_trip_in_the_inria_layout(tmp_path):
     assert degree == 3
     for k in g:
         torch.testing.assert_close(back[k], g[k].float())
+
+
+def test_training_images_are_capped_at_max_size():
+    from pipeline.stages.gaussians import training_scale
+
+    assert training_scale(4000, 3000, 1.0, 1600) == pytest.approx(0.4)
+    assert training_scale(479, 359, 1.0, 1600) == 1.0
+    assert training_scale(4000, 3000, 0.25, 1600) == 0.25
+    assert training_scale(4000, 3000, 1.0, 0) == 1.0

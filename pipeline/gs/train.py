@@ -22,7 +22,7 @@ import torch
 from .losses import training_loss
 from .model import FIELDS
 from .projection import quat_to_rotmat
-from .rasterize import rasterization
+from .rasterize import rasterization, resolve_backend
 
 
 @dataclass(frozen=True)
@@ -108,10 +108,14 @@ class Trainer:
         import cv2
 
         self.cfg = config
+        # gsplat runs on the GPU: every tensor of training lives there; the CPU kernels
+        # take CPU tensors. The random generator stays on the CPU either way.
+        self.device = torch.device("cuda") if resolve_backend(config.backend) == "gsplat" else torch.device("cpu")
+        dev = self.device
         self.extent = float(extent)
-        self.background = torch.as_tensor(np.asarray(background, np.float32))
+        self.background = torch.as_tensor(np.asarray(background, np.float32)).to(dev)
         self.near = 0.02 * self.extent
-        self.params = {k: gaussians[k].clone().float().requires_grad_(True) for k in FIELDS}
+        self.params = {k: gaussians[k].clone().float().to(dev).requires_grad_(True) for k in FIELDS}
         self.opt = Adam(self.params, self._lrs(0))
         self.cameras = cameras
         self.pyramids = []  # per view, per level: (image tensor, K tensor, width, height)
@@ -124,9 +128,9 @@ class Trainer:
                     w, h = max(1, round(cam.width / 2**level)), max(1, round(cam.height / 2**level))
                     im = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
                 K = _downscaled_K(cam.K, w / cam.width, h / cam.height)
-                levels.append((torch.from_numpy(np.ascontiguousarray(im, np.float32)), torch.from_numpy(K.astype(np.float32)), w, h))
+                levels.append((torch.from_numpy(np.ascontiguousarray(im, np.float32)).to(dev), torch.from_numpy(K.astype(np.float32)).to(dev), w, h))
             self.pyramids.append(levels)
-        self.viewmats = [torch.from_numpy(cam.world_to_camera.astype(np.float32)) for cam in cameras]
+        self.viewmats = [torch.from_numpy(cam.world_to_camera.astype(np.float32)).to(dev) for cam in cameras]
         self.generator = torch.Generator().manual_seed(config.seed)
         self.order: list[int] = []
         self.step = 0
@@ -218,9 +222,9 @@ class Trainer:
 
     def _reset_stats(self) -> None:
         n = self.count
-        self.grad_accum = torch.zeros(n)
-        self.grad_count = torch.zeros(n)
-        self.max_radius = torch.zeros(n)
+        self.grad_accum = torch.zeros(n, device=self.device)
+        self.grad_count = torch.zeros(n, device=self.device)
+        self.max_radius = torch.zeros(n, device=self.device)
 
     @torch.no_grad()
     def _accumulate(self, info, width: int, height: int) -> None:
@@ -259,7 +263,8 @@ class Trainer:
         si = split.nonzero().squeeze(1)
         scales = torch.exp(p["log_scales"][si])
         R = quat_to_rotmat(p["quats"][si])
-        offsets = (R @ (torch.randn(2, len(si), 3, generator=self.generator) * scales)[..., None]).squeeze(-1)
+        noise = torch.randn(2, len(si), 3, generator=self.generator).to(self.device)
+        offsets = (R @ (noise * scales)[..., None]).squeeze(-1)
         new = {}
         for k in FIELDS:
             src = p[k].detach()
@@ -269,13 +274,13 @@ class Trainer:
         split_rows = slice(n0 + nc, n0 + nc + 2 * len(si))
         new["means"][split_rows] = (p["means"][si][None] + offsets).reshape(-1, 3)
         new["log_scales"][split_rows] = torch.log(scales / 1.6).repeat(2, 1)
-        keep = torch.ones(new["means"].shape[0], dtype=torch.bool)
+        keep = torch.ones(new["means"].shape[0], dtype=torch.bool, device=self.device)
         keep[si] = False
         # Prune transparent Gaussians and, after the first opacity reset, oversized ones.
         opac = torch.sigmoid(new["opacity_logits"])
         keep &= opac >= c.prune_opacity
         if prune_large:
-            radius = torch.cat([self.max_radius, self.max_radius[clone], torch.zeros(2 * len(si))])
+            radius = torch.cat([self.max_radius, self.max_radius[clone], self.max_radius.new_zeros(2 * len(si))])
             world = torch.exp(new["log_scales"]).max(dim=-1).values
             keep &= ~((radius > 0.15) | (world > 0.1 * self.extent))  # radius: share of the image, as gsplat's prune_scale2d
         self._replace(new, keep, clone, si)
@@ -287,7 +292,7 @@ class Trainer:
             extra = new[k].shape[0] - self.params[k].shape[0]
             for moments in (self.opt.m, self.opt.v):
                 old = moments[k]
-                moments[k] = torch.cat([old, torch.zeros((extra, *old.shape[1:]), dtype=old.dtype)])[keep].contiguous()
+                moments[k] = torch.cat([old, old.new_zeros((extra, *old.shape[1:]))])[keep].contiguous()
             self.params[k] = new[k][keep].contiguous().requires_grad_(True)
         self._reset_stats()
 
@@ -304,30 +309,30 @@ class Trainer:
     def state(self) -> dict[str, np.ndarray]:
         out = {}
         for k in FIELDS:
-            out[f"param/{k}"] = self.params[k].detach().numpy()
-            out[f"adam_m/{k}"] = self.opt.m[k].numpy()
-            out[f"adam_v/{k}"] = self.opt.v[k].numpy()
+            out[f"param/{k}"] = self.params[k].detach().cpu().numpy()
+            out[f"adam_m/{k}"] = self.opt.m[k].cpu().numpy()
+            out[f"adam_v/{k}"] = self.opt.v[k].cpu().numpy()
         out["adam_t"] = np.array(self.opt.t)
         out["step"] = np.array(self.step)
         out["order"] = np.array(self.order, np.int64)
         out["rng"] = self.generator.get_state().numpy()
-        out["grad_accum"] = self.grad_accum.numpy()
-        out["grad_count"] = self.grad_count.numpy()
-        out["max_radius"] = self.max_radius.numpy()
+        out["grad_accum"] = self.grad_accum.cpu().numpy()
+        out["grad_count"] = self.grad_count.cpu().numpy()
+        out["max_radius"] = self.max_radius.cpu().numpy()
         return out
 
     def load_state(self, s: dict[str, np.ndarray]) -> None:
         for k in FIELDS:
-            self.params[k] = torch.from_numpy(np.array(s[f"param/{k}"])).requires_grad_(True)
-            self.opt.m[k] = torch.from_numpy(np.array(s[f"adam_m/{k}"]))
-            self.opt.v[k] = torch.from_numpy(np.array(s[f"adam_v/{k}"]))
+            self.params[k] = torch.from_numpy(np.array(s[f"param/{k}"])).to(self.device).requires_grad_(True)
+            self.opt.m[k] = torch.from_numpy(np.array(s[f"adam_m/{k}"])).to(self.device)
+            self.opt.v[k] = torch.from_numpy(np.array(s[f"adam_v/{k}"])).to(self.device)
         self.opt.t = int(s["adam_t"])
         self.step = int(s["step"])
         self.order = [int(i) for i in s["order"]]
         self.generator.set_state(torch.from_numpy(np.array(s["rng"], np.uint8)))
-        self.grad_accum = torch.from_numpy(np.array(s["grad_accum"]))
-        self.grad_count = torch.from_numpy(np.array(s["grad_count"]))
-        self.max_radius = torch.from_numpy(np.array(s["max_radius"]))
+        self.grad_accum = torch.from_numpy(np.array(s["grad_accum"])).to(self.device)
+        self.grad_count = torch.from_numpy(np.array(s["grad_count"])).to(self.device)
+        self.max_radius = torch.from_numpy(np.array(s["max_radius"])).to(self.device)
 
     def gaussians(self) -> dict[str, torch.Tensor]:
-        return {k: v.detach() for k, v in self.params.items()}
+        return {k: v.detach().cpu() for k, v in self.params.items()}

@@ -22,6 +22,12 @@ class GaussianProxy:
         self.near = near
         self.backend = backend
         self.background = torch.from_numpy(BACKGROUND)
+        from ..gs.rasterize import resolve_backend
+
+        if resolve_backend(backend) == "gsplat":  # gsplat renders on the GPU
+            dev = torch.device("cuda")
+            self.means, self.quats, self.scales = self.means.to(dev), self.quats.to(dev), self.scales.to(dev)
+            self.opacities, self.coeffs = self.opacities.to(dev), self.coeffs.to(dev)
 
     @classmethod
     def load(cls, gaussians_artifact, sfm_artifact) -> "GaussianProxy":

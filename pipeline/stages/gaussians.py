@@ -37,9 +37,12 @@ CHECKPOINT = "checkpoint.npz"
 @dataclass(frozen=True)
 class GaussiansParams(TrainConfig):
     """Training parameters (pipeline.gs.train.TrainConfig) and:
-    resolution: training image size as a fraction of the undistorted photos."""
+    resolution: training image size as a fraction of the undistorted photos;
+    max_size: and at most this many pixels on the longest side (0 = no limit), as the
+    Inria code, which trains on images of at most 1600 px."""
 
     resolution: float = 1.0
+    max_size: int = 1600
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -48,6 +51,8 @@ class GaussiansParams(TrainConfig):
             raise ValueError("gaussians.sh_degree must be 0..3")
         if not 0 < self.resolution <= 1:
             raise ValueError("gaussians.resolution must be in (0, 1]")
+        if self.max_size < 0:
+            raise ValueError("gaussians.max_size must be >= 0 (0 = no limit)")
         if self.max_gaussians < 1:
             raise ValueError("gaussians.max_gaussians must be >= 1")
         if self.backend not in BACKENDS:
@@ -61,17 +66,27 @@ def train_config(p: GaussiansParams) -> TrainConfig:
     return TrainConfig(**{k: v for k, v in asdict(p).items() if k in names})
 
 
-def _training_views(sfm, split, resolution: float):
+def training_scale(width: int, height: int, resolution: float, max_size: int) -> float:
+    """Scale factor of the training images: `resolution`, lowered so that the longest
+    side is at most `max_size` (0 = no limit)."""
+    s = resolution
+    if max_size > 0:
+        s = min(s, max_size / max(width, height))
+    return s
+
+
+def _training_views(sfm, split, resolution: float, max_size: int = 0):
     train = set(read_split(split)["train"])
     cams, images = [], []
     for cam in cameras_from_reconstruction(read_model(sfm.file("sparse/0"))):
         if cam.name not in train:
             continue
         img = read_rgb_float(sfm.file("images/" + cam.name))
-        if resolution < 1:
+        scale = training_scale(cam.width, cam.height, resolution, max_size)
+        if scale < 1:
             import cv2
 
-            w, h = max(1, round(cam.width * resolution)), max(1, round(cam.height * resolution))
+            w, h = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
             cam = cam.scaled(w, h)
         cams.append(cam)
@@ -96,12 +111,15 @@ def run(ctx: StageContext) -> dict:
     xyz, rgb, _ = model_points(rec)
     if len(xyz) < 4:
         raise InputError(f"gaussians: the SfM model has {len(xyz)} points; at least 4 are needed to initialise Gaussians")
-    cams, images = _training_views(sfm, split, p.resolution)
+    cams, images = _training_views(sfm, split, p.resolution, p.max_size)
     if not cams:
         raise InputError("gaussians: no training views (every view is held out)")
     radius = json.loads(sfm.file("scene.json").read_text())["radius"]
     extent = 1.1 * radius  # Inria: 1.1 x the cameras' distance from their centre
-    backend = resolve_backend(p.backend)
+    try:
+        backend = resolve_backend(p.backend)
+    except RuntimeError as e:
+        raise InputError(f"gaussians.backend={p.backend}: {e}; use backend=cpu or auto") from None
     trainer = Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, BACKGROUND)
 
     ckpt = ctx.scratch / CHECKPOINT if ctx.scratch else None
