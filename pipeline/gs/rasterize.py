@@ -61,7 +61,7 @@ class TileBins:
         self.tiles_x = (width + raster_cpu.TILE - 1) // raster_cpu.TILE
         self.tiles_y = (height + raster_cpu.TILE - 1) // raster_cpu.TILE
         visible = (extents[:, 0] > 0).nonzero().squeeze(1)
-        order = visible[torch.argsort(depths.detach()[visible])]
+        order = visible[torch.argsort(depths.detach()[visible], stable=True)]
         self.offsets, self.ids = raster_cpu.bin_tiles(_np(means2d), self.extents, _np(order), self.tiles_x, self.tiles_y)
         self.order = raster_cpu.interleaved_order(self.tiles_x * self.tiles_y)
 

@@ -15,7 +15,7 @@ from .raster_cpu import ALPHA_MAX, ALPHA_MIN, T_MIN
 def composite_reference(means2d, conics, colors, opacities, background, extents, depths, width, height):
     """Same inputs and outputs as pipeline.gs.rasterize.composite_cpu, with extents (N, 2)
     and depths (N,) in place of the tile bins."""
-    order = torch.argsort(depths.detach())
+    order = torch.argsort(depths.detach(), stable=True)
     order = order[extents[order, 0] > 0]
     m, con, col, op, ext = means2d[order], conics[order], colors[order], opacities[order], extents[order]
     ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
