@@ -78,3 +78,34 @@ def test_view_dependent_rendering_reproduces_a_source_photo(depth_run):
     ulr.blend = "baked"
     err_baked = np.abs(render(ulr, cam).rgb[hit] - photo[hit]).mean()
     assert err_ulr < 0.6 * err_baked, (err_ulr, err_baked)
+
+
+def test_textured_glb_and_baked_texture_rendering(depth_run):
+    import cv2
+    import trimesh
+
+    from pipeline.camera import cameras_from_reconstruction
+    from pipeline.colmap_io import read_model
+    from pipeline.render import load_proxy, render
+
+    photos, wd = depth_run
+    sets = DEPTH + ("mesh.max_faces=20000", "mesh.atlas_faces=4000", "mesh.texture_size=512", "mesh.blend=baked")
+    _, arts = run_pipeline(photos, wd, build_config(None, sets, {}), until="mesh", show_progress=False)
+    arts = dict(arts)
+    info = arts["mesh"].data
+    assert 3000 < info["textured_faces"] <= 4000, "the textured copy is decimated to atlas_faces"
+    assert info["texels_seen"] > 0.7, info
+    glb = trimesh.load(arts["mesh"].file("mesh.glb"), force="mesh")
+    assert len(glb.faces) == info["textured_faces"]
+    assert glb.visual.uv.shape == (len(glb.vertices), 2)
+    assert glb.visual.material.baseColorTexture.size == (512, 512)
+    baked = load_proxy("mesh", arts)
+    assert baked.texture is not None
+    cams = {c.name: c for c in cameras_from_reconstruction(read_model(arts["sfm"].file("sparse/0")))}
+    photo = cv2.cvtColor(cv2.imread(str(arts["sfm"].file("images/view_005.png"))), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+    res = render(baked, cams["view_005.png"])
+    hit = res.alpha > 0.5
+    assert hit.mean() > 0.3
+    err = np.abs(res.rgb[hit] - photo[hit]).mean()
+    flat = np.abs(photo[hit].mean(axis=0) - photo[hit]).mean()
+    assert err < 0.6 * flat, (err, flat)  # the texture carries the photo's detail, not a flat colour

@@ -10,7 +10,8 @@ smallest penalties, times a fade to zero near each photo's border, normalized. B
 threshold is the (k+1)-th penalty, a photo's weight reaches zero before it leaves the set:
 weights change continuously along a path. Pixels no photo sees get the vertex colours.
 
-``blend = "baked"``: the vertex colours alone (view-independent).
+``blend = "baked"``: the mesh stage's baked texture on its UV-atlas copy of the mesh
+(view-independent); artifacts without one show the vertex colours.
 """
 
 from __future__ import annotations
@@ -32,13 +33,16 @@ CANDIDATES = 6  # source photos considered per frame (nearest in view direction 
 
 
 class MeshProxy:
-    def __init__(self, vertices, faces, colors, blend: str = "ulr", sources=None, radius: float = 1.0, k: int = 4):
+    def __init__(self, vertices, faces, colors, blend: str = "ulr", sources=None, radius: float = 1.0, k: int = 4,
+                 uvs=None, texture=None):
         o3d = import_open3d()
         self._o3d = o3d
         self.faces = faces.astype(np.int64)
         self.colors = colors.astype(np.float32)
         self.blend = blend
         self.k = k
+        self.uvs = None if uvs is None else uvs.astype(np.float32)  # (V, 2) atlas coordinates
+        self.texture = texture  # (S, S, 3) float32, glTF convention (uv (0, 0) bottom-left)
         self.radius = radius
         tmesh = o3d.t.geometry.TriangleMesh()
         tmesh.vertex.positions = o3d.core.Tensor(vertices.astype(np.float32))
@@ -61,6 +65,11 @@ class MeshProxy:
                 if cam.name in train:
                     sources.append((cam, read_rgb_float(sfm_artifact.file("images/" + cam.name))))
         radius = json.loads(sfm_artifact.file("scene.json").read_text())["radius"]
+        if blend == "baked" and mesh_artifact.file("textured.npz").is_file():
+            with np.load(mesh_artifact.file("textured.npz")) as z:
+                v, f, uvs = z["vertices"], z["faces"], z["uvs"]
+            tex = read_rgb_float(mesh_artifact.file("texture.png"))
+            return cls(v, f, np.full((len(v), 3), 0.5, np.float32), blend, [], radius, uvs=uvs, texture=tex)
         return cls(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors), blend, sources, radius)
 
     def _cast(self, camera: Camera):
@@ -81,7 +90,12 @@ class MeshProxy:
         if ok.any():
             tri = self.faces[prim[ok]]
             w1, w2 = uv[ok, 0:1], uv[ok, 1:2]
-            rgb[ok] = (1 - w1 - w2) * self.colors[tri[:, 0]] + w1 * self.colors[tri[:, 1]] + w2 * self.colors[tri[:, 2]]
+            if self.texture is not None:
+                st = (1 - w1 - w2) * self.uvs[tri[:, 0]] + w1 * self.uvs[tri[:, 1]] + w2 * self.uvs[tri[:, 2]]
+                size = self.texture.shape[0]
+                rgb[ok] = sample_bilinear(self.texture, st[:, 0] * size - 0.5, (1 - st[:, 1]) * size - 0.5)
+            else:
+                rgb[ok] = (1 - w1 - w2) * self.colors[tri[:, 0]] + w1 * self.colors[tri[:, 1]] + w2 * self.colors[tri[:, 2]]
             if self.blend == "ulr" and self.sources:
                 pts = camera.center + dirs[ok] * t[ok, None]
                 blended, covered = self._ulr(camera, pts)

@@ -1,16 +1,17 @@
 """mesh: TSDF fusion of the filtered depth maps into one surface (Open3D).
 
-This first version fuses, cleans and decimates the mesh, colours its vertices from the
-photos, and exports a vertex-coloured GLB; its renderer ray-casts the mesh and shows the
-interpolated vertex colours (a view-independent "baked" look). The UV atlas (xatlas), the
-baked texture and the view-dependent (unstructured-lumigraph) renderer of the mesh issue
-are still to come.
+The stage fuses, cleans and decimates the mesh and colours its vertices from the photos;
+a copy decimated to `atlas_faces` gets a UV atlas (xatlas) and a baked view-independent
+texture from the training photos (pipeline.texture), exported as a textured GLB. The
+renderer (pipeline.render.mesh) paints the full mesh view-dependently from the photos
+(`blend = "ulr"`) or shows the baked texture (`blend = "baked"`).
 
 Steps: TSDF fusion (Open3D VoxelBlockGrid) (voxel = scene radius x voxel_fraction unless voxel_size is set,
 truncation `trunc_voxels` voxels) over the training views' depth maps with their colours;
 marching cubes; removal of connected pieces under `min_piece_share` of the largest and of
 triangles no training camera sees (outside every view frustum); quadric decimation to
-`max_faces`. Output: `mesh.ply` (vertex colours), `mesh.glb` (exported to out/), `mesh.json`.
+`max_faces`. Output: `mesh.ply` (vertex colours), `textured.npz` (vertices, faces, uvs of the
+atlas copy), `texture.png`, `mesh.glb` (textured; exported to out/), `mesh.json`.
 """
 
 from __future__ import annotations
@@ -39,7 +40,9 @@ class MeshParams:
     (about the number of views that saw it). min_piece_share: pieces with fewer
     triangles than this share of the largest are removed. max_faces: decimation target.
     blend: how the renderer colours the mesh, "ulr" (view-dependent texture mapping from the
-    photos) or "baked" (vertex colours)."""
+    photos) or "baked" (the baked texture). atlas_faces: the textured copy is decimated to
+    at most this many triangles (xatlas's time grows fast with the face count).
+    texture_size: side of the square baked texture in texels."""
 
     voxel_size: float = 0.0
     voxel_fraction: float = 0.004
@@ -48,14 +51,18 @@ class MeshParams:
     min_piece_share: float = 0.02
     max_faces: int = 300_000
     blend: str = "ulr"
+    atlas_faces: int = 50_000
+    texture_size: int = 2048
 
     def __post_init__(self):
         if self.blend not in ("ulr", "baked"):
             raise ValueError("mesh.blend must be 'ulr' (view-dependent) or 'baked' (vertex colours)")
         if self.voxel_size < 0 or self.voxel_fraction <= 0 or self.trunc_voxels <= 0:
             raise ValueError("mesh.voxel_size, voxel_fraction and trunc_voxels must be positive")
-        if self.max_faces < MIN_FACES:
-            raise ValueError(f"mesh.max_faces must be >= {MIN_FACES}")
+        if self.max_faces < MIN_FACES or self.atlas_faces < MIN_FACES:
+            raise ValueError(f"mesh.max_faces and mesh.atlas_faces must be >= {MIN_FACES}")
+        if not 64 <= self.texture_size <= 8192:
+            raise ValueError("mesh.texture_size must be in 64..8192")
 
 
 def o3d_intrinsic(cam: Camera) -> np.ndarray:
@@ -151,33 +158,78 @@ def run(ctx: StageContext) -> dict:
         mesh.remove_unreferenced_vertices()
     mesh.compute_vertex_normals()
     o3d.io.write_triangle_mesh(str(ctx.out / "mesh.ply"), mesh)
-    export_glb(mesh, ctx.out / "mesh.glb")
-    info = {"voxel_size": voxel, "faces_fused": raw_faces, "faces": len(mesh.triangles), "vertices": len(mesh.vertices)}
+    tex_info = texture_mesh(ctx, mesh, p)
+    info = {"voxel_size": voxel, "faces_fused": raw_faces, "faces": len(mesh.triangles), "vertices": len(mesh.vertices), **tex_info}
     (ctx.out / "mesh.json").write_text(json.dumps(info, indent=1))
     ctx.info(f"{info['faces']} faces (fused {raw_faces}, voxel {voxel:.4f})")
     return info
 
 
-def export_glb(mesh, path) -> None:
-    """Vertex-coloured GLB with trimesh (opens in Blender and glTF viewers)."""
-    import trimesh
+def texture_mesh(ctx: StageContext, mesh, p: MeshParams) -> dict:
+    """UV atlas and baked texture of a copy decimated to p.atlas_faces; writes
+    textured.npz, texture.png and the textured mesh.glb."""
+    import cv2
 
-    colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8)
+    from ..camera import cameras_from_reconstruction
+    from ..colmap_io import read_model
+    from ..imaging import read_rgb_float
+    from ..texture import bake_texture, make_atlas
+    from .split import read_split
+
+    o3d = import_open3d()
+    copy = mesh
+    if len(mesh.triangles) > p.atlas_faces:
+        copy = mesh.simplify_quadric_decimation(target_number_of_triangles=p.atlas_faces)
+        copy.remove_unreferenced_vertices()
+    V = np.asarray(copy.vertices)
+    F = np.asarray(copy.triangles)
+    C = np.clip(np.asarray(copy.vertex_colors), 0, 1) if copy.has_vertex_colors() else np.full((len(V), 3), 0.5)
+    task = ctx.progress.task("UV atlas (xatlas)", None)
+    vmap, faces, uvs = make_atlas(V, F, p.texture_size)
+    task.done()
+    verts, vcol = V[vmap], C[vmap]
+    tmesh = o3d.t.geometry.TriangleMesh()
+    tmesh.vertex.positions = o3d.core.Tensor(verts.astype(np.float32))
+    tmesh.triangle.indices = o3d.core.Tensor(faces.astype(np.int32))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(tmesh)
+
+    def cast_depth(cam):
+        dirs = cam.pixel_rays().reshape(-1, 3)
+        rays = np.concatenate([np.broadcast_to(cam.center, dirs.shape), dirs], axis=1).astype(np.float32)
+        return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(cam.height, cam.width)
+
+    sfm = ctx.inputs["sfm"]
+    train = set(read_split(ctx.inputs["split"])["train"])
+    views = [(c, read_rgb_float(sfm.file("images/" + c.name))) for c in cameras_from_reconstruction(read_model(sfm.file("sparse/0"))) if c.name in train]
+    task = ctx.progress.task("baking the texture", None)
+    tex, seen = bake_texture(verts, faces, uvs, vcol, views, p.texture_size, cast_depth)
+    task.done()
+    tex8 = np.clip(np.round(tex * 255), 0, 255).astype(np.uint8)
+    cv2.imwrite(str(ctx.out / "texture.png"), cv2.cvtColor(tex8, cv2.COLOR_RGB2BGR))
+    np.savez(ctx.out / "textured.npz", vertices=verts.astype(np.float32), faces=faces.astype(np.int32), uvs=uvs.astype(np.float32))
+    export_glb(verts, faces, uvs, tex8, ctx.out / "mesh.glb")
+    return {"textured_faces": int(len(faces)), "texture_size": p.texture_size, "texels_seen": seen}
+
+
+def export_glb(vertices, faces, uvs, texture, path) -> None:
+    """Textured GLB with trimesh (opens in Blender and glTF viewers). texture (S, S, 3) uint8."""
+    import trimesh
+    from PIL import Image
+
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(texture), metallicFactor=0.0, roughnessFactor=1.0)
     tm = trimesh.Trimesh(
-        vertices=np.asarray(mesh.vertices),
-        faces=np.asarray(mesh.triangles),
-        vertex_colors=np.column_stack([colors, np.full(len(colors), 255, np.uint8)]),
-        process=False,
+        vertices=vertices, faces=faces, visual=trimesh.visual.TextureVisuals(uv=uvs, material=material), process=False
     )
     tm.export(str(path), file_type="glb")
 
 
 STAGE = Stage(
     name="mesh",
-    version="1",
+    version="2",
     params=MeshParams,
     needs=("depth", "sfm", "split"),
     run=run,
-    summary="TSDF fusion of the depth maps, cleaning, decimation, vertex colours, GLB",
+    summary="TSDF fusion of the depth maps, cleaning, decimation, UV atlas, baked texture, textured GLB",
     exports=(("mesh.glb", "mesh.glb"),),
 )
