@@ -144,7 +144,8 @@ class MeshProxy:
         # with fewer than k+1 visible photos, the threshold is 1.5x the largest finite penalty
         finite_max = np.max(np.where(np.isfinite(penalty), penalty, 0), axis=0)
         thresh = np.where(np.isfinite(thresh), thresh, finite_max * 1.5 + 1e-6)
-        w = np.where(penalty < thresh[None], (1 - penalty / thresh[None]) / penalty, 0.0) * fade
+        with np.errstate(invalid="ignore", divide="ignore"):  # inf penalties are masked out
+            w = np.where(penalty < thresh[None], (1 - penalty / thresh[None]) / penalty, 0.0) * fade
         wsum = w.sum(axis=0)
         covered = wsum > 1e-9
         out = np.zeros((n, 3), np.float32)
