@@ -48,7 +48,7 @@ class MeshParams:
     voxel_fraction: float = 0.004
     trunc_voxels: float = 4.0
     min_weight: float = 1.0
-    min_piece_share: float = 0.02
+    min_piece_share: float = 0.0005
     max_faces: int = 300_000
     blend: str = "ulr"
     atlas_faces: int = 50_000
