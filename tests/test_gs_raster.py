@@ -204,3 +204,22 @@ def test_cpu_and_gsplat_backends_agree():
     # pixels differ only where alpha < 1/255 was cut differently.
     assert (cpu - gpu.cpu()).abs().max() < 0.02
     assert (cpu - gpu.cpu()).abs().mean() < 1e-3
+
+
+def test_rendered_depth_is_the_expected_z_of_an_opaque_gaussian():
+    from pipeline.render.gaussians import GaussianProxy
+
+    g = {
+        "means": torch.tensor([[0.0, 0.0, 3.0]]),
+        "log_scales": torch.log(torch.tensor([[0.5, 0.5, 0.01]])),
+        "quats": torch.tensor([[1.0, 0, 0, 0]]),
+        "opacity_logits": torch.tensor([6.0]),
+        "sh0": torch.zeros(1, 1, 3),
+        "shN": torch.zeros(1, 0, 3),
+    }
+    proxy = GaussianProxy(g, 0, near=0.01, backend="cpu")
+    cam = Camera(intrinsics(40.0, 40.0, 20.0, 15.0), np.eye(3), np.zeros(3), 40, 30)
+    res = proxy.render(cam)
+    assert res.alpha[15, 20] > 0.9
+    assert res.depth[15, 20] == pytest.approx(3.0, rel=1e-4)
+    assert res.depth[0, 0] == 0.0 or res.alpha[0, 0] > 0.5

@@ -93,9 +93,11 @@ def _pixel_rect(mx, my, ex, ey, tx, ty):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def forward(means2d, conics, colors, opacities, extents, background, offsets, ids, order, width, height, tiles_x):
-    """Composite every pixel. Returns image (H, W, 3), final transmittance (H, W) and
-    `last` (H, W) int64: one past the last tile-list entry the pixel used."""
+def forward(means2d, conics, colors, opacities, depths, extents, background, offsets, ids, order, width, height, tiles_x):
+    """Composite every pixel. depths (N,) camera z of the Gaussians. Returns image
+    (H, W, 3), final transmittance (H, W), `last` (H, W) int64: one past the last tile-list
+    entry the pixel used, and the alpha-weighted depth sum (H, W) (divide by 1 - T for the
+    expected depth; not differentiated)."""
     dt = means2d.dtype
     # Constants of the array's float type, so that float32 inputs are computed in float32
     # (expf, not exp): a bare 0.5 would promote every expression to float64.
@@ -103,6 +105,7 @@ def forward(means2d, conics, colors, opacities, extents, background, offsets, id
     image = np.empty((height, width, 3), dt)
     t_final = np.empty((height, width), dt)
     last = np.empty((height, width), np.int64)
+    depth_sum = np.empty((height, width), dt)
     n_tiles = offsets.shape[0] - 1
     for k in prange(n_tiles):
         tile = order[k]
@@ -110,6 +113,7 @@ def forward(means2d, conics, colors, opacities, extents, background, offsets, id
         npx = TILE * TILE
         T = np.ones(npx, dt)
         acc = np.zeros((npx, 3), dt)
+        acc_z = np.zeros(npx, dt)
         end = np.full(npx, offsets[tile], np.int64)
         done = np.zeros(npx, np.bool_)
         pu = np.empty(npx, dt)
@@ -132,6 +136,7 @@ def forward(means2d, conics, colors, opacities, extents, background, offsets, id
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             op = opacities[g]
             cr, cg, cbl = colors[g, 0], colors[g, 1], colors[g, 2]
+            gz = depths[g]
             # alpha >= 1/255 needs sigma <= log(255 opacity): most pixels of the box fail
             # this test and need no exp().
             sig_max = np.log(op / a_min) if op > 0 else -one
@@ -158,6 +163,7 @@ def forward(means2d, conics, colors, opacities, extents, background, offsets, id
                     acc[p, 0] += w * cr
                     acc[p, 1] += w * cg
                     acc[p, 2] += w * cbl
+                    acc_z[p] += w * gz
                     T[p] = t_next
                     end[p] = e + 1
         for p in range(npx):
@@ -168,7 +174,8 @@ def forward(means2d, conics, colors, opacities, extents, background, offsets, id
                     image[y, x, ch] = acc[p, ch] + T[p] * background[ch]
                 t_final[y, x] = T[p]
                 last[y, x] = end[p]
-    return image, t_final, last
+                depth_sum[y, x] = acc_z[p]
+    return image, t_final, last, depth_sum
 
 
 @njit(parallel=True, fastmath=True, cache=True)

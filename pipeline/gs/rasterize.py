@@ -58,6 +58,8 @@ class TileBins:
     def __init__(self, means2d: torch.Tensor, extents: torch.Tensor, depths: torch.Tensor, width: int, height: int):
         self.width, self.height = width, height
         self.extents = _np(extents)
+        self.depths = _np(depths)  # (N,) camera z, for the rendered depth
+        self.depth_sum: np.ndarray | None = None
         self.tiles_x = (width + raster_cpu.TILE - 1) // raster_cpu.TILE
         self.tiles_y = (height + raster_cpu.TILE - 1) // raster_cpu.TILE
         visible = (extents[:, 0] > 0).nonzero().squeeze(1)
@@ -75,10 +77,12 @@ class _CompositeCPU(torch.autograd.Function):
     def forward(ctx, means2d, conics, colors, opacities, background, bins: TileBins):
         t0 = time.perf_counter()
         arrays = [_np(means2d), _np(conics), _np(colors), _np(opacities), bins.extents, _np(background)]
-        image, t_final, last = raster_cpu.forward(*arrays, bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x)
+        image, t_final, last, depth_sum = raster_cpu.forward(
+            *arrays[:4], bins.depths, *arrays[4:], bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x
+        )
         PHASE_SECONDS["forward"] += time.perf_counter() - t0
         ctx.arrays, ctx.bins, ctx.t_final, ctx.last = arrays, bins, t_final, last
-        ctx.dtype = means2d.dtype
+        bins.depth_sum = depth_sum  # alpha-weighted depth, for renders (not differentiated)
         return torch.from_numpy(image), torch.from_numpy(1.0 - t_final)
 
     @staticmethod
@@ -148,7 +152,7 @@ def rasterization(
     PHASE_SECONDS["projection"] += t1 - t0
     PHASE_SECONDS["binning"] += time.perf_counter() - t1
     image, alpha = composite_cpu(means2d, conics, rgb, opacities, background, bins)
-    return image, alpha, {"means2d": means2d, "extents": extents, "depths": depths, "bins": bins}
+    return image, alpha, {"means2d": means2d, "extents": extents, "depths": depths, "bins": bins, "depth_sum": bins.depth_sum}
 
 
 def _rasterization_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree, background, near):

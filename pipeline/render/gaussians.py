@@ -45,10 +45,15 @@ class GaussianProxy:
         dev = self.means.device
         viewmat = torch.from_numpy(camera.world_to_camera.astype(np.float32)).to(dev)
         K = torch.from_numpy(camera.K.astype(np.float32)).to(dev)
-        image, alpha, _ = rasterization(
+        image, alpha, info = rasterization(
             self.means, self.quats, self.scales, self.opacities, self.coeffs, viewmat, K,
             camera.width, camera.height, sh_degree=self.sh_degree, background=self.background.to(dev),
             near=self.near, backend=self.backend,
         )
         rgb = image.clamp(0, 1).cpu().numpy().astype(np.float32)
-        return RenderResult(rgb, alpha.cpu().numpy().astype(np.float32), np.zeros(alpha.shape, np.float32))
+        a = alpha.cpu().numpy().astype(np.float32)
+        depth = np.zeros(a.shape, np.float32)
+        if info.get("depth_sum") is not None:  # expected z where the splats are mostly opaque
+            covered = a > 0.5
+            depth[covered] = info["depth_sum"][covered] / a[covered]
+        return RenderResult(rgb, a, depth)
