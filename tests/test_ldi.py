@@ -6,7 +6,8 @@ import pytest
 
 from pipeline.camera import Camera, intrinsics, look_at
 from pipeline.render.ldi import LayeredDepthImage, LdiProxy, fill_holes, splat
-from pipeline.stages.ldi import LdiParams, build_ldi, choose_references, merge_layers
+from pipeline.ldi_layers import merge_layers
+from pipeline.stages.ldi import LdiParams, build_ldi, choose_references
 
 
 def cam_at(eye, target=(0.0, 0.0, 0.0), w=40, h=30, f=40.0):

@@ -17,10 +17,9 @@ import numpy as np
 import torch
 
 from . import raster_cpu
+from .config import BACKENDS
 from .projection import project_gaussians
 from .sh import eval_sh
-
-BACKENDS = ("auto", "cpu", "gsplat")
 
 # Seconds spent in each phase of the CPU backend since the process started (for the
 # training report and the benchmarks); a caller may reset it.

@@ -24,8 +24,7 @@ from ..camera import cameras_from_reconstruction
 from ..colmap_io import model_points, read_model
 from ..dag import Stage, StageContext
 from ..errors import InputError
-from ..gs.rasterize import BACKENDS
-from ..gs.train import TrainConfig
+from ..gs.config import BACKENDS, TrainConfig
 from ..imaging import read_rgb_float
 from ..render import BACKGROUND
 from .split import read_split

@@ -22,7 +22,6 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from ..camera import Camera
 from ..dag import Stage, StageContext
@@ -66,50 +65,6 @@ def choose_references(cams: list[Camera], k: int) -> list[int]:
     return sorted(chosen)
 
 
-@njit(cache=True)
-def merge_layers(pix, z, color, weight, n_pixels, tol, max_layers, min_support):
-    """Samples sorted by (pixel, z) -> layers. pix (N,) int64, z (N,), color (N, 3),
-    weight (N,). Returns offsets (n_pixels + 1,), depth (M,), color (M, 3), support (M,)."""
-    n = pix.shape[0]
-    out_d = np.empty(n, np.float32)
-    out_c = np.empty((n, 3), np.float32)
-    out_w = np.empty(n, np.float32)
-    counts = np.zeros(n_pixels + 1, np.int64)
-    m = 0
-    i = 0
-    while i < n:
-        p = pix[i]
-        j = i
-        kept = 0
-        while j < n and pix[j] == p:
-            # one layer: samples within tol of its front sample
-            front = z[j]
-            sw = 0.0
-            sz = 0.0
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            while j < n and pix[j] == p and z[j] <= front * (1.0 + tol):
-                w = weight[j]
-                sw += w
-                sz += w * z[j]
-                s0 += w * color[j, 0]
-                s1 += w * color[j, 1]
-                s2 += w * color[j, 2]
-                j += 1
-            if kept < max_layers and sw >= min_support and sw > 0:
-                out_d[m] = sz / sw
-                out_c[m, 0] = s0 / sw
-                out_c[m, 1] = s1 / sw
-                out_c[m, 2] = s2 / sw
-                out_w[m] = sw
-                m += 1
-                kept += 1
-        counts[p + 1] = kept
-        i = j
-    return np.cumsum(counts), out_d[:m], out_c[:m], out_w[:m]
-
-
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
     """One LDI for `ref` from views = [(camera, depth (H, W), rgb float (H, W, 3))]."""
     pix_all, z_all, c_all, w_all = [], [], [], []
@@ -135,6 +90,8 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
         w_all.append(np.clip(cos, 0.05, 1.0))
     if not pix_all:
         return None
+    from ..ldi_layers import merge_layers  # numba: imported when an LDI is built, not with the registry
+
     pix, z = np.concatenate(pix_all), np.concatenate(z_all)
     order = np.lexsort((z, pix))
     return merge_layers(
