@@ -92,6 +92,23 @@ def _pixel_rect(mx, my, ex, ey, tx, ty):
     return x_lo, x_hi, y_lo, y_hi
 
 
+@njit(inline="always")
+def _alpha(mx, my, ca, cb, cc, op, u, v, sig_max, half, zero, a_max, a_min):
+    """alpha of one Gaussian at the pixel centre (u, v), with exp(-sigma) and d = mean -
+    pixel; alpha = zero where the pixel is skipped (sigma < 0, or alpha < 1/255). The one
+    definition the forward and backward kernels share, so they skip the same pixels."""
+    dx = mx - u
+    dy = my - v
+    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+    if sigma < 0 or sigma > sig_max:  # sigma > log(255 opacity): alpha < 1/255 without exp()
+        return zero, zero, dx, dy
+    gauss = np.exp(-sigma)
+    alpha = min(a_max, op * gauss)
+    if alpha < a_min:
+        return zero, zero, dx, dy
+    return alpha, gauss, dx, dy
+
+
 @njit(parallel=True, fastmath=True, cache=True)
 def forward(means2d, conics, colors, opacities, depths, extents, background, offsets, ids, order, width, height, tiles_x):
     """Composite every pixel. depths (N,) camera z of the Gaussians. Returns image
@@ -101,7 +118,8 @@ def forward(means2d, conics, colors, opacities, depths, extents, background, off
     dt = means2d.dtype
     # Constants of the array's float type, so that float32 inputs are computed in float32
     # (expf, not exp): a bare 0.5 would promote every expression to float64.
-    half, one, a_max, a_min, t_min = dt.type(0.5), dt.type(1.0), dt.type(ALPHA_MAX), dt.type(ALPHA_MIN), dt.type(T_MIN)
+    half, one, zero = dt.type(0.5), dt.type(1.0), dt.type(0.0)
+    a_max, a_min, t_min = dt.type(ALPHA_MAX), dt.type(ALPHA_MIN), dt.type(T_MIN)
     image = np.empty((height, width, 3), dt)
     t_final = np.empty((height, width), dt)
     last = np.empty((height, width), np.int64)
@@ -137,8 +155,6 @@ def forward(means2d, conics, colors, opacities, depths, extents, background, off
             op = opacities[g]
             cr, cg, cbl = colors[g, 0], colors[g, 1], colors[g, 2]
             gz = depths[g]
-            # alpha >= 1/255 needs sigma <= log(255 opacity): most pixels of the box fail
-            # this test and need no exp().
             sig_max = np.log(op / a_min) if op > 0 else -one
             x_lo, x_hi, y_lo, y_hi = _pixel_rect(mx, my, extents[g, 0], extents[g, 1], tx, ty)
             for py in range(y_lo, y_hi):
@@ -146,13 +162,8 @@ def forward(means2d, conics, colors, opacities, depths, extents, background, off
                     p = py * TILE + px
                     if done[p]:
                         continue
-                    dx = mx - pu[p]
-                    dy = my - pv[p]
-                    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sigma < 0 or sigma > sig_max:
-                        continue
-                    alpha = min(a_max, op * np.exp(-sigma))
-                    if alpha < a_min:
+                    alpha, _, _, _ = _alpha(mx, my, ca, cb, cc, op, pu[p], pv[p], sig_max, half, zero, a_max, a_min)
+                    if alpha == zero:
                         continue
                     t_next = T[p] * (one - alpha)
                     if t_next < t_min:
@@ -244,16 +255,10 @@ def backward(means2d, conics, colors, opacities, extents, background, offsets, i
                     p = py * TILE + px
                     if e >= end[p]:
                         continue
-                    dx = mx - pu[p]
-                    dy = my - pv[p]
-                    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sigma < 0 or sigma > sig_max:
+                    alpha, gauss, dx, dy = _alpha(mx, my, ca, cb, cc, op, pu[p], pv[p], sig_max, half, zero, a_max, a_min)
+                    if alpha == zero:
                         continue
-                    gauss = np.exp(-sigma)
                     raw = op * gauss
-                    alpha = min(a_max, raw)
-                    if alpha < a_min:
-                        continue
                     ra = one / (one - alpha)
                     Ti = T[p] * ra  # transmittance in front of this Gaussian
                     w = alpha * Ti
