@@ -58,7 +58,6 @@ class TileBins:
         self.width, self.height = width, height
         self.extents = _np(extents)
         self.depths = _np(depths)  # (N,) camera z, for the rendered depth
-        self.depth_sum: np.ndarray | None = None
         self.tiles_x = (width + raster_cpu.TILE - 1) // raster_cpu.TILE
         self.tiles_y = (height + raster_cpu.TILE - 1) // raster_cpu.TILE
         visible = (extents[:, 0] > 0).nonzero().squeeze(1)
@@ -75,17 +74,19 @@ class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, background, bins: TileBins):
         t0 = time.perf_counter()
-        arrays = [_np(means2d), _np(conics), _np(colors), _np(opacities), bins.extents, _np(background)]
+        g = [_np(means2d), _np(conics), _np(colors), _np(opacities)]
+        rest = [bins.extents, _np(background)]
         image, t_final, last, depth_sum = raster_cpu.forward(
-            *arrays[:4], bins.depths, *arrays[4:], bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x
+            *g, bins.depths, *rest, bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x
         )
         PHASE_SECONDS["forward"] += time.perf_counter() - t0
-        ctx.arrays, ctx.bins, ctx.t_final, ctx.last = arrays, bins, t_final, last
-        bins.depth_sum = depth_sum  # alpha-weighted depth, for renders (not differentiated)
-        return torch.from_numpy(image), torch.from_numpy(1.0 - t_final)
+        ctx.arrays, ctx.bins, ctx.t_final, ctx.last = g + rest, bins, t_final, last
+        depth_sum = torch.from_numpy(depth_sum)
+        ctx.mark_non_differentiable(depth_sum)  # alpha-weighted depth, for renders only
+        return torch.from_numpy(image), torch.from_numpy(1.0 - t_final), depth_sum
 
     @staticmethod
-    def backward(ctx, v_image, v_alpha):
+    def backward(ctx, v_image, v_alpha, _v_depth):
         t0 = time.perf_counter()
         bins = ctx.bins
         dt = ctx.arrays[0].dtype
@@ -104,7 +105,8 @@ def composite_cpu(means2d, conics, colors, opacities, background, bins: TileBins
     means2d (N, 2), conics (N, 3), colors (N, 3), opacities (N,), background (3,).
     Returns image (H, W, 3) and alpha (H, W) = 1 - final transmittance.
     """
-    return _CompositeCPU.apply(means2d, conics, colors, opacities, background, bins)
+    image, alpha, _ = _CompositeCPU.apply(means2d, conics, colors, opacities, background, bins)
+    return image, alpha
 
 
 def rasterization(
@@ -130,7 +132,8 @@ def rasterization(
     background (3,) RGB (default black).
     Returns image (H, W, 3), alpha (H, W) and info: means2d (N, 2) (retain_grad() on it
     gives the screen-space gradient used by densification), extents (N, 2) px (0 = not
-    drawn), depths (N,), and for the CPU backend the tile bins.
+    drawn), depths (N,), and for the CPU backend the tile bins and depth_sum (H, W), the
+    alpha-weighted z (divide by alpha for the expected depth).
     """
     backend = resolve_backend(backend)
     if background is None:
@@ -150,8 +153,8 @@ def rasterization(
     bins = TileBins(means2d, extents, depths, width, height)
     PHASE_SECONDS["projection"] += t1 - t0
     PHASE_SECONDS["binning"] += time.perf_counter() - t1
-    image, alpha = composite_cpu(means2d, conics, rgb, opacities, background, bins)
-    return image, alpha, {"means2d": means2d, "extents": extents, "depths": depths, "bins": bins, "depth_sum": bins.depth_sum}
+    image, alpha, depth_sum = _CompositeCPU.apply(means2d, conics, rgb, opacities, background, bins)
+    return image, alpha, {"means2d": means2d, "extents": extents, "depths": depths, "bins": bins, "depth_sum": depth_sum.numpy()}
 
 
 def _rasterization_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree, background, near):
