@@ -51,14 +51,6 @@ class Adam:
             p.addcdiv_(m, denom, value=-self.lrs[k] / bc1)
 
 
-def _downscaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Intrinsics of an image resized by (sx, sy); pixel centres at +0.5 scale exactly."""
-    K2 = K.copy()
-    K2[0] *= sx
-    K2[1] *= sy
-    return K2
-
-
 class Trainer:
     """Gaussians, optimizer and schedules of one training run.
 
@@ -90,7 +82,7 @@ class Trainer:
                 else:
                     w, h = max(1, round(cam.width / 2**level)), max(1, round(cam.height / 2**level))
                     im = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-                K = _downscaled_K(cam.K, w / cam.width, h / cam.height)
+                K = cam.scaled(w, h).K  # pixel centres at +0.5 scale exactly
                 levels.append((torch.from_numpy(np.ascontiguousarray(im, np.float32)).to(dev), torch.from_numpy(K.astype(np.float32)).to(dev), w, h))
             self.pyramids.append(levels)
         self.viewmats = [torch.from_numpy(cam.world_to_camera.astype(np.float32)).to(dev) for cam in cameras]

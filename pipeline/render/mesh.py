@@ -20,11 +20,10 @@ import json
 
 import numpy as np
 
-from ..camera import Camera, cameras_from_reconstruction
-from ..colmap_io import read_model
+from ..camera import Camera
 from ..imaging import read_rgb_float, sample_bilinear
 from ..o3d import import_open3d
-from ..stages.split import read_split
+from ..stages.split import training_views
 from . import BACKGROUND, RenderResult, view_costs
 
 VISIBILITY_TOL = 0.01  # relative depth agreement for a source to see a surface point
@@ -32,11 +31,21 @@ FEATHER_FRACTION = 0.06  # border fade, share of the smaller image side
 CANDIDATES = 6  # source photos considered per frame (nearest in view direction and position)
 
 
+def cast_rays(scene, camera: Camera):
+    """Ray-cast an Open3D RaycastingScene through every pixel centre of `camera`.
+    Returns (H*W,) z-depth (inf = miss), primitive ids, (H*W, 2) primitive uvs and the
+    (H*W, 3) ray directions (scaled so that camera z = 1, hence t_hit is the z-depth)."""
+    o3d = import_open3d()
+    dirs = camera.pixel_rays().reshape(-1, 3)
+    rays = np.concatenate([np.broadcast_to(camera.center, dirs.shape), dirs], axis=1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    return hit["t_hit"].numpy(), hit["primitive_ids"].numpy().astype(np.int64), hit["primitive_uvs"].numpy(), dirs
+
+
 class MeshProxy:
     def __init__(self, vertices, faces, colors, blend: str = "ulr", sources=None, radius: float = 1.0, k: int = 4,
                  uvs=None, texture=None):
         o3d = import_open3d()
-        self._o3d = o3d
         self.faces = faces.astype(np.int64)
         self.colors = colors.astype(np.float32)
         self.blend = blend
@@ -58,12 +67,7 @@ class MeshProxy:
         o3d = import_open3d()
         m = o3d.io.read_triangle_mesh(str(mesh_artifact.file("mesh.ply")))
         blend = mesh_artifact.meta.get("params", {}).get("blend", "ulr")
-        sources = []
-        if blend == "ulr":
-            train = set(read_split(split_artifact)["train"])
-            for cam in cameras_from_reconstruction(read_model(sfm_artifact.file("sparse/0"))):
-                if cam.name in train:
-                    sources.append((cam, read_rgb_float(sfm_artifact.file("images/" + cam.name))))
+        sources = training_views(sfm_artifact, split_artifact) if blend == "ulr" else []
         radius = json.loads(sfm_artifact.file("scene.json").read_text())["radius"]
         if blend == "baked" and mesh_artifact.file("textured.npz").is_file():
             with np.load(mesh_artifact.file("textured.npz")) as z:
@@ -73,10 +77,7 @@ class MeshProxy:
         return cls(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors), blend, sources, radius)
 
     def _cast(self, camera: Camera):
-        dirs = camera.pixel_rays().reshape(-1, 3)  # camera z = 1: t_hit is the z-depth
-        rays = np.concatenate([np.broadcast_to(camera.center, dirs.shape), dirs], axis=1).astype(np.float32)
-        hit = self.scene.cast_rays(self._o3d.core.Tensor(rays))
-        return hit["t_hit"].numpy(), hit["primitive_ids"].numpy().astype(np.int64), hit["primitive_uvs"].numpy(), dirs
+        return cast_rays(self.scene, camera)
 
     def _candidates(self, camera: Camera) -> list[int]:
         costs = view_costs([c for c, _, _ in self.sources], camera, self.radius)

@@ -20,14 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import cameras_from_reconstruction
 from ..colmap_io import model_points, read_model
 from ..dag import Stage, StageContext
 from ..errors import InputError
 from ..gs.config import BACKENDS, TrainConfig
-from ..imaging import read_rgb_float
 from ..render import BACKGROUND
-from .split import read_split
+from .split import training_views
 
 CHECKPOINT_SECONDS = float(os.environ.get("IBR_CHECKPOINT_SECONDS", "30"))
 CHECKPOINT = "checkpoint.npz"
@@ -75,12 +73,8 @@ def training_scale(width: int, height: int, resolution: float, max_size: int) ->
 
 
 def _training_views(sfm, split, resolution: float, max_size: int = 0):
-    train = set(read_split(split)["train"])
     cams, images = [], []
-    for cam in cameras_from_reconstruction(read_model(sfm.file("sparse/0"))):
-        if cam.name not in train:
-            continue
-        img = read_rgb_float(sfm.file("images/" + cam.name))
+    for cam, img in training_views(sfm, split):
         scale = training_scale(cam.width, cam.height, resolution, max_size)
         if scale < 1:
             import cv2
@@ -119,8 +113,11 @@ def run(ctx: StageContext) -> dict:
         backend = resolve_backend(p.backend)
     except RuntimeError as e:
         raise InputError(f"gaussians.backend={p.backend}: {e}; use backend=cpu or auto") from None
-    trainer = Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, BACKGROUND)
 
+    def new_trainer():
+        return Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, BACKGROUND)
+
+    trainer = new_trainer()
     ckpt = ctx.scratch / CHECKPOINT if ctx.scratch else None
     resumed_from = 0
     if ckpt is not None and ckpt.is_file():
@@ -131,7 +128,7 @@ def run(ctx: StageContext) -> dict:
             ctx.info(f"resumed training from the checkpoint at iteration {resumed_from}")
         except (OSError, ValueError, KeyError) as e:
             ctx.warn(f"ignoring an unreadable checkpoint ({e}); training from the start")
-            trainer = Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, BACKGROUND)
+            trainer = new_trainer()
 
     task = ctx.progress.task(f"training ({backend})", p.iterations)
     task.advance(trainer.step)

@@ -170,11 +170,9 @@ def texture_mesh(ctx: StageContext, mesh, p: MeshParams) -> dict:
     textured.npz, texture.png and the textured mesh.glb."""
     import cv2
 
-    from ..camera import cameras_from_reconstruction
-    from ..colmap_io import read_model
-    from ..imaging import read_rgb_float
+    from ..render.mesh import cast_rays
     from ..texture import bake_texture, make_atlas
-    from .split import read_split
+    from .split import training_views
 
     o3d = import_open3d()
     copy = mesh
@@ -195,13 +193,9 @@ def texture_mesh(ctx: StageContext, mesh, p: MeshParams) -> dict:
     scene.add_triangles(tmesh)
 
     def cast_depth(cam):
-        dirs = cam.pixel_rays().reshape(-1, 3)
-        rays = np.concatenate([np.broadcast_to(cam.center, dirs.shape), dirs], axis=1).astype(np.float32)
-        return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(cam.height, cam.width)
+        return cast_rays(scene, cam)[0].reshape(cam.height, cam.width)
 
-    sfm = ctx.inputs["sfm"]
-    train = set(read_split(ctx.inputs["split"])["train"])
-    views = [(c, read_rgb_float(sfm.file("images/" + c.name))) for c in cameras_from_reconstruction(read_model(sfm.file("sparse/0"))) if c.name in train]
+    views = training_views(ctx.inputs["sfm"], ctx.inputs["split"])
     task = ctx.progress.task("baking the texture", None)
     tex, seen = bake_texture(verts, faces, uvs, vcol, views, p.texture_size, cast_depth)
     task.done()

@@ -43,6 +43,18 @@ def read_split(artifact) -> dict:
     return json.loads(artifact.file("split.json").read_text())
 
 
+def training_views(sfm_artifact, split_artifact) -> list:
+    """[(Camera, (H, W, 3) float32 RGB in [0, 1])] of the training views: the undistorted
+    model's cameras and photos, sorted by name."""
+    from ..camera import cameras_from_reconstruction
+    from ..colmap_io import read_model
+    from ..imaging import read_rgb_float
+
+    train = set(read_split(split_artifact)["train"])
+    cams = cameras_from_reconstruction(read_model(sfm_artifact.file("sparse/0")))
+    return [(c, read_rgb_float(sfm_artifact.file("images/" + c.name))) for c in cams if c.name in train]
+
+
 STAGE = Stage(
     name="split",
     version="1",
