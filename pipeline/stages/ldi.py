@@ -107,16 +107,8 @@ def run(ctx: StageContext) -> dict:
     names = sorted(n for n in depths if n in train)
     if not names:
         raise InputError("ldi: the depth stage produced no depth maps for the training views")
-    sfm = ctx.inputs["sfm"]
-    views = []
-    for n in names:
-        cam = depth_cams[n]
-        rgb = read_rgb_float(sfm.file("images/" + n))
-        if rgb.shape[:2] != (cam.height, cam.width):
-            import cv2
-
-            rgb = cv2.resize(rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-        views.append((cam, depths[n], rgb))
+    dep = ctx.inputs["depth"]  # its images/ are at the depth maps' resolution
+    views = [(depth_cams[n], depths[n], read_rgb_float(dep.file("images/" + n))) for n in names]
     cams = [v[0] for v in views]
     refs = choose_references(cams, p.references)
     info = {"references": []}
@@ -149,7 +141,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="1",
+    version="2",
     params=LdiParams,
     needs=("depth", "sfm", "split"),
     run=run,
