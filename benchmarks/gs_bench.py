@@ -1,7 +1,7 @@
 """3D Gaussian Splatting benchmarks: training speed by Gaussian count, quality per preset,
 render speed.
 
-    python benchmarks/gs_bench.py speed   [--counts 1500,12000,100000]
+    python benchmarks/gs_bench.py speed   [--counts 1500,12000,100000] [--kernels cpp,numba]
     python benchmarks/gs_bench.py quality [--presets fast,default,quality] [--captures sample,beer]
     python benchmarks/gs_bench.py render  WORKDIR
 
@@ -10,7 +10,8 @@ points subsampled or jittered to each count and initialised as in training; 50
 iterations without densification to let opacities and scales settle, then 30 timed
 iterations, split into projection (+SH), binning, rasterizer forward, loss, rasterizer
 backward, the rest of the backward pass (loss and projection, by autograd) and the
-optimizer. quality: `ibr run --config PRESET --eval` on the 32-view sample capture (and
+optimizer; once per CPU kernel implementation (the C++ kernels and the numba fallback),
+side by side. quality: `ibr run --config PRESET --eval` on the 32-view sample capture (and
 ../shared/data/beer with --captures sample,beer) in a fresh workdir each; wall time, Gaussian count,
 PSNR/SSIM and the peak resident memory of the run (/usr/bin/time). render: frames per second of the
 trained Gaussians of WORKDIR at 640x360.
@@ -63,15 +64,13 @@ def _points_at_count(xyz: np.ndarray, rgb: np.ndarray, n: int, rng) -> tuple[np.
     return xyz[idx] + jitter, rgb[idx]
 
 
-def speed(counts: list[int], iterations: int = 30, warmup: int = 50) -> dict:
+def speed(counts: list[int], kernels: list[str], iterations: int = 30, warmup: int = 50) -> dict:
+    import os
+
     import torch
 
     from pipeline.colmap_io import model_points, read_model
-    from pipeline.gs import rasterize
-    from pipeline.gs.model import init_from_points
-    from pipeline.gs.train import Trainer
-    from pipeline.render import BACKGROUND
-    from pipeline.stages.gaussians import GaussiansParams, _training_views, train_config
+    from pipeline.stages.gaussians import _training_views
 
     out = {"machine": machine(), "torch_threads": torch.get_num_threads(), "capture": "sample_data_gen 24 views 480x360", "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
@@ -79,36 +78,49 @@ def speed(counts: list[int], iterations: int = 30, warmup: int = 50) -> dict:
         xyz, rgb, _ = model_points(read_model(arts["sfm"].file("sparse/0")))
         cams, images = _training_views(arts["sfm"], arts["split"], 1.0)
         radius = json.loads(arts["sfm"].file("scene.json").read_text())["radius"]
-        rng = np.random.default_rng(0)
-        for n in counts:
-            p = GaussiansParams(iterations=10**6, densify_from=10**6, opacity_reset_every=0, sh_increase_every=1, coarse_levels=0)
-            pts, cols = _points_at_count(xyz, rgb, n, rng)
-            tr = Trainer(train_config(p), init_from_points(pts, cols, 3), cams, images, 1.1 * radius, BACKGROUND)
-            for _ in range(warmup):
-                tr.train_step()
-            for k in rasterize.PHASE_SECONDS:
-                rasterize.PHASE_SECONDS[k] = 0.0
-            for k in tr.timings:
-                tr.timings[k] = 0.0
-            t0 = time.perf_counter()
-            for _ in range(iterations):
-                tr.train_step()
-            total = (time.perf_counter() - t0) / iterations
-            ph = {k: v / iterations for k, v in rasterize.PHASE_SECONDS.items()}
-            tm = {k: v / iterations for k, v in tr.timings.items()}
-            split = {
-                "projection": ph["projection"],
-                "binning": ph["binning"],
-                "forward": ph["forward"],
-                "loss": tm["loss"],
-                "backward_rasterizer": ph["backward"],
-                "backward_loss_and_projection": tm["backward"] - ph["backward"],
-                "optimizer": tm["optimizer"],
-            }
-            row = {"gaussians": tr.count, "seconds_per_iteration": round(total, 4), "split_s": {k: round(v, 4) for k, v in split.items()}}
-            out["runs"].append(row)
-            print(json.dumps(row))
+        for kernel in kernels:
+            os.environ["IBR_RASTER_KERNELS"] = kernel  # read by every TileBins
+            rng = np.random.default_rng(0)
+            for n in counts:
+                row = _speed_run(n, kernel, rng, xyz, rgb, cams, images, radius, iterations, warmup)
+                out["runs"].append(row)
+                print(json.dumps(row))
     return out
+
+
+def _speed_run(n, kernel, rng, xyz, rgb, cams, images, radius, iterations, warmup) -> dict:
+    """One timed training run with n Gaussians: s/iteration and its split by phase."""
+    from pipeline.gs import rasterize
+    from pipeline.gs.model import init_from_points
+    from pipeline.gs.train import Trainer
+    from pipeline.render import BACKGROUND
+    from pipeline.stages.gaussians import GaussiansParams, train_config
+
+    p = GaussiansParams(iterations=10**6, densify_from=10**6, opacity_reset_every=0, sh_increase_every=1, coarse_levels=0)
+    pts, cols = _points_at_count(xyz, rgb, n, rng)
+    tr = Trainer(train_config(p), init_from_points(pts, cols, 3), cams, images, 1.1 * radius, BACKGROUND)
+    for _ in range(warmup):
+        tr.train_step()
+    for k in rasterize.PHASE_SECONDS:
+        rasterize.PHASE_SECONDS[k] = 0.0
+    for k in tr.timings:
+        tr.timings[k] = 0.0
+    t0 = time.perf_counter()
+    for _ in range(iterations):
+        tr.train_step()
+    total = (time.perf_counter() - t0) / iterations
+    ph = {k: v / iterations for k, v in rasterize.PHASE_SECONDS.items()}
+    tm = {k: v / iterations for k, v in tr.timings.items()}
+    split = {
+        "projection": ph["projection"],
+        "binning": ph["binning"],
+        "forward": ph["forward"],
+        "loss": tm["loss"],
+        "backward_rasterizer": ph["backward"],
+        "backward_loss_and_projection": tm["backward"] - ph["backward"],
+        "optimizer": tm["optimizer"],
+    }
+    return {"kernels": kernel, "gaussians": tr.count, "seconds_per_iteration": round(total, 4), "split_s": {k: round(v, 4) for k, v in split.items()}}
 
 
 def quality(presets: list[str], names: list[str]) -> dict:
@@ -200,6 +212,7 @@ def main() -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("speed")
     s.add_argument("--counts", default="1500,12000,100000")
+    s.add_argument("--kernels", default="cpp,numba", help="CPU kernel implementations to time, comma-separated")
     q = sub.add_parser("quality")
     q.add_argument("--presets", default="fast,default,quality")
     q.add_argument("--captures", default="sample", help="sample and/or names under ../shared/data, comma-separated")
@@ -208,7 +221,7 @@ def main() -> None:
     a = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     if a.cmd == "speed":
-        res = speed([int(c) for c in a.counts.split(",")])
+        res = speed([int(c) for c in a.counts.split(",")], a.kernels.split(","))
     elif a.cmd == "quality":
         res = quality(a.presets.split(","), a.captures.split(","))
     else:

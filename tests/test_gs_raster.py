@@ -1,5 +1,7 @@
 """The Gaussian rasterizer: projection geometry, SH, and the CPU kernels' forward and
-backward against the dense pure-torch reference (float64, exact gradients by autograd)."""
+backward against the dense pure-torch reference (float64, exact gradients by autograd).
+The kernel tests run on both implementations, the vectorized C++ one and the numba
+fallback (the `kernels` fixture)."""
 
 import numpy as np
 import pytest
@@ -8,12 +10,25 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.camera import Camera, intrinsics, look_at
+from pipeline.gs import raster_cpp
 from pipeline.gs.projection import DILATION, covariances, project_gaussians, quat_to_rotmat
 from pipeline.gs.rasterize import TileBins, composite_cpu, rasterization
 from pipeline.gs.reference import composite_reference
 from pipeline.gs.sh import eval_sh, num_sh_bases, rgb_to_sh
 
 F64 = torch.float64
+
+
+AVAILABLE_KERNELS = ("cpp", "numba") if raster_cpp._compiler() else ("numba",)
+
+
+@pytest.fixture(params=["cpp", "numba"])
+def kernels(request, monkeypatch):
+    """Select the CPU kernels for everything the test renders (IBR_RASTER_KERNELS)."""
+    if request.param == "cpp" and raster_cpp._compiler() is None:
+        pytest.skip("no C++ compiler on this machine: only the numba kernels can run")
+    monkeypatch.setenv("IBR_RASTER_KERNELS", request.param)
+    return request.param
 
 
 def scene(seed: int, n: int, opacity=(0.05, 0.95), dtype=F64):
@@ -32,19 +47,19 @@ def view(width=40, height=30, dtype=F64):
     return torch.eye(4, dtype=dtype), K, width, height
 
 
-def render_both(means, quats, scales, opac, colors, bg, viewmat, K, W, H):
+def render_both(means, quats, scales, opac, colors, bg, viewmat, K, W, H, kernels="auto"):
     out = {}
     for name in ("cpu", "reference"):
         m2, con, d, ext = project_gaussians(means, quats, scales, viewmat, K, W, H, 0.01, opac)
         if name == "cpu":
-            out[name] = composite_cpu(m2, con, colors, opac, bg, TileBins(m2, ext, d, W, H))
+            out[name] = composite_cpu(m2, con, colors, opac, bg, TileBins(m2, ext, d, W, H, kernels))
         else:
             out[name] = composite_reference(m2, con, colors, opac, bg, ext, d, W, H)
     return out
 
 
 @pytest.mark.parametrize("seed,opacity", [(0, (0.05, 0.95)), (1, (0.9, 1.0)), (2, (0.002, 0.05))])
-def test_cpu_backward_matches_autograd_through_the_reference(seed, opacity):
+def test_cpu_backward_matches_autograd_through_the_reference(seed, opacity, kernels):
     means, quats, scales, opac, coeffs = scene(seed, 60, opacity)
     colors = torch.rand(60, 3, dtype=F64)
     leaves = [t.requires_grad_() for t in (means, quats, scales, opac, colors)]
@@ -63,7 +78,7 @@ def test_cpu_backward_matches_autograd_through_the_reference(seed, opacity):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12 * float(b.abs().max()), msg=what)
 
 
-def test_opaque_scene_stops_at_the_transmittance_floor():
+def test_opaque_scene_stops_at_the_transmittance_floor(kernels):
     means, quats, scales, opac, _ = scene(1, 60, (0.995, 1.0))
     viewmat, K, W, H = view()
     out = render_both(means, quats, scales, opac, torch.rand(60, 3, dtype=F64), torch.zeros(3, dtype=F64), viewmat, K, W, H)
@@ -76,16 +91,21 @@ def test_opaque_scene_stops_at_the_transmittance_floor():
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 40))
 def test_float32_forward_matches_the_reference(seed, n):
+    for kernels in AVAILABLE_KERNELS:
+        _float32_forward_matches_the_reference(seed, n, kernels)
+
+
+def _float32_forward_matches_the_reference(seed, n, kernels):
     means, quats, scales, opac, _ = scene(seed, n)
     colors = torch.rand(n, 3, dtype=F64, generator=torch.Generator().manual_seed(seed))
     viewmat, K, W, H = view(37, 29)  # partial tiles at the right and bottom edges
     ref = render_both(means, quats, scales, opac, colors, torch.ones(3, dtype=F64), viewmat, K, W, H)["reference"]
     f = [t.float() for t in (means, quats, scales, opac, colors)]
-    out = render_both(*f, torch.ones(3), viewmat.float(), K.float(), W, H)["cpu"]
+    out = render_both(*f, torch.ones(3), viewmat.float(), K.float(), W, H, kernels)["cpu"]
     assert torch.allclose(out[0].double(), ref[0], atol=2e-4)
 
 
-def test_full_rasterization_with_sh_degree_3_matches_reference_gradients():
+def test_full_rasterization_with_sh_degree_3_matches_reference_gradients(kernels):
     means, quats, scales, opac, coeffs = scene(5, 30)
     leaves = [t.requires_grad_() for t in (means, quats, scales, opac, coeffs)]
     viewmat, K, W, H = view()
@@ -206,7 +226,7 @@ def test_cpu_and_gsplat_backends_agree():
     assert (cpu - gpu.cpu()).abs().mean() < 1e-3
 
 
-def test_rendered_depth_is_the_expected_z_of_an_opaque_gaussian():
+def test_rendered_depth_is_the_expected_z_of_an_opaque_gaussian(kernels):
     from pipeline.render.gaussians import GaussianProxy
 
     g = {
@@ -223,3 +243,52 @@ def test_rendered_depth_is_the_expected_z_of_an_opaque_gaussian():
     assert res.alpha[15, 20] > 0.9
     assert res.depth[15, 20] == pytest.approx(3.0, rel=1e-4)
     assert res.depth[0, 0] == 0.0 or res.alpha[0, 0] > 0.5
+
+
+# -- the C++ kernels' build ------------------------------------------------------------
+
+
+def test_loading_the_cpp_kernels_keeps_denormals():
+    """-ffast-math at link time would add crtfastmath.o, whose load switches the whole
+    process to flush-to-zero: torch, numpy and the tests would all compute differently."""
+    if raster_cpp._compiler() is None:
+        pytest.skip("no C++ compiler on this machine")
+    assert raster_cpp.available()
+    tiny = np.float32(1e-40)  # a float32 subnormal
+    assert tiny * np.float32(1.0) > 0
+    assert float(torch.tensor(1e-40, dtype=torch.float32) * 1.0) > 0
+
+
+def test_without_a_compiler_the_numba_kernels_are_used(monkeypatch, tmp_path, caplog):
+    from pipeline.gs import raster_cpu
+    from pipeline.gs.rasterize import cpu_kernels
+
+    monkeypatch.setattr(raster_cpp, "_compiler", lambda: None)
+    monkeypatch.setenv("IBR_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.delenv("IBR_RASTER_KERNELS", raising=False)
+    raster_cpp.library.cache_clear()
+    try:
+        with caplog.at_level("WARNING"):
+            assert cpu_kernels("auto") is raster_cpu
+        assert "no C++ compiler" in caplog.text
+        with pytest.raises(RuntimeError, match="could not be built"):
+            cpu_kernels("cpp")
+    finally:
+        raster_cpp.library.cache_clear()
+    with pytest.raises(ValueError, match="kernels must be one of"):
+        cpu_kernels("fortran")
+
+
+def test_kernel_build_is_cached_by_source_and_rebuilt_after_an_edit(monkeypatch, tmp_path):
+    if raster_cpp._compiler() is None:
+        pytest.skip("no C++ compiler on this machine")
+    monkeypatch.setenv("IBR_KERNEL_CACHE", str(tmp_path / "k"))
+    first = raster_cpp.build()
+    assert first.exists() and first.parent == tmp_path / "k"
+    assert raster_cpp.build() == first  # cached: no second compile
+    edited = tmp_path / "raster_kernels.cpp"
+    edited.write_text(raster_cpp.SOURCE.read_text() + "\n// edited\n")
+    monkeypatch.setattr(raster_cpp, "SOURCE", edited)
+    second = raster_cpp.build()
+    assert second != first and second.exists()
+    assert [p.name for p in second.parent.iterdir() if not p.name.endswith(".so")] == []  # no leftovers

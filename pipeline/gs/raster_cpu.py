@@ -1,5 +1,9 @@
 """CPU kernels of the Gaussian rasterizer (numba, parallel over 16x16 pixel tiles).
 
+The tile binning used by every CPU path, and the compositing kernels' fallback: the
+vectorized C++ kernels of pipeline.gs.raster_cpp (same inputs and outputs, about 3.5x
+faster) are used wherever a C++ compiler builds them.
+
 Conventions (as gsplat and the Inria code): pixel (row i, column j) is evaluated at
 (u, v) = (j + 0.5, i + 0.5); ``conic`` = (a, b, c) is the inverse of the 2D covariance
 [[a, b], [b, c]]; a Gaussian affects the pixels whose centres lie in its bounding box

@@ -3,20 +3,23 @@
 ``rasterization(means, quats, scales, opacities, colors, viewmat, K, width, height)``
 projects (pipeline.gs.projection, torch autograd), evaluates spherical harmonics, bins
 the 2D Gaussians into 16x16 tiles, sorts them by depth and alpha-composites front to
-back with the CPU kernels of pipeline.gs.raster_cpu, whose backward pass is hand-written.
+back with hand-written forward and backward CPU kernels: the vectorized C++ ones of
+pipeline.gs.raster_cpp (built on first use), or the numba ones of pipeline.gs.raster_cpu
+where no C++ compiler works.
 With ``backend="gsplat"`` (the default where CUDA and gsplat are present) the whole call
 goes to ``gsplat.rasterization`` instead, with the same conventions.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from functools import lru_cache
 
 import numpy as np
 import torch
 
-from . import raster_cpu
+from . import raster_cpp, raster_cpu
 from .config import BACKENDS
 from .projection import project_gaussians
 from .sh import eval_sh
@@ -47,6 +50,25 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
+KERNELS = ("auto", "cpp", "numba")
+
+
+def cpu_kernels(name: str = "auto"):
+    """The module with the CPU backend's forward/backward kernels: ``cpp`` (vectorized,
+    pipeline.gs.raster_cpp, built on first use), ``numba`` (pipeline.gs.raster_cpu, the
+    fallback where no C++ compiler works) or ``auto`` (``$IBR_RASTER_KERNELS``, else cpp
+    where it builds)."""
+    if name == "auto":
+        name = os.environ.get("IBR_RASTER_KERNELS", "auto")
+    if name not in KERNELS:
+        raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, got {name!r}")
+    if name == "numba" or (name == "auto" and not raster_cpp.available()):
+        return raster_cpu
+    if not raster_cpp.available():
+        raise RuntimeError("the C++ rasterizer kernels could not be built (see the warning above)")
+    return raster_cpp
+
+
 def _np(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy())
 
@@ -54,7 +76,8 @@ def _np(t: torch.Tensor) -> np.ndarray:
 class TileBins:
     """Tile lists of one projected view (depth-sorted Gaussian ids per 16x16 tile)."""
 
-    def __init__(self, means2d: torch.Tensor, extents: torch.Tensor, depths: torch.Tensor, width: int, height: int):
+    def __init__(self, means2d: torch.Tensor, extents: torch.Tensor, depths: torch.Tensor, width: int, height: int, kernels: str = "auto"):
+        self.kernels = cpu_kernels(kernels)
         self.width, self.height = width, height
         self.extents = _np(extents)
         self.depths = _np(depths)  # (N,) camera z, for the rendered depth
@@ -63,7 +86,10 @@ class TileBins:
         visible = (extents[:, 0] > 0).nonzero().squeeze(1)
         order = visible[torch.argsort(depths.detach()[visible], stable=True)]
         self.offsets, self.ids = raster_cpu.bin_tiles(_np(means2d), self.extents, _np(order), self.tiles_x, self.tiles_y)
-        self.order = raster_cpu.interleaved_order(self.tiles_x * self.tiles_y)
+        if self.kernels is raster_cpp:
+            self.order = raster_cpp.cost_order(self.offsets)
+        else:
+            self.order = raster_cpu.interleaved_order(self.tiles_x * self.tiles_y)
 
     @property
     def intersections(self) -> int:
@@ -76,7 +102,7 @@ class _CompositeCPU(torch.autograd.Function):
         t0 = time.perf_counter()
         g = [_np(means2d), _np(conics), _np(colors), _np(opacities)]
         rest = [bins.extents, _np(background)]
-        image, t_final, last, depth_sum = raster_cpu.forward(
+        image, t_final, last, depth_sum = bins.kernels.forward(
             *g, bins.depths, *rest, bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x
         )
         PHASE_SECONDS["forward"] += time.perf_counter() - t0
@@ -92,7 +118,7 @@ class _CompositeCPU(torch.autograd.Function):
         dt = ctx.arrays[0].dtype
         v_img = np.ascontiguousarray(v_image.detach().numpy().astype(dt, copy=False)) if v_image is not None else np.zeros((bins.height, bins.width, 3), dt)
         v_a = np.ascontiguousarray(v_alpha.detach().numpy().astype(dt, copy=False)) if v_alpha is not None else np.zeros((bins.height, bins.width), dt)
-        g_means, g_conics, g_colors, g_opac = raster_cpu.backward(
+        g_means, g_conics, g_colors, g_opac = bins.kernels.backward(
             *ctx.arrays, bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x, ctx.t_final, ctx.last, v_img, v_a
         )
         PHASE_SECONDS["backward"] += time.perf_counter() - t0
