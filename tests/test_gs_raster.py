@@ -193,6 +193,26 @@ def test_sh_band_one_is_linear_in_the_direction():
     assert float(eval_sh(1, coeffs, -d)[0, 0]) == pytest.approx(0.4886025119029199)
 
 
+def test_sh_basis_is_orthonormal_on_the_sphere():
+    """The 16 real SH basis functions satisfy integral Y_i Y_j dOmega = delta_ij (Monte
+    Carlo over uniform directions), which pins every constant and sign pattern up to a
+    sign per function."""
+    from pipeline.gs.sh import sh_basis
+
+    d = torch.randn(400_000, 3, dtype=F64, generator=torch.Generator().manual_seed(0))
+    d = d / d.norm(dim=-1, keepdim=True)
+    Y = sh_basis(3, d)
+    gram = 4 * np.pi * (Y.T @ Y) / len(d)
+    torch.testing.assert_close(gram, torch.eye(16, dtype=F64), rtol=0, atol=0.02)
+
+
+def test_eval_sh_gradient_matches_finite_differences():
+    coeffs = torch.randn(5, 16, 3, dtype=F64, generator=torch.Generator().manual_seed(1)).requires_grad_()
+    dirs = torch.randn(5, 3, dtype=F64, generator=torch.Generator().manual_seed(2))
+    dirs = (dirs / dirs.norm(dim=-1, keepdim=True)).requires_grad_()
+    assert torch.autograd.gradcheck(lambda c, d: eval_sh(3, c, d), (coeffs, dirs))
+
+
 def test_ssim_backward_matches_autograd():
     from pipeline.gs.losses import ssim, ssim_autograd
 

@@ -34,35 +34,36 @@ def sh_to_rgb(dc: torch.Tensor) -> torch.Tensor:
     return dc * C0 + 0.5
 
 
+def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
+    """(N, (degree+1)^2) real SH basis functions of unit directions dirs (N, 3)."""
+    x, y, z = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+    cols = [torch.full_like(x, C0)]
+    if degree >= 1:
+        cols += [-C1 * y, C1 * z, -C1 * x]
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        xy, yz, xz = x * y, y * z, x * z
+        cols += [C2[0] * xy, C2[1] * yz, C2[2] * (2.0 * zz - xx - yy), C2[3] * xz, C2[4] * (xx - yy)]
+    if degree >= 3:
+        cols += [
+            C3[0] * y * (3.0 * xx - yy),
+            C3[1] * xy * z,
+            C3[2] * y * (4.0 * zz - xx - yy),
+            C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy),
+            C3[4] * x * (4.0 * zz - xx - yy),
+            C3[5] * z * (xx - yy),
+            C3[6] * x * (xx - 3.0 * yy),
+        ]
+    return torch.stack(cols, -1)
+
+
 def eval_sh(degree: int, coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
     """Colours (N, 3) of SH coefficients (N, K >= (degree+1)^2, 3) seen along unit
-    directions dirs (N, 3) (from the camera centre to the Gaussian), before the +0.5."""
-    out = C0 * coeffs[:, 0]
-    if degree < 1:
-        return out
-    x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
-    out = out - C1 * y * coeffs[:, 1] + C1 * z * coeffs[:, 2] - C1 * x * coeffs[:, 3]
-    if degree < 2:
-        return out
-    xx, yy, zz = x * x, y * y, z * z
-    xy, yz, xz = x * y, y * z, x * z
-    out = (
-        out
-        + C2[0] * xy * coeffs[:, 4]
-        + C2[1] * yz * coeffs[:, 5]
-        + C2[2] * (2.0 * zz - xx - yy) * coeffs[:, 6]
-        + C2[3] * xz * coeffs[:, 7]
-        + C2[4] * (xx - yy) * coeffs[:, 8]
-    )
-    if degree < 3:
-        return out
-    return (
-        out
-        + C3[0] * y * (3.0 * xx - yy) * coeffs[:, 9]
-        + C3[1] * xy * z * coeffs[:, 10]
-        + C3[2] * y * (4.0 * zz - xx - yy) * coeffs[:, 11]
-        + C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * coeffs[:, 12]
-        + C3[4] * x * (4.0 * zz - xx - yy) * coeffs[:, 13]
-        + C3[5] * z * (xx - yy) * coeffs[:, 14]
-        + C3[6] * x * (xx - 3.0 * yy) * coeffs[:, 15]
-    )
+    directions dirs (N, 3) (from the camera centre to the Gaussian), before the +0.5.
+
+    Differentiable in `coeffs` and `dirs`; one broadcast product and sum, so that the
+    backward pass is one product too (indexing each coefficient would cost a full-size
+    zero tensor per basis in the backward; torch's bmm is slow at this shape on the CPU)."""
+    k = num_sh_bases(degree)
+    basis = sh_basis(degree, dirs)
+    return (basis[:, :, None] * coeffs[:, :k]).sum(1)
