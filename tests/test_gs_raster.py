@@ -173,6 +173,41 @@ def test_gaussians_behind_the_camera_or_off_screen_are_culled():
     assert ext[0].tolist() == [0, 0] and ext[1, 0] > 0 and ext[2].tolist() == [0, 0]
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cpp_projection_matches_the_torch_definition_and_its_gradients(seed):
+    """The C++ projection against project_gaussians (float64, autograd): a rotated,
+    translated camera; Gaussians behind it, near the edge (the Jacobian clamp), off
+    screen, faint (opacity-limited boxes) and with unnormalized quaternions."""
+    if raster_cpp._compiler() is None:
+        pytest.skip("no C++ compiler on this machine")
+    from pipeline.gs.rasterize import project
+
+    g = torch.Generator().manual_seed(seed)
+    n = 300
+    means = torch.randn(n, 3, generator=g, dtype=F64) * torch.tensor([2.0, 1.5, 1.5], dtype=F64) + torch.tensor([0, 0, 2.5], dtype=F64)
+    quats = torch.randn(n, 4, generator=g, dtype=F64) * 3
+    scales = torch.rand(n, 3, generator=g, dtype=F64) * 0.2 + 0.005
+    opac = torch.rand(n, generator=g, dtype=F64)
+    R = quat_to_rotmat(torch.tensor([[0.97, 0.1, -0.2, 0.05]], dtype=F64))[0]
+    viewmat = torch.eye(4, dtype=F64)
+    viewmat[:3, :3], viewmat[:3, 3] = R, torch.tensor([0.1, -0.2, 0.3], dtype=F64)
+    K = torch.tensor([[50.0, 0, 31.0], [0, 52.0, 23.5], [0, 0, 1]], dtype=F64)
+    W, H = 64, 48
+    leaves = [t.clone().requires_grad_() for t in (means, quats, scales)]
+    ref = project_gaussians(*leaves, viewmat, K, W, H, 0.01, opac)
+    leaves2 = [t.clone().requires_grad_() for t in (means, quats, scales)]
+    out = project(*leaves2, viewmat, K, W, H, 0.01, opac, kernels="cpp")
+    assert (ref[3][:, 0] == 0).any() and (ref[3][:, 0] > 0).any(), "the scene should cull some and keep some"
+    for a, b in zip(out[:3], ref[:3]):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    assert torch.equal(out[3], ref[3])
+    w = [torch.randn(t.shape, generator=g, dtype=F64) for t in ref[:3]]
+    g_ref = torch.autograd.grad(sum((r * wi).sum() for r, wi in zip(ref[:3], w)), leaves)
+    g_out = torch.autograd.grad(sum((o * wi).sum() for o, wi in zip(out[:3], w)), leaves2)
+    for a, b, what in zip(g_out, g_ref, ("means", "quats", "scales")):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12 * float(b.abs().max()), msg=what)
+
+
 # -- spherical harmonics -----------------------------------------------------------
 
 
@@ -306,9 +341,12 @@ def test_kernel_build_is_cached_by_source_and_rebuilt_after_an_edit(monkeypatch,
     first = raster_cpp.build()
     assert first.exists() and first.parent == tmp_path / "k"
     assert raster_cpp.build() == first  # cached: no second compile
-    edited = tmp_path / "raster_kernels.cpp"
-    edited.write_text(raster_cpp.SOURCE.read_text() + "\n// edited\n")
-    monkeypatch.setattr(raster_cpp, "SOURCE", edited)
+    import shutil
+
+    edited = tmp_path / "kernels"
+    shutil.copytree(raster_cpp.KERNELS_DIR, edited)
+    (edited / "composite.cpp").write_text((edited / "composite.cpp").read_text() + "\n// edited\n")
+    monkeypatch.setattr(raster_cpp, "KERNELS_DIR", edited)
     second = raster_cpp.build()
     assert second != first and second.exists()
     assert [p.name for p in second.parent.iterdir() if not p.name.endswith(".so")] == []  # no leftovers

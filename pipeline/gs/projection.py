@@ -1,6 +1,8 @@
 """Projection of 3D Gaussians to screen-space 2D Gaussians (EWA splatting), in torch.
 
-Differentiable by autograd; O(N) work, so it needs no kernel of its own.
+The definition, differentiated by autograd: the reference for the C++ projection with its
+hand-written backward (pipeline/gs/kernels/projection.cpp), which training uses where
+it is built (pipeline.gs.rasterize.project).
 Conventions: OpenCV camera axes, world-to-camera viewmat (4, 4) (x_cam = R x + t), K (3, 3)
 in pixels with pixel centres at +0.5, quaternions (w, x, y, z), scales in scene units.
 """

@@ -1,11 +1,15 @@
-"""The vectorized C++ rasterizer kernels (raster_kernels.cpp), built on first use.
+"""The rasterizer's C++ kernels (pipeline/gs/kernels/), built on first use.
 
-Same inputs and outputs as the numba kernels of pipeline.gs.raster_cpu, which remain the
-fallback where no C++ compiler works. The shared library is compiled with
-``g++ -O3 -march=native -ffast-math`` (linked without it) (vector exp from glibc's libmvec) into
-``$IBR_KERNEL_CACHE`` (default ``~/.cache/ibr/kernels``), named by a hash of the
-source, the compiler command and the CPU's feature flags, so an edit, a new compiler or
-another CPU builds anew; it is written under a temporary name and renamed into place.
+composite.cpp: the compositing forward and backward, vectorized over pixels; same inputs
+and outputs as the numba kernels of pipeline.gs.raster_cpu, which remain the fallback
+where no C++ compiler works. projection.cpp: the EWA projection with a hand-written
+backward (pipeline.gs.projection is its torch definition and reference).
+
+One shared library, compiled with ``g++ -O3 -march=native`` (composite.cpp also with
+``-ffast-math``, for glibc's vector exp) into ``$IBR_KERNEL_CACHE`` (default
+``~/.cache/ibr/kernels``), named by a hash of the sources, the compiler commands and the
+CPU's feature flags, so an edit, a new compiler or another CPU builds anew; it is written
+under a temporary name and renamed into place.
 """
 
 from __future__ import annotations
@@ -24,9 +28,12 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("raster_kernels.cpp")
-COMPILE_FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd", "-fPIC", "-std=c++17"]
-# Linked in a second step without -ffast-math: with it, GCC links crtfastmath.o into the
+KERNELS_DIR = Path(__file__).with_name("kernels")
+COMPILE_FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fPIC", "-std=c++17"]
+# source file -> its extra flags
+SOURCES = {"composite.cpp": ["-ffast-math"], "projection.cpp": []}
+HEADERS = ["parallel.h"]
+# Linked in a separate step without -ffast-math: with it, GCC links crtfastmath.o into the
 # library, whose load would switch the whole process to flush-denormals-to-zero.
 LINK_FLAGS = ["-shared", "-pthread"]
 LIBS = ["-lmvec", "-lm"]
@@ -60,16 +67,20 @@ def build() -> Path:
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler (g++) found")
-    source = SOURCE.read_bytes()
+    sources = [(KERNELS_DIR / name).read_bytes() for name in [*SOURCES, *HEADERS]]
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
-    digest = hashlib.sha256(b"\0".join([source, " ".join(COMPILE_FLAGS + LINK_FLAGS + LIBS).encode(), version.encode(), _cpu_flags().encode()])).hexdigest()[:16]
+    flags = repr((COMPILE_FLAGS, SOURCES, LINK_FLAGS, LIBS)).encode()
+    digest = hashlib.sha256(b"\0".join([*sources, flags, version.encode(), _cpu_flags().encode()])).hexdigest()[:16]
     lib = cache_dir() / f"raster_kernels-{digest}.so"
     if lib.exists():
         return lib
     lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        obj, so = Path(tmp) / "raster_kernels.o", Path(tmp) / "raster_kernels.so"
-        for cmd in ([cxx, *COMPILE_FLAGS, "-c", str(SOURCE), "-o", str(obj)], [cxx, *LINK_FLAGS, str(obj), "-o", str(so), *LIBS]):
+        objs = [Path(tmp) / (Path(name).stem + ".o") for name in SOURCES]
+        so = Path(tmp) / "raster_kernels.so"
+        cmds = [[cxx, *COMPILE_FLAGS, *extra, "-c", str(KERNELS_DIR / name), "-o", str(obj)] for (name, extra), obj in zip(SOURCES.items(), objs)]
+        cmds.append([cxx, *LINK_FLAGS, *map(str, objs), "-o", str(so), *LIBS])
+        for cmd in cmds:
             res = subprocess.run(cmd, capture_output=True, text=True)
             if res.returncode != 0:
                 raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
@@ -89,9 +100,12 @@ def library() -> ctypes.CDLL | None:
         log.warning("C++ rasterizer kernels unavailable, using the slower numba kernels: %s", exc)
         return None
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+    f64 = ctypes.c_double
     for suffix in _F.values():
         getattr(lib, f"ibr_forward_{suffix}").argtypes = [p] * 10 + [i64] * 4 + [i32] + [p] * 4
         getattr(lib, f"ibr_backward_{suffix}").argtypes = [p] * 9 + [i64] * 5 + [p] * 4 + [i32, p]
+        getattr(lib, f"ibr_project_forward_{suffix}").argtypes = [p, p, i64, i64, f64, i64] + [p] * 4 + [i32] + [p] * 4
+        getattr(lib, f"ibr_project_backward_{suffix}").argtypes = [p, p, i64, i64, f64, i64] + [p] * 6 + [i32] + [p] * 3
     return lib
 
 
@@ -152,3 +166,36 @@ def backward(means2d, conics, colors, opacities, extents, background, offsets, i
     )
     g = grads.sum(axis=0).astype(dt)
     return g[:, 0:2].copy(), g[:, 2:5].copy(), g[:, 5:8].copy(), g[:, 8].copy()
+
+
+def project_forward(means, quats, scales, opacities, viewmat, K, width, height, near):
+    """EWA projection (numpy, one float type): means (N, 3), quats (N, 4), scales (N, 3),
+    opacities (N,) or None, viewmat (4, 4), K (3, 3). Returns means2d (N, 2), conics (N, 3),
+    depths (N,), extents (N, 2) int64 — as pipeline.gs.projection.project_gaussians."""
+    dt = means.dtype
+    n = means.shape[0]
+    fn = getattr(library(), f"ibr_project_forward_{_F[dt]}")
+    means2d, conics, depths = np.empty((n, 2), dt), np.empty((n, 3), dt), np.empty(n, dt)
+    extents = np.empty((n, 2), np.int64)
+    fn(
+        _ptr(viewmat, dt), _ptr(K, dt), width, height, near, n,
+        _ptr(means, dt), _ptr(quats, dt), _ptr(scales, dt), None if opacities is None else _ptr(opacities, dt), threads(),
+        _ptr(means2d, dt), _ptr(conics, dt), _ptr(depths, dt), _ptr(extents, np.int64),
+    )
+    return means2d, conics, depths, extents
+
+
+def project_backward(means, quats, scales, viewmat, K, width, height, near, v_means2d, v_conics, v_depths):
+    """Gradients of the projection: v_means (N, 3), v_quats (N, 4), v_scales (N, 3) from
+    v_means2d (N, 2), v_conics (N, 3) and v_depths (N,) or None."""
+    dt = means.dtype
+    n = means.shape[0]
+    fn = getattr(library(), f"ibr_project_backward_{_F[dt]}")
+    v_means, v_quats, v_scales = np.empty((n, 3), dt), np.empty((n, 4), dt), np.empty((n, 3), dt)
+    fn(
+        _ptr(viewmat, dt), _ptr(K, dt), width, height, near, n,
+        _ptr(means, dt), _ptr(quats, dt), _ptr(scales, dt), _ptr(v_means2d, dt), _ptr(v_conics, dt),
+        None if v_depths is None else _ptr(v_depths, dt), threads(),
+        _ptr(v_means, dt), _ptr(v_quats, dt), _ptr(v_scales, dt),
+    )
+    return v_means, v_quats, v_scales

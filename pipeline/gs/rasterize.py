@@ -1,7 +1,8 @@
 """Gaussian splatting rasterization: one function over plain tensors, gsplat's style.
 
 ``rasterization(means, quats, scales, opacities, colors, viewmat, K, width, height)``
-projects (pipeline.gs.projection, torch autograd), evaluates spherical harmonics, bins
+projects (pipeline.gs.projection; by the C++ kernels with a hand-written backward where
+they are built), evaluates spherical harmonics, bins
 the 2D Gaussians into 16x16 tiles, sorts them by depth and alpha-composites front to
 back with hand-written forward and backward CPU kernels: the vectorized C++ ones of
 pipeline.gs.raster_cpp (built on first use), or the numba ones of pipeline.gs.raster_cpu
@@ -125,6 +126,44 @@ class _CompositeCPU(torch.autograd.Function):
         return torch.from_numpy(g_means), torch.from_numpy(g_conics), torch.from_numpy(g_colors), torch.from_numpy(g_opac), None, None
 
 
+class _ProjectionCPP(torch.autograd.Function):
+    """project_gaussians by the C++ kernels, with their hand-written backward."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, viewmat, K, width, height, near):
+        dt = means.dtype
+        arrays = [_np(means), _np(quats), _np(scales)]
+        cam = [_np(viewmat.to(dt)), _np(K.to(dt)), width, height, near]
+        op = None if opacities is None else _np(opacities.to(dt))
+        means2d, conics, depths, extents = raster_cpp.project_forward(*arrays, op, *cam)
+        ctx.arrays, ctx.cam = arrays, cam
+        ext = torch.from_numpy(extents)
+        ctx.mark_non_differentiable(ext)
+        return torch.from_numpy(means2d), torch.from_numpy(conics), torch.from_numpy(depths), ext
+
+    @staticmethod
+    def backward(ctx, v_means2d, v_conics, v_depths, _v_extents):
+        dt = ctx.arrays[0].dtype
+        n = ctx.arrays[0].shape[0]
+
+        def arr(t, shape):
+            return np.zeros(shape, dt) if t is None else np.ascontiguousarray(t.detach().numpy().astype(dt, copy=False))
+
+        v_d = None if v_depths is None else arr(v_depths, (n,))
+        v_means, v_quats, v_scales = raster_cpp.project_backward(
+            *ctx.arrays, *ctx.cam, arr(v_means2d, (n, 2)), arr(v_conics, (n, 3)), v_d
+        )
+        return torch.from_numpy(v_means), torch.from_numpy(v_quats), torch.from_numpy(v_scales), None, None, None, None, None, None
+
+
+def project(means, quats, scales, viewmat, K, width, height, near=0.01, opacities=None, kernels: str = "auto"):
+    """pipeline.gs.projection.project_gaussians, by the C++ kernels where those are the CPU
+    kernels in use (same outputs; hand-written backward), else by the torch definition."""
+    if cpu_kernels(kernels) is raster_cpp and means.device.type == "cpu":
+        return _ProjectionCPP.apply(means, quats, scales, opacities, viewmat, K, width, height, float(near))
+    return project_gaussians(means, quats, scales, viewmat, K, width, height, near, opacities)
+
+
 def composite_cpu(means2d, conics, colors, opacities, background, bins: TileBins):
     """Front-to-back compositing of projected Gaussians (differentiable).
 
@@ -167,7 +206,7 @@ def rasterization(
     if backend == "gsplat":
         return _rasterization_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree, background, near)
     t0 = time.perf_counter()
-    means2d, conics, depths, extents = project_gaussians(means, quats, scales, viewmat, K, width, height, near, opacities)
+    means2d, conics, depths, extents = project(means, quats, scales, viewmat, K, width, height, near, opacities)
     if sh_degree is not None:
         center = -viewmat[:3, :3].T @ viewmat[:3, 3]
         dirs = means.detach() - center

@@ -14,14 +14,13 @@
 //
 // Built by pipeline/gs/raster_cpp.py with g++ -O3 -march=native -ffast-math.
 
-#include <algorithm>
-#include <atomic>
 #include <cmath>
-#include <cstdint>
-#include <thread>
-#include <vector>
+
+#include "parallel.h"
 
 namespace {
+
+using ibr::parallel_for;
 
 constexpr int TILE = 16;
 constexpr int NPX = TILE * TILE;
@@ -40,24 +39,6 @@ struct Frame {
     const int64_t* order;    // (n_tiles,) tiles in the order they are handed out
     int64_t n_tiles, width, height, tiles_x;
 };
-
-// Run fn(tile, thread) for every tile of `order`, tiles handed out one at a time.
-template <typename Fn>
-void parallel_tiles(int64_t n_tiles, int n_threads, Fn fn) {
-    std::atomic<int64_t> next{0};
-    auto work = [&](int thread) {
-        for (;;) {
-            int64_t k = next.fetch_add(1, std::memory_order_relaxed);
-            if (k >= n_tiles) break;
-            fn(k, thread);
-        }
-    };
-    n_threads = std::max(1, n_threads);
-    std::vector<std::thread> pool;
-    for (int i = 1; i < n_threads; ++i) pool.emplace_back(work, i);
-    work(0);
-    for (auto& t : pool) t.join();
-}
 
 // In-tile pixel rectangle [x_lo, x_hi) x [y_lo, y_hi) whose centres lie in the Gaussian's
 // box; computed in double like the numba kernels (there int64 extents promote to float64).
@@ -257,7 +238,7 @@ Frame<F> make_frame(const F* means2d, const F* conics, const F* colors, const F*
 template <typename F>
 void forward(const Frame<F>& f, const F* depths, int n_threads, F* image, F* t_final,
              int64_t* last, F* depth_sum) {
-    parallel_tiles(f.n_tiles, n_threads, [&](int64_t k, int) {
+    parallel_for(f.n_tiles, n_threads, [&](int64_t k, int) {
         forward_tile(f, depths, f.order[k], image, t_final, last, depth_sum);
     });
 }
@@ -266,10 +247,11 @@ void forward(const Frame<F>& f, const F* depths, int n_threads, F* image, F* t_f
 template <typename F>
 void backward(const Frame<F>& f, int64_t n, const F* t_final, const int64_t* last,
               const F* v_image, const F* v_alpha, int n_threads, double* grads) {
-    parallel_tiles(f.n_tiles, n_threads, [&](int64_t k, int thread) {
+    parallel_for(f.n_tiles, n_threads, [&](int64_t k, int thread) {
         backward_tile(f, f.order[k], t_final, last, v_image, v_alpha, grads + (int64_t)thread * n * GRADS);
     });
 }
+
 
 }  // namespace
 
