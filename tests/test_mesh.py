@@ -109,3 +109,82 @@ def test_textured_glb_and_baked_texture_rendering(depth_run):
     err = np.abs(res.rgb[hit] - photo[hit]).mean()
     flat = np.abs(photo[hit].mean(axis=0) - photo[hit]).mean()
     assert err < 0.6 * flat, (err, flat)  # the texture carries the photo's detail, not a flat colour
+
+
+# -- Poisson hole filling -----------------------------------------------------------
+
+
+def _plane_with_hole(hole_depth: float):
+    """A 2 x 2 grid of the plane z = 2 facing two cameras at the origin side, with a
+    0.6 x 0.6 hole in the middle, and depth maps of it: the hole has no depth where
+    hole_depth is 0, else the depth maps see a surface at hole_depth through it."""
+    from pipeline.o3d import import_open3d
+
+    o3d = import_open3d()
+
+    from pipeline.camera import Camera, intrinsics
+
+    n = 81
+    xs = np.linspace(-1, 1, n)
+    X, Y = np.meshgrid(xs, xs)
+    V = np.stack([X.ravel(), Y.ravel(), np.full(n * n, 2.0)], 1)
+    in_hole = (np.abs(X) < 0.3) & (np.abs(Y) < 0.3)
+    faces = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1
+            if in_hole.ravel()[[a, b, c, d]].any():
+                continue
+            faces += [[a, c, b], [b, c, d]]  # normals towards -z, the cameras
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(np.array(faces)))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.full((n * n, 3), 0.5))
+    cams, depths = {}, {}
+    for k, cx in enumerate((-0.1, 0.1)):
+        cam = Camera(intrinsics(60.0, 60.0, 40.0, 40.0), np.eye(3), np.array([-cx, 0.0, 0.0]), 80, 80, f"v{k}")
+        j, i = np.meshgrid(np.arange(80) + 0.5, np.arange(80) + 0.5)
+        x = (j - 40.0) / 60.0 * 2.0 + cx
+        y = (i - 40.0) / 60.0 * 2.0
+        hole = (np.abs(x) < 0.3) & (np.abs(y) < 0.3)
+        d = np.where(hole, hole_depth, 2.0).astype(np.float32)
+        cams[cam.name], depths[cam.name] = cam, d
+    return mesh, cams, depths
+
+
+def _depth_at_hole_centre(mesh) -> float:
+    from pipeline.o3d import import_open3d
+
+    o3d = import_open3d()
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    ray = o3d.core.Tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]], o3d.core.float32)
+    return float(scene.cast_rays(ray)["t_hit"].numpy()[0])
+
+
+def test_poisson_fill_closes_a_hole_that_no_depth_map_saw_into():
+    from pipeline.stages.mesh import fill_holes
+
+    mesh, cams, depths = _plane_with_hole(hole_depth=0.0)
+    assert not np.isfinite(_depth_at_hole_centre(mesh)), "the input has a hole"
+    filled = fill_holes(mesh, cams, depths, octree_depth=7, max_gap=0.5)
+    assert _depth_at_hole_centre(filled) == pytest.approx(2.0, abs=0.02)
+
+
+def test_poisson_fill_is_carved_where_the_depth_maps_see_through_the_hole():
+    from pipeline.stages.mesh import fill_holes
+
+    mesh, cams, depths = _plane_with_hole(hole_depth=4.0)  # a real opening: a wall behind it
+    filled = fill_holes(mesh, cams, depths, octree_depth=7, max_gap=0.5)
+    assert not np.isfinite(_depth_at_hole_centre(filled))
+    # the plane itself survives the carving
+    assert len(filled.triangles) > 0.5 * len(mesh.triangles)
+
+
+def test_poisson_fill_is_trimmed_to_the_largest_gap():
+    from pipeline.stages.mesh import fill_holes
+
+    mesh, cams, depths = _plane_with_hole(hole_depth=0.0)
+    filled = fill_holes(mesh, cams, depths, octree_depth=7, max_gap=0.1)  # the hole's centre is 0.3 from the rim
+    assert not np.isfinite(_depth_at_hole_centre(filled))
+    V = np.asarray(filled.vertices)
+    assert np.abs(V).max(axis=0)[:2].max() < 1.15, "no Poisson surface far outside the fused plane"

@@ -8,9 +8,13 @@ renderer (pipeline.render.mesh) paints the full mesh view-dependently from the p
 
 Steps: TSDF fusion (Open3D VoxelBlockGrid) (voxel = scene radius x voxel_fraction unless voxel_size is set,
 truncation `trunc_voxels` voxels) over the training views' depth maps with their colours;
-marching cubes; removal of connected pieces under `min_piece_share` of the largest and of
-triangles no training camera sees (outside every view frustum); quadric decimation to
-`max_faces`. Output: `mesh.ply` (vertex colours), `textured.npz` (vertices, faces, uvs of the
+marching cubes; with `fill_holes = "poisson"` (default), a screened Poisson surface
+(Kazhdan & Hoppe 2013) over the fused vertices and their normals replaces it, closing the
+holes that multi-view stereo leaves in textureless and dark regions, trimmed to within
+`fill_max_gap` x scene radius of the fused surface and carved where the depth maps of at
+least two training views see through it; removal of connected pieces under
+`min_piece_share` of the largest and of triangles no training camera sees (outside every
+view frustum); quadric decimation to `max_faces`. Output: `mesh.ply` (vertex colours), `textured.npz` (vertices, faces, uvs of the
 atlas copy), `texture.png`, `mesh.glb` (textured; exported to out/), `mesh.json`.
 """
 
@@ -31,6 +35,11 @@ from .depth import load_depths
 MIN_FACES = 100
 MIN_VIEW_PIXELS = 500  # a depth map with fewer depths is not fused
 MIN_COVERAGE = 0.02  # share of all depth pixels below which fusion cannot make a surface
+FILL_MODES = ("poisson", "off")
+CARVE_TOLERANCE = 0.03  # relative depth margin before a view's depth map "sees through" a surface
+CARVE_VIEWS = 2  # views that must see through a Poisson vertex to remove it,
+CARVE_SHARE = 0.5  # and this share of the views that have it in their frame
+CARVE_WINDOW = 5  # px: a view sees through a vertex only if all depths in this window lie behind it
 
 
 @dataclass(frozen=True)
@@ -42,7 +51,12 @@ class MeshParams:
     blend: how the renderer colours the mesh, "ulr" (view-dependent texture mapping from the
     photos) or "baked" (the baked texture). atlas_faces: the textured copy is decimated to
     at most this many triangles (xatlas's time grows fast with the face count).
-    texture_size: side of the square baked texture in texels."""
+    texture_size: side of the square baked texture in texels. fill_holes: "poisson" (the
+    fused surface re-fitted by screened Poisson reconstruction, holes closed) or "off" (the
+    TSDF surface as fused). poisson_depth: octree depth of the Poisson solve (9: cells of
+    about 1/512 of the scene's extent). fill_max_gap: Poisson surface farther than this
+    share of the scene radius from the fused surface is dropped (how large a hole may be
+    closed)."""
 
     voxel_size: float = 0.0
     voxel_fraction: float = 0.004
@@ -53,6 +67,9 @@ class MeshParams:
     blend: str = "ulr"
     atlas_faces: int = 50_000
     texture_size: int = 2048
+    fill_holes: str = "poisson"
+    poisson_depth: int = 9
+    fill_max_gap: float = 0.3
 
     def __post_init__(self):
         if self.blend not in ("ulr", "baked"):
@@ -63,6 +80,12 @@ class MeshParams:
             raise ValueError(f"mesh.max_faces and mesh.atlas_faces must be >= {MIN_FACES}")
         if not 64 <= self.texture_size <= 8192:
             raise ValueError("mesh.texture_size must be in 64..8192")
+        if self.fill_holes not in FILL_MODES:
+            raise ValueError(f"mesh.fill_holes must be one of {', '.join(FILL_MODES)}")
+        if not 5 <= self.poisson_depth <= 12:
+            raise ValueError("mesh.poisson_depth must be in 5..12")
+        if self.fill_max_gap <= 0:
+            raise ValueError("mesh.fill_max_gap must be positive")
 
 
 def o3d_intrinsic(cam: Camera) -> np.ndarray:
@@ -107,6 +130,52 @@ def fuse(cams, depths, images, voxel: float, trunc_voxels: float, min_weight: fl
     return vbg.extract_triangle_mesh(weight_threshold=min_weight).to_legacy()
 
 
+def fill_holes(mesh, cams: dict, depths: dict, octree_depth: int, max_gap: float):
+    """Screened Poisson surface over the vertices (with normals and colours) of the fused
+    mesh, trimmed: vertices farther than `max_gap` (scene units) from every fused vertex,
+    and vertices that at least CARVE_VIEWS depth maps, and CARVE_SHARE of the views that
+    have the vertex in their frame, see through (every observed depth in a CARVE_WINDOW
+    window around the vertex's pixel lies behind it by more than CARVE_TOLERANCE, so the
+    Poisson surface crosses space known to be empty; the window keeps silhouettes, where a
+    pixel just off an object sees the background, from voting; the share keeps the few
+    outliers that dark, textureless regions leave in some depth maps from carving the
+    fill there), are removed with their triangles. Returns a legacy TriangleMesh."""
+    from scipy.ndimage import minimum_filter
+    from scipy.spatial import cKDTree
+
+    o3d = import_open3d()
+    mesh.compute_vertex_normals()
+    used = np.unique(np.asarray(mesh.triangles))  # vertices of the surface, not strays
+    vec = o3d.utility.Vector3dVector
+    points = np.asarray(mesh.vertices)[used]
+    pcd = o3d.geometry.PointCloud(vec(points))
+    pcd.normals = vec(np.asarray(mesh.vertex_normals)[used])
+    if mesh.has_vertex_colors():
+        pcd.colors = vec(np.asarray(mesh.vertex_colors)[used])
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        poisson, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=octree_depth)
+    V = np.asarray(poisson.vertices)
+    gap = cKDTree(points).query(V, distance_upper_bound=max_gap)[0]
+    remove = ~np.isfinite(gap)
+    through = np.zeros(len(V), np.int32)  # views whose depth lies behind the vertex
+    looks = np.zeros(len(V), np.int32)  # views whose frame the vertex is in
+    for name, d in depths.items():
+        uv, z = cams[name].project(V)
+        h, w = d.shape
+        near = minimum_filter(np.where(d > 0, d, np.inf), size=CARVE_WINDOW)
+        near[~np.isfinite(near)] = 0.0
+        with np.errstate(invalid="ignore"):
+            j, i = np.floor(uv[:, 0]).astype(np.int64, copy=False), np.floor(uv[:, 1]).astype(np.int64, copy=False)
+        inside = (z > 0) & (j >= 0) & (j < w) & (i >= 0) & (i < h)
+        seen_near = np.zeros(len(V))
+        seen_near[inside] = near[i[inside], j[inside]]
+        through += (seen_near > 0) & (z * (1 + CARVE_TOLERANCE) < seen_near)
+        looks += inside
+    remove |= (through >= CARVE_VIEWS) & (through >= CARVE_SHARE * looks)
+    poisson.remove_vertices_by_mask(remove)
+    return poisson
+
+
 def clean(mesh, cams: list[Camera], min_piece_share: float):
     """Drop small disconnected pieces and triangles outside every camera's frustum."""
     if len(mesh.triangles) == 0:
@@ -147,6 +216,10 @@ def run(ctx: StageContext) -> dict:
     mesh = fuse(cams, depths, images, voxel, p.trunc_voxels, p.min_weight, progress=task.advance)
     task.done()
     raw_faces = len(mesh.triangles)
+    if p.fill_holes == "poisson" and raw_faces >= MIN_FACES:
+        task = ctx.progress.task("Poisson hole filling", None)
+        mesh = fill_holes(mesh, cams, depths, p.poisson_depth, p.fill_max_gap * radius)
+        task.done()
     mesh = clean(mesh, list(cams.values()), p.min_piece_share)
     if len(mesh.triangles) < MIN_FACES:
         raise InputError(
@@ -220,10 +293,10 @@ def export_glb(vertices, faces, uvs, texture, path) -> None:
 
 STAGE = Stage(
     name="mesh",
-    version="2",
+    version="3",
     params=MeshParams,
     needs=("depth", "sfm", "split"),
     run=run,
-    summary="TSDF fusion of the depth maps, cleaning, decimation, UV atlas, baked texture, textured GLB",
+    summary="TSDF fusion of the depth maps, Poisson hole filling, cleaning, decimation, UV atlas, baked texture, textured GLB",
     exports=(("mesh.glb", "mesh.glb"),),
 )
