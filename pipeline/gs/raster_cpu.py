@@ -23,9 +23,6 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-# OpenMP first: numba's default order tries TBB first and warns where TBB is too old.
-numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
-
 TILE = 16
 ALPHA_MAX = 0.99
 ALPHA_MIN = 1.0 / 255.0

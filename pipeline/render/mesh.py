@@ -61,6 +61,25 @@ class MeshProxy:
         self.sources: list[tuple[Camera, np.ndarray, np.ndarray]] = []
         for cam, img in sources or []:
             self.sources.append((cam, img, self._cast(cam)[0].reshape(cam.height, cam.width)))
+        self._stack_sources()
+
+    def _stack_sources(self) -> None:
+        """The sources as the stacked arrays of pipeline.render.ulr_kernel (photos of
+        different sizes padded to the largest)."""
+        S = len(self.sources)
+        hmax = max((c.height for c, _, _ in self.sources), default=1)
+        wmax = max((c.width for c, _, _ in self.sources), default=1)
+        self._images = np.zeros((S, hmax, wmax, 3), np.float32)
+        self._depths = np.full((S, hmax, wmax), np.inf, np.float32)
+        for i, (cam, img, dmap) in enumerate(self.sources):
+            self._images[i, : cam.height, : cam.width] = img
+            self._depths[i, : cam.height, : cam.width] = dmap
+        cams = [c for c, _, _ in self.sources]
+        self._Rs = np.array([c.R for c in cams], np.float32).reshape(S, 3, 3)
+        self._ts = np.array([c.t for c in cams], np.float32).reshape(S, 3)
+        self._Ks = np.array([c.K for c in cams], np.float32).reshape(S, 3, 3)
+        self._centers = np.array([c.center for c in cams], np.float32).reshape(S, 3)
+        self._sizes = np.array([(c.width, c.height) for c in cams], np.int64).reshape(S, 2)
 
     @classmethod
     def load(cls, mesh_artifact, sfm_artifact, split_artifact) -> "MeshProxy":
@@ -107,56 +126,11 @@ class MeshProxy:
 
     def _ulr(self, camera: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) surface points -> (N, 3) blended colours and (N,) bool: some photo sees it."""
-        cands = self._candidates(camera)
-        pts = pts.astype(np.float32)
-        n = len(pts)
-        to_novel = camera.center.astype(np.float32) - pts
-        d_novel = np.sqrt(np.einsum("ij,ij->i", to_novel, to_novel))
-        to_novel /= d_novel[:, None]
-        S = len(cands)
-        penalty = np.full((S, n), np.inf, np.float32)
-        fade = np.zeros((S, n), np.float32)
-        uvs = np.zeros((S, n, 2), np.float32)
-        for j, i in enumerate(cands):
-            cam, img, dmap = self.sources[i]
-            pc = pts @ cam.R.T.astype(np.float32) + cam.t.astype(np.float32)
-            z = pc[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = cam.K[0, 0] * pc[:, 0] / z + cam.K[0, 2]
-                v = cam.K[1, 1] * pc[:, 1] / z + cam.K[1, 2]
-            inside = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-            ix = np.clip(np.nan_to_num(u).astype(np.int32), 0, cam.width - 1)
-            iy = np.clip(np.nan_to_num(v).astype(np.int32), 0, cam.height - 1)
-            surf = dmap[iy, ix]
-            visible = inside & (np.abs(surf - z) < VISIBILITY_TOL * z)  # inf surf (a miss) fails
-            to_src = cam.center.astype(np.float32) - pts
-            d_src = np.sqrt(np.einsum("ij,ij->i", to_src, to_src))
-            cos = np.einsum("ij,ij->i", to_src, to_novel) / np.maximum(d_src, 1e-12)
-            angle = np.arccos(np.clip(cos, -1, 1))
-            resolution = np.maximum(0.0, (d_src - d_novel) / np.maximum(d_src, 1e-12))
-            penalty[j] = np.where(visible, angle + 0.1 * resolution + 1e-4, np.inf)
-            feather = FEATHER_FRACTION * min(cam.width, cam.height)
-            edge = np.minimum(np.minimum(u, cam.width - u), np.minimum(v, cam.height - v))
-            fade[j] = np.clip(np.nan_to_num(edge) / feather, 0, 1)
-            uvs[j, :, 0] = u
-            uvs[j, :, 1] = v
-        k = min(self.k, S)
-        thresh = np.partition(penalty, k, axis=0)[k] if S > k else np.full(n, np.inf, np.float32)
-        # with fewer than k+1 visible photos, the threshold is 1.5x the largest finite penalty
-        finite_max = np.max(np.where(np.isfinite(penalty), penalty, 0), axis=0)
-        thresh = np.where(np.isfinite(thresh), thresh, finite_max * 1.5 + 1e-6)
-        with np.errstate(invalid="ignore", divide="ignore"):  # inf penalties are masked out
-            w = np.where(penalty < thresh[None], (1 - penalty / thresh[None]) / penalty, 0.0) * fade
-        wsum = w.sum(axis=0)
-        covered = wsum > 1e-9
-        out = np.zeros((n, 3), np.float32)
-        for j, i in enumerate(cands):
-            sel = w[j] > 0
-            if not sel.any():
-                continue
-            img = self.sources[i][1]
-            m = uvs[j][sel] - 0.5  # COLMAP pixel centres -> cv2 sample positions
-            col = sample_bilinear(img, m[:, 0], m[:, 1])
-            out[sel] += w[j][sel, None] * col
-        out[covered] /= wsum[covered, None]
-        return out, covered
+        from .ulr_kernel import ulr_blend
+
+        cands = np.asarray(self._candidates(camera), np.int64)
+        return ulr_blend(
+            np.ascontiguousarray(pts, np.float32), camera.center.astype(np.float32), cands,
+            self._Rs, self._ts, self._Ks, self._centers, self._sizes, self._images, self._depths,
+            min(self.k, len(cands)), VISIBILITY_TOL, FEATHER_FRACTION,
+        )
