@@ -3,6 +3,10 @@ backward against the dense pure-torch reference (float64, exact gradients by aut
 The kernel tests run on both implementations, the vectorized C++ one and the numba
 fallback (the `kernels` fixture)."""
 
+import os
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -350,3 +354,17 @@ def test_kernel_build_is_cached_by_source_and_rebuilt_after_an_edit(monkeypatch,
     second = raster_cpp.build()
     assert second != first and second.exists()
     assert [p.name for p in second.parent.iterdir() if not p.name.endswith(".so")] == []  # no leftovers
+
+
+def test_kernels_build_in_the_temporary_directory_when_the_cache_is_not_writable(monkeypatch, tmp_path):
+    if raster_cpp._compiler() is None:
+        pytest.skip("no C++ compiler on this machine")
+    cache = tmp_path / "readonly" / "kernels"
+    monkeypatch.setenv("IBR_KERNEL_CACHE", str(cache))
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == cache else real_access(p, mode))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    lib = raster_cpp.build()
+    assert lib.exists() and lib.is_relative_to(tmp_path / "tmp")
+    assert not any(cache.glob("*.so"))

@@ -89,7 +89,9 @@ def test_textured_glb_and_baked_texture_rendering(depth_run):
     from pipeline.render import load_proxy, render
 
     photos, wd = depth_run
-    sets = DEPTH + ("mesh.max_faces=20000", "mesh.atlas_faces=4000", "mesh.texture_size=512", "mesh.blend=baked")
+    # On the TSDF surface: the Poisson fill (tested below) closes the objects' backs and
+    # undersides, which no photo sees, so its atlases have 65-70 % of texels seen instead.
+    sets = DEPTH + ("mesh.max_faces=20000", "mesh.atlas_faces=4000", "mesh.texture_size=512", "mesh.blend=baked", "mesh.fill_holes=off")
     _, arts = run_pipeline(photos, wd, build_config(None, sets, {}), until="mesh", show_progress=False)
     arts = dict(arts)
     info = arts["mesh"].data

@@ -74,7 +74,15 @@ def build() -> Path:
     lib = cache_dir() / f"raster_kernels-{digest}.so"
     if lib.exists():
         return lib
-    lib.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        if not os.access(lib.parent, os.W_OK):
+            raise PermissionError(lib.parent)
+    except OSError:  # a read-only home: build in the temporary directory instead
+        lib = Path(tempfile.gettempdir()) / f"ibr-kernels-{os.getuid()}" / lib.name
+        if lib.exists():
+            return lib
+        lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
         objs = [Path(tmp) / (Path(name).stem + ".o") for name in SOURCES]
         so = Path(tmp) / "raster_kernels.so"
