@@ -58,23 +58,22 @@ class MeshProxy:
         tmesh.triangle.indices = o3d.core.Tensor(faces.astype(np.int32))
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(tmesh)
-        self.sources: list[tuple[Camera, np.ndarray, np.ndarray]] = []
-        for cam, img in sources or []:
-            self.sources.append((cam, img, self._cast(cam)[0].reshape(cam.height, cam.width)))
-        self._stack_sources()
+        self.source_cameras: list[Camera] = [cam for cam, _ in sources or []]
+        self._stack_sources(sources or [])
 
-    def _stack_sources(self) -> None:
-        """The sources as the stacked arrays of pipeline.render.ulr_kernel (photos of
-        different sizes padded to the largest)."""
-        S = len(self.sources)
-        hmax = max((c.height for c, _, _ in self.sources), default=1)
-        wmax = max((c.width for c, _, _ in self.sources), default=1)
+    def _stack_sources(self, sources) -> None:
+        """The source photos and their ray-cast depth of the mesh as the stacked arrays of
+        pipeline.render.ulr_kernel (photos of different sizes padded to the largest; kept
+        only there, not also per photo)."""
+        cams = self.source_cameras
+        S = len(cams)
+        hmax = max((c.height for c in cams), default=1)
+        wmax = max((c.width for c in cams), default=1)
         self._images = np.zeros((S, hmax, wmax, 3), np.float32)
         self._depths = np.full((S, hmax, wmax), np.inf, np.float32)
-        for i, (cam, img, dmap) in enumerate(self.sources):
+        for i, (cam, img) in enumerate(sources):
             self._images[i, : cam.height, : cam.width] = img
-            self._depths[i, : cam.height, : cam.width] = dmap
-        cams = [c for c, _, _ in self.sources]
+            self._depths[i, : cam.height, : cam.width] = self._cast(cam)[0].reshape(cam.height, cam.width)
         self._Rs = np.array([c.R for c in cams], np.float32).reshape(S, 3, 3)
         self._ts = np.array([c.t for c in cams], np.float32).reshape(S, 3)
         self._Ks = np.array([c.K for c in cams], np.float32).reshape(S, 3, 3)
@@ -99,7 +98,7 @@ class MeshProxy:
         return cast_rays(self.scene, camera)
 
     def _candidates(self, camera: Camera) -> list[int]:
-        costs = view_costs([c for c, _, _ in self.sources], camera, self.radius)
+        costs = view_costs(self.source_cameras, camera, self.radius)
         return list(np.argsort(costs)[:CANDIDATES])
 
     def render(self, camera: Camera) -> RenderResult:
@@ -116,7 +115,7 @@ class MeshProxy:
                 rgb[ok] = sample_bilinear(self.texture, st[:, 0] * size - 0.5, (1 - st[:, 1]) * size - 0.5)
             else:
                 rgb[ok] = (1 - w1 - w2) * self.colors[tri[:, 0]] + w1 * self.colors[tri[:, 1]] + w2 * self.colors[tri[:, 2]]
-            if self.blend == "ulr" and self.sources:
+            if self.blend == "ulr" and self.source_cameras:
                 pts = camera.center + dirs[ok] * t[ok, None]
                 blended, covered = self._ulr(camera, pts)
                 idx = np.flatnonzero(ok)
