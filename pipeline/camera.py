@@ -80,6 +80,12 @@ class Camera:
             uv[:, 0] += self.K[0, 1] * cam[:, 1] / z
         return uv, z
 
+    def in_frame(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """(N,) bool: the projections (uv, z) of `project` lie in front of the camera and
+        inside the image, 0 <= u < width and 0 <= v < height."""
+        with np.errstate(invalid="ignore"):
+            return (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
+
     def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """(N, 2) pixel coordinates with (N,) z-depth -> (N, 3) world points."""
         ones = np.ones((uv.shape[0], 1))

@@ -127,7 +127,7 @@ def bake_texture(vertices, faces, uvs, vertex_colors, views, size: int, cast_dep
     wsum = np.zeros(len(pts))
     for cam, rgb in views:
         uv, z = cam.project(pts)
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        inside = cam.in_frame(uv, z)
         if not inside.any():
             continue
         depth = cast_depth(cam)

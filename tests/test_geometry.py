@@ -107,3 +107,11 @@ def test_rotation_angle():
     R = Rotation.from_euler("z", 30, degrees=True).as_matrix()
     assert np.isclose(rotation_angle_deg(np.eye(3), R), 30)
     assert not is_rotation(np.diag([1, 1, -1.0]))
+
+
+def test_in_frame_keeps_points_in_front_and_inside_the_image():
+    cam = Camera(intrinsics(100.0, 100.0, 50.0, 40.0), np.eye(3), np.zeros(3), 100, 80)
+    pts = np.array([[0.0, 0, 2], [0.0, 0, -2], [1.5, 0, 2], [-0.999, -0.799, 2], [0.0, 0.8, 2], [0.0, 0, 0]])
+    uv, z = cam.project(pts)
+    # centre; behind; u = 125 > width; u, v just inside the top-left corner; v = 80 = height; on the camera
+    assert cam.in_frame(uv, z).tolist() == [True, False, False, True, False, False]

@@ -76,7 +76,7 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
         uv = np.stack([j + 0.5, i + 0.5], axis=1)
         pts = cam.unproject(uv, depth[ok].astype(np.float64))
         uvr, zr = ref.project(pts)
-        inside = (zr > 0) & (uvr[:, 0] >= 0) & (uvr[:, 0] < ref.width) & (uvr[:, 1] >= 0) & (uvr[:, 1] < ref.height)
+        inside = ref.in_frame(uvr, zr)
         if not inside.any():
             continue
         pts, uvr, zr = pts[inside], uvr[inside], zr[inside]

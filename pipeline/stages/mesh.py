@@ -159,16 +159,14 @@ def fill_holes(mesh, cams: dict, depths: dict, octree_depth: int, max_gap: float
     remove = ~np.isfinite(gap)
     through = np.zeros(len(V), np.int32)  # views whose depth lies behind the vertex
     looks = np.zeros(len(V), np.int32)  # views whose frame the vertex is in
-    for name, d in depths.items():
+    for name, d in depths.items():  # cams are at the depth maps' resolution
         uv, z = cams[name].project(V)
-        h, w = d.shape
         near = minimum_filter(np.where(d > 0, d, np.inf), size=CARVE_WINDOW)
         near[~np.isfinite(near)] = 0.0
-        with np.errstate(invalid="ignore"):
-            j, i = np.floor(uv[:, 0]).astype(np.int64, copy=False), np.floor(uv[:, 1]).astype(np.int64, copy=False)
-        inside = (z > 0) & (j >= 0) & (j < w) & (i >= 0) & (i < h)
+        inside = cams[name].in_frame(uv, z)
+        px = uv[inside].astype(np.int64)
         seen_near = np.zeros(len(V))
-        seen_near[inside] = near[i[inside], j[inside]]
+        seen_near[inside] = near[px[:, 1], px[:, 0]]
         through += (seen_near > 0) & (z * (1 + CARVE_TOLERANCE) < seen_near)
         looks += inside
     remove |= (through >= CARVE_VIEWS) & (through >= CARVE_SHARE * looks)
@@ -190,7 +188,7 @@ def clean(mesh, cams: list[Camera], min_piece_share: float):
         seen = np.zeros(len(tri), bool)
         for c in cams:
             uv, z = c.project(centroids)
-            seen |= (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+            seen |= c.in_frame(uv, z)
         mesh.remove_triangles_by_mask(~seen)
     mesh.remove_unreferenced_vertices()
     return mesh
