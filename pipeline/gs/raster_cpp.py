@@ -47,6 +47,21 @@ def cache_dir() -> Path:
     return Path(base) / "ibr" / "kernels"
 
 
+def _build_dir() -> Path:
+    """cache_dir(), created; the temporary directory where it cannot be written (a
+    read-only home)."""
+    d = cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        if os.access(d, os.W_OK):
+            return d
+    except OSError:
+        pass
+    d = Path(tempfile.gettempdir()) / f"ibr-kernels-{os.getuid()}"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
 def _cpu_flags() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -71,18 +86,10 @@ def build() -> Path:
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
     flags = repr((COMPILE_FLAGS, SOURCES, LINK_FLAGS, LIBS)).encode()
     digest = hashlib.sha256(b"\0".join([*sources, flags, version.encode(), _cpu_flags().encode()])).hexdigest()[:16]
-    lib = cache_dir() / f"raster_kernels-{digest}.so"
-    if lib.exists():
-        return lib
-    try:
-        lib.parent.mkdir(parents=True, exist_ok=True)
-        if not os.access(lib.parent, os.W_OK):
-            raise PermissionError(lib.parent)
-    except OSError:  # a read-only home: build in the temporary directory instead
-        lib = Path(tempfile.gettempdir()) / f"ibr-kernels-{os.getuid()}" / lib.name
+    name = f"raster_kernels-{digest}.so"
+    for lib in (cache_dir() / name, _build_dir() / name):  # a read-only cache may hold it already
         if lib.exists():
             return lib
-        lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
         objs = [Path(tmp) / (Path(name).stem + ".o") for name in SOURCES]
         so = Path(tmp) / "raster_kernels.so"
@@ -134,9 +141,10 @@ def _ptr(a: np.ndarray, dtype) -> int:
     return a.ctypes.data
 
 
-def cost_order(offsets: np.ndarray) -> np.ndarray:
-    """(n_tiles,) int64 tiles by decreasing list length: handed out costliest first, so
-    no thread is left with a long tile at the end."""
+def tile_order(offsets: np.ndarray) -> np.ndarray:
+    """(n_tiles,) int64 order in which these kernels hand out the tiles of `offsets`: by
+    decreasing list length, costliest first, so no thread is left with a long tile at the
+    end."""
     return np.argsort(-np.diff(offsets), kind="stable").astype(np.int64)
 
 

@@ -75,9 +75,11 @@ def bin_tiles(means2d, extents, order, tiles_x, tiles_y):
     return offsets, ids
 
 
-def interleaved_order(n_tiles: int) -> np.ndarray:
-    """(n_tiles,) int64 tile order such that the contiguous block of a prange that each
-    thread gets holds tiles from all over the image (neighbouring tiles cost alike)."""
+def tile_order(offsets: np.ndarray) -> np.ndarray:
+    """(n_tiles,) int64 order in which these kernels walk the tiles of `offsets`:
+    interleaved, so that the contiguous block of a prange that each thread gets holds tiles
+    from all over the image (neighbouring tiles cost alike)."""
+    n_tiles = offsets.shape[0] - 1
     t = max(1, numba.get_num_threads())
     return np.concatenate([np.arange(r, n_tiles, t) for r in range(t)]).astype(np.int64)
 

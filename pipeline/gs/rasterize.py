@@ -74,6 +74,14 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy())
 
 
+def _grad_np(grad: torch.Tensor | None, shape: tuple, dtype) -> np.ndarray:
+    """An incoming gradient as a contiguous array of the kernels' float type (zeros where
+    autograd passes None for an unused output)."""
+    if grad is None:
+        return np.zeros(shape, dtype)
+    return np.ascontiguousarray(grad.detach().numpy().astype(dtype, copy=False))
+
+
 class TileBins:
     """Tile lists of one projected view (depth-sorted Gaussian ids per 16x16 tile)."""
 
@@ -87,10 +95,7 @@ class TileBins:
         visible = (extents[:, 0] > 0).nonzero().squeeze(1)
         order = visible[torch.argsort(depths.detach()[visible], stable=True)]
         self.offsets, self.ids = raster_cpu.bin_tiles(_np(means2d), self.extents, _np(order), self.tiles_x, self.tiles_y)
-        if self.kernels is raster_cpp:
-            self.order = raster_cpp.cost_order(self.offsets)
-        else:
-            self.order = raster_cpu.interleaved_order(self.tiles_x * self.tiles_y)
+        self.order = self.kernels.tile_order(self.offsets)
 
     @property
     def intersections(self) -> int:
@@ -117,8 +122,8 @@ class _CompositeCPU(torch.autograd.Function):
         t0 = time.perf_counter()
         bins = ctx.bins
         dt = ctx.arrays[0].dtype
-        v_img = np.ascontiguousarray(v_image.detach().numpy().astype(dt, copy=False)) if v_image is not None else np.zeros((bins.height, bins.width, 3), dt)
-        v_a = np.ascontiguousarray(v_alpha.detach().numpy().astype(dt, copy=False)) if v_alpha is not None else np.zeros((bins.height, bins.width), dt)
+        v_img = _grad_np(v_image, (bins.height, bins.width, 3), dt)
+        v_a = _grad_np(v_alpha, (bins.height, bins.width), dt)
         g_means, g_conics, g_colors, g_opac = bins.kernels.backward(
             *ctx.arrays, bins.offsets, bins.ids, bins.order, bins.width, bins.height, bins.tiles_x, ctx.t_final, ctx.last, v_img, v_a
         )
@@ -145,13 +150,9 @@ class _ProjectionCPP(torch.autograd.Function):
     def backward(ctx, v_means2d, v_conics, v_depths, _v_extents):
         dt = ctx.arrays[0].dtype
         n = ctx.arrays[0].shape[0]
-
-        def arr(t, shape):
-            return np.zeros(shape, dt) if t is None else np.ascontiguousarray(t.detach().numpy().astype(dt, copy=False))
-
-        v_d = None if v_depths is None else arr(v_depths, (n,))
+        v_d = None if v_depths is None else _grad_np(v_depths, (n,), dt)
         v_means, v_quats, v_scales = raster_cpp.project_backward(
-            *ctx.arrays, *ctx.cam, arr(v_means2d, (n, 2)), arr(v_conics, (n, 3)), v_d
+            *ctx.arrays, *ctx.cam, _grad_np(v_means2d, (n, 2), dt), _grad_np(v_conics, (n, 3), dt), v_d
         )
         return torch.from_numpy(v_means), torch.from_numpy(v_quats), torch.from_numpy(v_scales), None, None, None, None, None, None
 
