@@ -2,8 +2,11 @@
 
     .venv/bin/python benchmarks/sfm_bench.py [--out benchmarks/results/sfm.json]
 
-1. Sample capture (32 views, 480x360): pose errors after Sim3 alignment.
-2. ../shared/data/herzjesu_p8 without intrinsics, and with the true K (PINHOLE fixed).
+1. Sample capture (32 views, 480x360): pose errors after Sim3 alignment, --repeats
+   identical runs in separate workdirs (pycolmap's threaded extraction and matching are
+   not bit-deterministic, so the figure moves a little from run to run).
+2. ../shared/data/herzjesu_p8 without intrinsics, and with the true K (PINHOLE fixed),
+   --repeats runs each.
 3. Cache: a no-change re-run (wall seconds, stages computed), an sfm-parameter change.
 4. Overhead: the sfm stage vs the same pycolmap calls made directly, side by side.
 """
@@ -41,6 +44,12 @@ def poses(workdir: Path, gt: Path) -> dict:
     return d
 
 
+def repeat_poses(photos: Path, workdir: Path, gt: Path, *extra) -> dict:
+    """A fresh `ibr run --until sfm` in its own workdir, scored against `gt`."""
+    ibr("run", photos, "--workdir", workdir, "--until", "sfm", *extra)
+    return poses(workdir, gt)
+
+
 def stage_seconds(workdir: Path, stage: str) -> float:
     doc = json.loads((workdir / "out" / "run.json").read_text())
     return next(s["seconds"] for s in doc["stages"] if s["stage"] == stage)
@@ -67,11 +76,11 @@ def direct_pycolmap(images: Path, work: Path) -> float:
     (work / "sparse").mkdir()
     recs = pycolmap.incremental_mapping(db, images, work / "sparse", options=opts)
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
-    refined = pycolmap.Reconstruction(rec)
-    bo = pycolmap.BundleAdjustmentOptions()
-    bo.refine_principal_point = True
-    bo.print_summary = False
-    pycolmap.bundle_adjustment(refined, bo)
+    # the stage's final bundle adjustments (Cauchy loss, principal-point test): the same
+    # pycolmap calls, through the same thin function
+    from pipeline.sfm_refine import RefineOptions, refine
+
+    rec = refine(rec, RefineOptions())
     (work / "raw").mkdir()
     rec.write_binary(str(work / "raw"))
     pycolmap.undistort_images(str(work / "und"), str(work / "raw"), str(images))
@@ -81,6 +90,7 @@ def direct_pycolmap(images: Path, work: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "sfm.json"))
+    ap.add_argument("--repeats", type=int, default=3, help="identical runs per capture for the pose figures")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="ibr-bench-"))
     res = {}
@@ -92,6 +102,9 @@ def main() -> None:
     res["sample_first_run_s"] = ibr("run", sample, "--workdir", wd, "--until", "sfm")
     res["sample_poses"] = poses(wd, sample / "ground_truth_cameras.json")
     res["sample_sfm_stage_s"] = stage_seconds(wd, "sfm")
+    res["sample_poses_repeats"] = [res["sample_poses"]] + [
+        repeat_poses(sample, tmp / f"w_sample_{i}", sample / "ground_truth_cameras.json") for i in range(1, a.repeats)
+    ]
     res["sample_rerun_s"] = ibr("run", sample, "--workdir", wd, "--until", "sfm")
     doc = json.loads((wd / "out" / "run.json").read_text())
     res["sample_rerun_computed"] = [s["stage"] for s in doc["stages"] if s["computed"]]
@@ -109,15 +122,18 @@ def main() -> None:
 
     hj = ROOT.parent / "shared" / "data" / "herzjesu_p8"
     if hj.is_dir():
-        w = tmp / "w_hj"
-        ibr("run", hj, "--workdir", w, "--until", "sfm")
-        res["herzjesu_poses"] = poses(w, hj / "ground_truth_cameras.json")
-        gt = json.loads((hj / "ground_truth_cameras.json").read_text())
-        K = np.array(next(iter(gt.values()))["K"])
+        gt_json = hj / "ground_truth_cameras.json"
+        runs = [repeat_poses(hj, tmp / f"w_hj_{i}", gt_json) for i in range(a.repeats)]
+        res["herzjesu_poses"], res["herzjesu_poses_repeats"] = runs[0], runs
+        K = np.array(next(iter(json.loads(gt_json.read_text()).values()))["K"])
         intr = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
-        w2 = tmp / "w_hj_k"
-        ibr("run", hj, "--workdir", w2, "--until", "sfm", "--intrinsics", intr, "--camera-model", "PINHOLE")
-        res["herzjesu_known_K_poses"] = poses(w2, hj / "ground_truth_cameras.json")
+        runs = [
+            repeat_poses(hj, tmp / f"w_hj_k_{i}", gt_json, "--intrinsics", intr, "--camera-model", "PINHOLE") for i in range(a.repeats)
+        ]
+        res["herzjesu_known_K_poses"], res["herzjesu_known_K_poses_repeats"] = runs[0], runs
+    for key in [k for k in res if k.endswith("_repeats")]:
+        med = [r["median_rotation_deg"] for r in res[key]]
+        res[key.replace("_repeats", "_median_rotation_range_deg")] = [min(med), max(med)]
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))

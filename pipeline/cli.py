@@ -364,7 +364,7 @@ def eval_poses_cmd(model, gt, as_json):
     if as_json:
         click.echo(json.dumps(res, indent=2))
         return
-    for k in ("registered", "total", "median_rotation_deg", "max_rotation_deg", "median_center_error", "median_center_error_rel"):
+    for k in ("registered", "total", "median_rotation_deg", "max_rotation_deg", "median_relative_rotation_deg", "median_center_error", "median_center_error_rel"):
         v = res[k]
         click.echo(f"{k:26s} {v:.6g}" if isinstance(v, float) else f"{k:26s} {v}")
 

@@ -36,7 +36,11 @@ def pose_errors(estimated: list[Camera], truth: dict[str, Camera]) -> dict:
     """Sim3-align the estimated centres to the true ones; rotation and centre errors.
 
     Centre errors are in the ground truth's units; `_rel` divides by the extent of the
-    true camera centres (their largest pairwise distance).
+    true camera centres (their largest pairwise distance). `median_relative_rotation_deg`
+    needs no alignment: the median over camera pairs (i, j) of the angle between the
+    estimated and the true R_i R_j^T. When the true centres span little in some direction
+    (a row of cameras at one height), the centre alignment's rotation about the long axis is
+    poorly determined and can dominate the aligned rotation errors; this one shows it.
     """
     pairs = match_names(estimated, truth)
     if len(pairs) < 3:
@@ -47,6 +51,11 @@ def pose_errors(estimated: list[Camera], truth: dict[str, Camera]) -> dict:
     aligned = sim.apply(est_c)
     center_err = np.linalg.norm(aligned - gt_c, axis=1)
     rot_err = np.array([rotation_angle_deg(t.R, e.R @ sim.R.T) for e, t in pairs])
+    relative = [
+        rotation_angle_deg(pairs[i][0].R @ pairs[j][0].R.T, pairs[i][1].R @ pairs[j][1].R.T)
+        for i in range(len(pairs))
+        for j in range(i + 1, len(pairs))
+    ]
     all_gt = np.array([t.center for t in truth.values()])
     extent = float(np.max(np.linalg.norm(all_gt[:, None] - all_gt[None], axis=-1)))
     return {
@@ -54,6 +63,7 @@ def pose_errors(estimated: list[Camera], truth: dict[str, Camera]) -> dict:
         "total": len(truth),
         "median_rotation_deg": float(np.median(rot_err)),
         "max_rotation_deg": float(np.max(rot_err)),
+        "median_relative_rotation_deg": float(np.median(relative)),
         "median_center_error": float(np.median(center_err)),
         "median_center_error_rel": float(np.median(center_err) / extent) if extent > 0 else float("nan"),
         "scene_extent": extent,

@@ -2,9 +2,10 @@
 
 Feature extraction (SIFT), matching (exhaustive up to `exhaustive_max_images`,
 sequential beyond it or when asked), incremental (default) or global mapping, the
-largest model kept. Unless the intrinsics are given, a final bundle adjustment also
-refines the principal point when it is well determined (pycolmap keeps it at the image
-centre, which costs ~0.5 deg of rotation on the Strecha scenes).
+largest model kept, then a final bundle adjustment under a robust loss; unless the
+intrinsics are given it also refines the principal point when that is well determined
+(pycolmap keeps it at the image centre, which costs ~0.5 deg of rotation on the Strecha
+scenes). See pipeline/sfm_refine.py.
 
 An ingested COLMAP project (`images/` + `sparse/0/`) is imported instead of
 reconstructed.
@@ -33,6 +34,7 @@ from ..camera import Camera, cameras_from_reconstruction, opengl_c2w
 from ..colmap_io import model_points
 from ..dag import Stage, StageContext
 from ..errors import InputError
+from ..sfm_refine import LOSSES, RefineOptions, refine
 from .ingest import read_manifest
 
 MATCHERS = ("auto", "exhaustive", "sequential")
@@ -49,6 +51,9 @@ class SfmParams:
     matcher: "auto" (exhaustive up to exhaustive_max_images, else sequential), "exhaustive", "sequential".
     mapper: "incremental" or "global" (GLOMAP).
     refine_principal_point: "auto" (when well determined), "on" or "off".
+    refine_loss, refine_loss_scale: robust loss of a final bundle adjustment ("cauchy",
+      "soft_l1", "huber" or "trivial" = plain least squares) and the residual in pixels
+      where it starts to discount (pipeline/sfm_refine.py).
     max_features: SIFT features per image. accurate_features: affine shape + domain-size
       pooling (DSP-SIFT), slower extraction, better poses. seed: RANSAC/mapping random seed.
     """
@@ -60,14 +65,18 @@ class SfmParams:
     sequential_overlap: int = 10
     mapper: str = "incremental"
     refine_principal_point: str = "auto"
+    refine_loss: str = "cauchy"
+    refine_loss_scale: float = 1.0
     max_features: int = 8192
     accurate_features: bool = True
     seed: int = 0
 
     def __post_init__(self):
-        for name, allowed in (("matcher", MATCHERS), ("mapper", MAPPERS), ("refine_principal_point", PP_MODES)):
+        for name, allowed in (("matcher", MATCHERS), ("mapper", MAPPERS), ("refine_principal_point", PP_MODES), ("refine_loss", LOSSES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"sfm.{name} = {getattr(self, name)!r}: expected one of {', '.join(allowed)}")
+        if not self.refine_loss_scale > 0:
+            raise ValueError("sfm.refine_loss_scale must be > 0 (pixels)")
         if self.max_features < 100:
             raise ValueError("sfm.max_features must be >= 100")
 
@@ -180,69 +189,13 @@ def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
     if not recs:
         raise InputError(f"no model could be reconstructed from the {len(names)} photos (too few matches between them)")
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
-    if not intr and p.refine_principal_point != "off":
-        rec = _refine_principal_point(ctx, rec, forced=p.refine_principal_point == "on")
+    task = ctx.progress.task(f"final bundle adjustment ({p.refine_loss} loss)", None)
+    opts = RefineOptions(
+        loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not intr, principal_point=p.refine_principal_point
+    )
+    rec = refine(rec, opts, info=ctx.info)
+    task.done()
     return rec, matcher
-
-
-# The refined principal point is kept when its shift from the image centre is this many
-# standard deviations squared (Mahalanobis, 2 dof) from zero. BA covariances are
-# optimistic: on the synthetic captures, whose true point is the centre, the spurious
-# shift scores 12; Herz-Jesu-P8's real offset scores 64.
-PP_MIN_MAHALANOBIS2 = 25.0
-
-
-def _pp_covariance(rec, options):
-    """(camera_id -> (2, 2) covariance of the principal point in px^2), scaled by the
-    reprojection error; None where pycolmap cannot estimate it."""
-    import pycolmap
-
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id, image in rec.images.items():
-        if image.has_pose:
-            config.add_image(image_id)
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
-    cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
-    if cov is None:
-        return None
-    sigma2 = rec.compute_mean_reprojection_error() ** 2
-    out = {}
-    for cid, cam in rec.cameras.items():
-        c = cov.get_other_params_cov(cam.params)
-        idx = list(cam.principal_point_idxs())
-        if c is None or c.shape[0] < max(idx) + 1:
-            return None
-        out[cid] = c[np.ix_(idx, idx)] * sigma2
-    return out
-
-
-def _refine_principal_point(ctx: StageContext, rec, forced: bool):
-    """Bundle-adjust with the principal point free. In "auto" mode keep the result only
-    when the shift from the image centre is well determined (PP_MIN_MAHALANOBIS2).
-    Returns the reconstruction to use."""
-    import pycolmap
-
-    refined = pycolmap.Reconstruction(rec)
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_principal_point = True
-    opts.print_summary = False
-    pycolmap.bundle_adjustment(refined, opts)
-    if forced:
-        ctx.info("principal point refined")
-        return refined
-    covs = _pp_covariance(refined, opts)
-    if covs is None:
-        ctx.info("principal point kept at the image centre (its uncertainty could not be estimated)")
-        return rec
-    scores = []
-    for cid, cam in refined.cameras.items():
-        d = np.array([cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2])
-        scores.append(float(d @ np.linalg.solve(covs[cid], d)))
-    if min(scores) >= PP_MIN_MAHALANOBIS2:
-        ctx.info(f"principal point refined (offset from the centre at {np.sqrt(min(scores)):.1f} sigma)")
-        return refined
-    ctx.info(f"principal point kept at the image centre (estimated offset only {np.sqrt(min(scores)):.1f} sigma)")
-    return rec
 
 
 def _import_model(ctx: StageContext, manifest: dict, model_dir: Path):
@@ -411,7 +364,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="sfm",
-    version="2",
+    version="3",
     params=SfmParams,
     needs=("ingest",),
     run=run,

@@ -1,0 +1,118 @@
+"""The sfm stage's final bundle adjustment (pipeline/sfm_refine.py) on synthetic
+reconstructions whose truth is known: the robust loss against outlying observations, and
+the principal-point decision."""
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera, cameras_from_reconstruction, intrinsics, look_at
+from pipeline.eval_poses import pose_errors
+from pipeline.sfm_refine import RefineOptions, refine
+
+W, H, F = 640, 480, 500.0
+
+
+def _truth(pp_offset=(0.0, 0.0), n_cams=10, n_points=500, seed=0):
+    """Cameras on a wavy arc at 4 m looking at a 2 m box of points; {name: Camera}, points (N, 3)."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics(F, F, W / 2 + pp_offset[0], H / 2 + pp_offset[1])
+    points = rng.uniform(-1.0, 1.0, (n_points, 3))
+    cams = {}
+    for i, a in enumerate(np.linspace(-0.6, 0.6, n_cams)):
+        eye = np.array([4.0 * np.sin(a), -4.0 * np.cos(a), 1.5 * np.sin(2.5 * a)])
+        R = look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        cams[f"{i:02d}.png"] = Camera(K, R, -R @ eye, W, H, f"{i:02d}.png")
+    return cams, points
+
+
+def _reconstruction(cams, points, noise_px, outlier_fraction, seed=1):
+    """A pycolmap Reconstruction (SIMPLE_RADIAL, principal point at the image centre) of
+    `cams`/`points`, observed with Gaussian noise and a fraction of 1.5-3.5 px outliers
+    (the size that passes the mapper's 4 px filter), started from slightly wrong poses."""
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=[F, W / 2, H / 2, 0.0], camera_id=1))
+    obs = []
+    for image_id, (name, cam) in enumerate(sorted(cams.items()), start=1):
+        uv, z = cam.project(points)
+        uv = uv + rng.normal(0.0, noise_px, uv.shape)
+        bad = rng.random(len(uv)) < outlier_fraction
+        angle = rng.uniform(0, 2 * np.pi, bad.sum())
+        uv[bad] += rng.uniform(1.5, 3.5, bad.sum())[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        image = pycolmap.Image(name=name, camera_id=1, image_id=image_id)
+        image.points2D = pycolmap.Point2DList([pycolmap.Point2D(p) for p in uv])
+        dR = Rotation.from_rotvec(rng.normal(0, np.radians(0.2), 3)).as_matrix()
+        start = pycolmap.Rigid3d(pycolmap.Rotation3d(dR @ cam.R), cam.t + rng.normal(0, 0.01, 3))
+        rec.add_image_with_trivial_frame(image, start)
+        obs.append(image_id)
+    for k, X in enumerate(points):
+        pid = rec.add_point3D(X + rng.normal(0, 0.01, 3), pycolmap.Track())
+        for image_id in obs:
+            rec.add_observation(pid, pycolmap.TrackElement(image_id, k))
+    return rec
+
+
+def _errors(rec, cams):
+    return pose_errors(cameras_from_reconstruction(rec), cams)
+
+
+def test_cauchy_loss_discounts_outlying_observations():
+    cams, points = _truth()
+    plain = refine(_reconstruction(cams, points, 0.1, 0.05), RefineOptions(loss="trivial", principal_point="off"))
+    robust = refine(_reconstruction(cams, points, 0.1, 0.05), RefineOptions(loss="cauchy", principal_point="off"))
+    e_plain, e_robust = _errors(plain, cams), _errors(robust, cams)
+    assert e_plain["registered"] == e_robust["registered"] == 10
+    # same observations, same start: only the loss differs
+    assert e_robust["median_rotation_deg"] < 0.6 * e_plain["median_rotation_deg"]
+    assert e_robust["median_center_error_rel"] < 0.6 * e_plain["median_center_error_rel"]
+
+
+def test_without_outliers_the_losses_agree():
+    cams, points = _truth()
+    plain = _errors(refine(_reconstruction(cams, points, 0.1, 0.0), RefineOptions(loss="trivial", principal_point="off")), cams)
+    robust = _errors(refine(_reconstruction(cams, points, 0.1, 0.0), RefineOptions(loss="cauchy", principal_point="off")), cams)
+    assert robust["median_rotation_deg"] < 0.01
+    assert abs(robust["median_rotation_deg"] - plain["median_rotation_deg"]) < 0.003
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (10.0, -8.0)])
+def test_principal_point_is_kept_only_when_well_determined(offset):
+    cams, points = _truth(pp_offset=offset)
+    messages = []
+    rec = refine(_reconstruction(cams, points, 0.2, 0.02), RefineOptions(), info=messages.append)
+    cam = next(iter(rec.cameras.values()))
+    if offset == (0.0, 0.0):
+        assert (cam.principal_point_x, cam.principal_point_y) == (W / 2, H / 2)
+        assert "kept at the image centre" in messages[-1]
+    else:
+        assert abs(cam.principal_point_x - (W / 2 + offset[0])) < 1.0
+        assert abs(cam.principal_point_y - (H / 2 + offset[1])) < 1.0
+        assert "principal point refined" in messages[-1]
+
+
+def test_fixed_intrinsics_stay_fixed():
+    cams, points = _truth(pp_offset=(7.0, -5.0))
+    rec = refine(_reconstruction(cams, points, 0.1, 0.02), RefineOptions(refine_intrinsics=False))
+    assert list(next(iter(rec.cameras.values())).params) == [F, W / 2, H / 2, 0.0]
+
+
+def test_relative_rotation_error_needs_no_alignment():
+    cams, _ = _truth()
+    # the truth seen in another similarity frame: rotated, scaled, moved
+    from scipy.spatial.transform import Rotation
+
+    S = Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix()
+    moved = [Camera(c.K, c.R @ S.T, 2.5 * c.t - c.R @ S.T @ np.array([1.0, 2.0, 3.0]) * 2.5, W, H, c.name) for c in cams.values()]
+    e = pose_errors(moved, cams)
+    assert e["median_relative_rotation_deg"] < 1e-6 and e["median_rotation_deg"] < 1e-6
+    # one camera turned by 0.5 deg: 9 of its 45 pairs are off by 0.5 deg, the median pair is not
+    tilted = list(moved)
+    c = tilted[3]
+    R = Rotation.from_rotvec([0, np.radians(0.5), 0]).as_matrix() @ c.R
+    tilted[3] = Camera(c.K, R, -R @ c.center, W, H, c.name)
+    e = pose_errors(tilted, cams)
+    assert e["median_relative_rotation_deg"] < 1e-6
+    assert e["max_rotation_deg"] == pytest.approx(0.5, abs=0.05)
