@@ -44,3 +44,7 @@ def test_build_params_validates():
         build_params("sfm", STAGES["sfm"].params, {"max_features": "many"})
     with pytest.raises(InputError, match="matcher"):
         build_params("sfm", STAGES["sfm"].params, {"matcher": "psychic"})
+    with pytest.raises(InputError, match="refine_loss"):
+        build_params("sfm", STAGES["sfm"].params, {"refine_loss": "l3"})
+    with pytest.raises(InputError, match="refine_loss_scale"):
+        build_params("sfm", STAGES["sfm"].params, {"refine_loss_scale": 0.0})
