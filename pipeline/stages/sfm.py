@@ -112,6 +112,116 @@ def _quiet_pycolmap():
     pycolmap.logging.verbose_level = 0
 
 
+def _match(ctx: StageContext, db: Path, matcher: str, overlap: int) -> None:
+    import pycolmap
+
+    task = ctx.progress.task(f"{matcher} matching", None)
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(db)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = overlap
+        pycolmap.match_sequential(db, pairing_options=pairing)
+    task.done()
+
+
+def _map(ctx: StageContext, db: Path, images: Path, out: Path, fixed_camera: bool, num_photos: int):
+    """Map the matched database into `out`; the model with the most registered images."""
+    import pycolmap
+
+    p: SfmParams = ctx.params
+    out.mkdir()
+    if p.mapper == "incremental":
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = p.seed
+        if fixed_camera:
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+            opts.mapper.abs_pose_refine_focal_length = False
+            opts.mapper.abs_pose_refine_extra_params = False
+        reg = ctx.progress.task("registering images", num_photos)
+        recs = pycolmap.incremental_mapping(db, images, out, options=opts, next_image_callback=lambda: reg.advance())
+        reg.done()
+    else:
+        opts = pycolmap.GlobalPipelineOptions()
+        opts.random_seed = p.seed
+        if fixed_camera:
+            opts.mapper.bundle_adjustment.refine_focal_length = False
+            opts.mapper.bundle_adjustment.refine_principal_point = False
+            opts.mapper.bundle_adjustment.refine_extra_params = False
+        task = ctx.progress.task("global mapping", None)
+        recs = pycolmap.global_mapping(db, images, out, options=opts)
+        task.done()
+    if not recs:
+        raise InputError(f"no model could be reconstructed from the {num_photos} photos (too few matches between them)")
+    return max(recs.values(), key=lambda r: r.num_reg_images())
+
+
+# Photos matched sequentially are taken to be in capture order (a video, a walk). Between
+# two consecutive ones the camera should neither turn round nor leap: a turn over this many
+# degrees together with a step over this many times the median step is a mis-registration.
+JUMP_MIN_TURN_DEG = 90.0
+JUMP_MIN_STEP_RATIO = 5.0
+MEND_OVERLAP = 3
+
+
+def path_jumps(cameras: list[Camera]) -> list[tuple[str, str, float]]:
+    """(name, next name, turn in degrees) for each consecutive pair, in name order, where
+    the camera turns by more than JUMP_MIN_TURN_DEG and moves more than JUMP_MIN_STEP_RATIO
+    times the median step between consecutive cameras."""
+    from ..geometry import rotation_angle_deg
+
+    cams = sorted(cameras, key=lambda c: c.name)
+    if len(cams) < 3:
+        return []
+    steps = np.linalg.norm(np.diff([c.center for c in cams], axis=0), axis=1)
+    median = float(np.median(steps))
+    out = []
+    for a, b, step in zip(cams[:-1], cams[1:], steps):
+        turn = rotation_angle_deg(a.R, b.R)
+        if turn > JUMP_MIN_TURN_DEG and step > JUMP_MIN_STEP_RATIO * median:
+            out.append((a.name, b.name, turn))
+    return out
+
+
+def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixed_camera: bool, num_photos: int):
+    """Where the sequentially matched path jumps, match again with only the nearest
+    MEND_OVERLAP neighbours and map again; keep that model when it jumps less and registers
+    as many photos.
+
+    Why: in a scene that looks alike from several sides (a can on a tiled floor, a
+    symmetric building) photos a few frames apart can match across the symmetry, and one
+    such pair is enough to put the rest of the sequence on the wrong side (the beer
+    capture did this between frames 54 and 55, a 168 deg turn)."""
+    import pycolmap
+
+    p: SfmParams = ctx.params
+    jumps = path_jumps(cameras_from_reconstruction(rec))
+    if not jumps:
+        return rec
+    where = ", ".join(f"{a} -> {b} ({t:.0f} deg)" for a, b, t in jumps[:5])
+    if p.sequential_overlap <= MEND_OVERLAP:
+        ctx.warn(f"the camera path jumps between consecutive photos: {where}; the poses there are probably wrong")
+        return rec
+    ctx.info(f"the camera path jumps between consecutive photos: {where}; matching again with {MEND_OVERLAP} neighbours")
+    database = pycolmap.Database.open(str(db))
+    database.clear_matches()
+    database.clear_two_view_geometries()
+    database.close()
+    _match(ctx, db, "sequential", MEND_OVERLAP)
+    retry = _map(ctx, db, images, work / "mapping_mended", fixed_camera, num_photos)
+    retry_jumps = path_jumps(cameras_from_reconstruction(retry))
+    if len(retry_jumps) < len(jumps) and retry.num_reg_images() >= rec.num_reg_images():
+        if retry_jumps:
+            ctx.warn(f"the camera path still jumps: {', '.join(f'{a} -> {b}' for a, b, _ in retry_jumps[:5])}")
+        else:
+            ctx.info(f"matching with {MEND_OVERLAP} neighbours gave a continuous path")
+        return retry
+    ctx.warn(f"the camera path jumps between consecutive photos: {where}; the poses there are probably wrong")
+    return rec
+
+
 def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
     import pycolmap
 
@@ -153,42 +263,10 @@ def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
     task.done()
 
     matcher = p.matcher if p.matcher != "auto" else ("exhaustive" if len(names) <= p.exhaustive_max_images else "sequential")
-    task = ctx.progress.task(f"{matcher} matching", None)
-    if matcher == "exhaustive":
-        pycolmap.match_exhaustive(db)
-    else:
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = p.sequential_overlap
-        pycolmap.match_sequential(db, pairing_options=pairing)
-    task.done()
-
-    out = work / "mapping"
-    out.mkdir()
-    if p.mapper == "incremental":
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.random_seed = p.seed
-        if intr:
-            opts.ba_refine_focal_length = False
-            opts.ba_refine_principal_point = False
-            opts.ba_refine_extra_params = False
-            opts.mapper.abs_pose_refine_focal_length = False
-            opts.mapper.abs_pose_refine_extra_params = False
-        reg = ctx.progress.task("registering images", len(names))
-        recs = pycolmap.incremental_mapping(db, images, out, options=opts, next_image_callback=lambda: reg.advance())
-        reg.done()
-    else:
-        opts = pycolmap.GlobalPipelineOptions()
-        opts.random_seed = p.seed
-        if intr:
-            opts.mapper.bundle_adjustment.refine_focal_length = False
-            opts.mapper.bundle_adjustment.refine_principal_point = False
-            opts.mapper.bundle_adjustment.refine_extra_params = False
-        task = ctx.progress.task("global mapping", None)
-        recs = pycolmap.global_mapping(db, images, out, options=opts)
-        task.done()
-    if not recs:
-        raise InputError(f"no model could be reconstructed from the {len(names)} photos (too few matches between them)")
-    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    _match(ctx, db, matcher, p.sequential_overlap)
+    rec = _map(ctx, db, images, work / "mapping", intr is not None, len(names))
+    if matcher == "sequential":
+        rec = _mend_path_jumps(ctx, db, images, work, rec, intr is not None, len(names))
     task = ctx.progress.task(f"final bundle adjustment ({p.refine_loss} loss)", None)
     opts = RefineOptions(
         loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not intr, principal_point=p.refine_principal_point
@@ -364,7 +442,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="sfm",
-    version="3",
+    version="4",
     params=SfmParams,
     needs=("ingest",),
     run=run,

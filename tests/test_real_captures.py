@@ -1,0 +1,73 @@
+"""SfM on the real photo sets in ../shared/data (skipped where that folder is absent):
+Herz-Jesu-P8 against its measured cameras (the issue's accuracy goal), Kermit against
+Bundler's reconstruction, the beer video as one continuous camera path."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import shared_dataset
+from pipeline.cache import Cache
+from pipeline.camera import Camera, intrinsics
+from pipeline.cli import build_config, run_pipeline
+from pipeline.colmap_io import model_cameras
+from pipeline.eval_poses import load_gt_cameras, pose_errors
+from pipeline.geometry import rotation_angle_deg
+
+
+def _sfm_cameras(photos: Path, workdir: Path) -> list[Camera]:
+    records, _ = run_pipeline(photos, workdir, build_config(None, (), {}), until="sfm", show_progress=False)
+    key = next(r.key for r in records if r.stage == "sfm")
+    return model_cameras(Cache(workdir).path("sfm", key) / "sparse" / "0")
+
+
+def read_bundler_cameras(bundle_out: Path, names: list[str], width: int, height: int) -> dict[str, Camera]:
+    """A Bundler v0.3 bundle.out -> {name: Camera} in OpenCV axes, for the cameras it
+    registered (focal length > 0). Camera i is names[i]; distortion is dropped."""
+    lines = [ln for ln in bundle_out.read_text().splitlines() if not ln.startswith("#")]
+    n = int(lines[0].split()[0])
+    flip = np.diag([1.0, -1.0, -1.0])  # Bundler cameras look down -z with y up
+    out = {}
+    for i in range(n):
+        block = [[float(v) for v in ln.split()] for ln in lines[1 + 5 * i : 6 + 5 * i]]
+        f = block[0][0]
+        if f > 0:
+            R, t = np.array(block[1:4]), np.array(block[4])
+            out[names[i]] = Camera(intrinsics(f, f, width / 2, height / 2), flip @ R, flip @ t, width, height, names[i])
+    return out
+
+
+@pytest.mark.slow
+def test_herzjesu_poses_meet_the_goal(tmp_path):
+    photos = shared_dataset("herzjesu_p8")
+    err = pose_errors(_sfm_cameras(photos, tmp_path / "w"), load_gt_cameras(photos / "ground_truth_cameras.json"))
+    assert err["registered"] == err["total"] == 8
+    assert err["median_rotation_deg"] <= 0.1  # issue 2: <= 0.1 deg without intrinsics
+    assert err["median_center_error_rel"] <= 0.001  # and <= 0.1 % of the extent
+
+
+@pytest.mark.slow
+def test_kermit_agrees_with_bundler(tmp_path):
+    photos = shared_dataset("kermit")
+    names = sorted(p.name for p in (photos / "images").iterdir())
+    cams = _sfm_cameras(photos, tmp_path / "w")
+    assert len(cams) == 11
+    bundler = read_bundler_cameras(photos / "reference_bundle.out", names, 640, 480)
+    assert len(bundler) == 9  # Bundler itself left two photos out
+    # Bundler is a reference, not the truth (2008, its own distortion model): agreement
+    # on the rotation between every two cameras, which needs no alignment; measured 0.56 deg
+    assert pose_errors(cams, bundler)["median_relative_rotation_deg"] < 1.0
+
+
+@pytest.mark.slow
+def test_beer_video_is_one_continuous_path(tmp_path):
+    photos = shared_dataset("beer")
+    cams = sorted(_sfm_cameras(photos, tmp_path / "w"), key=lambda c: c.name)
+    assert len(cams) == 71  # more than exhaustive_max_images: the sequential matcher
+    # consecutive video frames: small turns and no jumps (a symmetric can invites a flip:
+    # the reference model in the folder has one, 23 frames turned by ~180 deg)
+    turns = [rotation_angle_deg(a.R, b.R) for a, b in zip(cams[:-1], cams[1:])]
+    steps = np.linalg.norm(np.diff([c.center for c in cams], axis=0), axis=1)
+    assert max(turns) < 20.0
+    assert steps.max() < 5 * np.median(steps)
