@@ -2,6 +2,7 @@
 Herz-Jesu-P8 against its measured cameras (the issue's accuracy goal), Kermit against
 Bundler's reconstruction, the beer video as one continuous camera path."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,10 +17,14 @@ from pipeline.eval_poses import load_gt_cameras, pose_errors
 from pipeline.geometry import rotation_angle_deg
 
 
-def _sfm_cameras(photos: Path, workdir: Path) -> list[Camera]:
+def _sfm_dir(photos: Path, workdir: Path) -> Path:
     records, _ = run_pipeline(photos, workdir, build_config(None, (), {}), until="sfm", show_progress=False)
     key = next(r.key for r in records if r.stage == "sfm")
-    return model_cameras(Cache(workdir).path("sfm", key) / "sparse" / "0")
+    return Cache(workdir).path("sfm", key)
+
+
+def _sfm_cameras(photos: Path, workdir: Path) -> list[Camera]:
+    return model_cameras(_sfm_dir(photos, workdir) / "sparse" / "0")
 
 
 def read_bundler_cameras(bundle_out: Path, names: list[str], width: int, height: int) -> dict[str, Camera]:
@@ -63,8 +68,12 @@ def test_kermit_agrees_with_bundler(tmp_path):
 @pytest.mark.slow
 def test_beer_video_is_one_continuous_path(tmp_path):
     photos = shared_dataset("beer")
-    cams = sorted(_sfm_cameras(photos, tmp_path / "w"), key=lambda c: c.name)
-    assert len(cams) == 71  # more than exhaustive_max_images: the sequential matcher
+    sfm = _sfm_dir(photos, tmp_path / "w")
+    cams = sorted(model_cameras(sfm / "sparse" / "0"), key=lambda c: c.name)
+    assert len(cams) == 71
+    # more than exhaustive_max_images: the sequential matcher (with pycolmap 4.2 it needs the
+    # retry with fewer neighbours here; the report says so)
+    assert json.loads((sfm / "report.json").read_text())["matcher"].startswith("sequential")
     # consecutive video frames: small turns and no jumps (a symmetric can invites a flip:
     # the reference model in the folder has one, 23 frames turned by ~180 deg)
     turns = [rotation_angle_deg(a.R, b.R) for a, b in zip(cams[:-1], cams[1:])]

@@ -188,7 +188,7 @@ def path_jumps(cameras: list[Camera]) -> list[tuple[str, str, float]]:
 def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixed_camera: bool, num_photos: int):
     """Where the sequentially matched path jumps, match again with only the nearest
     MEND_OVERLAP neighbours and map again; keep that model when it jumps less and registers
-    as many photos.
+    as many photos. Returns (reconstruction, whether it is the re-matched one).
 
     Why: in a scene that looks alike from several sides (a can on a tiled floor, a
     symmetric building) photos a few frames apart can match across the symmetry, and one
@@ -199,11 +199,11 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
     p: SfmParams = ctx.params
     jumps = path_jumps(cameras_from_reconstruction(rec))
     if not jumps:
-        return rec
+        return rec, False
     where = ", ".join(f"{a} -> {b} ({t:.0f} deg)" for a, b, t in jumps[:5])
     if p.sequential_overlap <= MEND_OVERLAP:
         ctx.warn(f"the camera path jumps between consecutive photos: {where}; the poses there are probably wrong")
-        return rec
+        return rec, False
     ctx.info(f"the camera path jumps between consecutive photos: {where}; matching again with {MEND_OVERLAP} neighbours")
     database = pycolmap.Database.open(str(db))
     database.clear_matches()
@@ -217,9 +217,9 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
             ctx.warn(f"the camera path still jumps: {', '.join(f'{a} -> {b}' for a, b, _ in retry_jumps[:5])}")
         else:
             ctx.info(f"matching with {MEND_OVERLAP} neighbours gave a continuous path")
-        return retry
+        return retry, True
     ctx.warn(f"the camera path jumps between consecutive photos: {where}; the poses there are probably wrong")
-    return rec
+    return rec, False
 
 
 def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
@@ -266,7 +266,9 @@ def _reconstruct(ctx: StageContext, images: Path, manifest: dict, work: Path):
     _match(ctx, db, matcher, p.sequential_overlap)
     rec = _map(ctx, db, images, work / "mapping", intr is not None, len(names))
     if matcher == "sequential":
-        rec = _mend_path_jumps(ctx, db, images, work, rec, intr is not None, len(names))
+        rec, mended = _mend_path_jumps(ctx, db, images, work, rec, intr is not None, len(names))
+        if mended:
+            matcher = f"sequential, then {MEND_OVERLAP} neighbours (the path jumped)"
     task = ctx.progress.task(f"final bundle adjustment ({p.refine_loss} loss)", None)
     opts = RefineOptions(
         loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not intr, principal_point=p.refine_principal_point
