@@ -202,7 +202,7 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
         return rec, False
     where = ", ".join(f"{a} -> {b} ({t:.0f} deg)" for a, b, t in jumps[:5])
     if p.sequential_overlap <= MEND_OVERLAP:
-        ctx.warn(f"the camera path jumps between consecutive photos: {where}; the poses there are probably wrong")
+        ctx.warn(f"the camera path jumps between consecutive photos: {where}; if the photos are in capture order, the poses there are probably wrong")
         return rec, False
     ctx.info(f"the camera path jumps between consecutive photos: {where}; matching again with {MEND_OVERLAP} neighbours")
     database = pycolmap.Database.open(str(db))
@@ -218,7 +218,7 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
         else:
             ctx.info(f"matching with {MEND_OVERLAP} neighbours gave a continuous path")
         return retry, True
-    ctx.warn(f"the camera path jumps between consecutive photos: {where}; the poses there are probably wrong")
+    ctx.warn(f"the camera path jumps between consecutive photos: {where}; if the photos are in capture order, the poses there are probably wrong")
     return rec, False
 
 
