@@ -200,11 +200,12 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
     jumps = path_jumps(cameras_from_reconstruction(rec))
     if not jumps:
         return rec, False
-    where = ", ".join(f"{a} -> {b} ({t:.0f} deg)" for a, b, t in jumps[:5])
+    where = "the camera path jumps between consecutive photos: " + ", ".join(f"{a} -> {b} ({t:.0f} deg)" for a, b, t in jumps[:5])
+    unmended = f"{where}; if the photos are in capture order, the poses there are probably wrong"
     if p.sequential_overlap <= MEND_OVERLAP:
-        ctx.warn(f"the camera path jumps between consecutive photos: {where}; if the photos are in capture order, the poses there are probably wrong")
+        ctx.warn(unmended)
         return rec, False
-    ctx.info(f"the camera path jumps between consecutive photos: {where}; matching again with {MEND_OVERLAP} neighbours")
+    ctx.info(f"{where}; matching again with {MEND_OVERLAP} neighbours")
     database = pycolmap.Database.open(str(db))
     database.clear_matches()
     database.clear_two_view_geometries()
@@ -218,7 +219,7 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
         else:
             ctx.info(f"matching with {MEND_OVERLAP} neighbours gave a continuous path")
         return retry, True
-    ctx.warn(f"the camera path jumps between consecutive photos: {where}; if the photos are in capture order, the poses there are probably wrong")
+    ctx.warn(unmended)
     return rec, False
 
 
