@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline.camera import cameras_from_reconstruction  # noqa: E402
 from pipeline.eval_poses import load_gt_cameras, match_names, pose_errors  # noqa: E402
+from pipeline.geometry import rotation_angle_deg  # noqa: E402
 
 
 def _model(workdir: Path):
@@ -69,9 +70,7 @@ def alignment_conditioning(rec, truth) -> dict:
     return {
         "centre_spread_m_per_axis": (s / np.sqrt(len(C))).tolist(),
         "centre_vs_orientation_alignment_deg_per_axis": np.degrees(axes @ diff).tolist(),
-        "rotation_error_orientation_aligned_median_deg": float(
-            np.median([np.degrees(np.linalg.norm(Rotation.from_matrix(gt.R.T @ est.R @ R_orient.T).as_rotvec())) for est, gt in pairs])
-        ),
+        "rotation_error_orientation_aligned_median_deg": float(np.median([rotation_angle_deg(gt.R, est.R @ R_orient.T) for est, gt in pairs])),
     }
 
 
@@ -90,16 +89,14 @@ def noise_floor(rec, truth, sigma_px: float, trials: int, seed: int = 0) -> list
         gt = by_stem[Path(image.name).stem]
         frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(gt.R), gt.t)
         base.frames[fid] = frame
-    for pid, p in base.points3D.items():  # linear triangulation from the true cameras
-        rows = []
-        for el in p.track.elements:
-            image = base.images[el.image_id]
-            P = K @ image.cam_from_world().matrix()
-            u, v = image.points2D[el.point2D_idx].xy
-            rows += [u * P[2] - P[0], v * P[2] - P[1]]
-        X = np.linalg.svd(np.array(rows))[2][-1]
-        p.xyz = X[:3] / X[3]
-        base.points3D[pid] = p
+    K_inv = np.linalg.inv(K)
+    for pid, p in base.points3D.items():  # each track triangulated from the true cameras
+        images = [base.images[el.image_id] for el in p.track.elements]
+        uv1 = np.array([[*im.points2D[el.point2D_idx].xy, 1.0] for im, el in zip(images, p.track.elements)])
+        X = pycolmap.triangulate_multi_view_point([im.cam_from_world().matrix() for im in images], uv1 @ K_inv.T)
+        if X is not None:
+            p.xyz = np.ravel(X)
+            base.points3D[pid] = p
     rng = np.random.default_rng(seed)
     medians = []
     for _ in range(trials):

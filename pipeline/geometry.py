@@ -54,9 +54,16 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Sim3:
 
 
 def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    """Angle in degrees of the relative rotation Ra^T Rb."""
-    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    """Angle in degrees of the relative rotation Ra^T Rb.
+
+    atan2(sin, cos) with the sine from the antisymmetric part: arccos of the trace alone
+    loses the small angles that pose errors are (at 0.03 deg, cos differs from 1 by 1e-7,
+    which is the size of the rounding in a rotation given to 6 digits, as Strecha's are).
+    """
+    M = Ra.T @ Rb
+    sin = 0.5 * np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    cos = 0.5 * (np.trace(M) - 1.0)
+    return float(np.degrees(np.arctan2(sin, cos)))
 
 
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:

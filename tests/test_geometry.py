@@ -115,3 +115,19 @@ def test_in_frame_keeps_points_in_front_and_inside_the_image():
     uv, z = cam.project(pts)
     # centre; behind; u = 125 > width; u, v just inside the top-left corner; v = 80 = height; on the camera
     assert cam.in_frame(uv, z).tolist() == [True, False, False, True, False, False]
+
+
+@given(st.floats(0.001, 0.2), st.integers(0, 10_000))
+@settings(max_examples=30, deadline=None)
+def test_rotation_angle_of_small_turns_survives_rounding(angle_deg, seed):
+    # rotations written to 6 digits (Strecha's ground truth) are off orthonormal by ~1e-6;
+    # the angle between two of them must still come out to the small angle between them
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    Ra = Rotation.random(random_state=seed).as_matrix()
+    axis = rng.normal(size=3)
+    Rb = Rotation.from_rotvec(np.radians(angle_deg) * axis / np.linalg.norm(axis)).as_matrix() @ Ra
+    Ra6, Rb6 = np.round(Ra, 6), np.round(Rb, 6)
+    assert rotation_angle_deg(Ra6, Rb6) == pytest.approx(angle_deg, abs=2e-4)
+    assert rotation_angle_deg(Rb, Rb) == 0.0
