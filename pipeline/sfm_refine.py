@@ -5,7 +5,7 @@ residuals are heavy-tailed (on the sample capture the median is 0.1 px while 2 %
 2 px: features on occlusion edges and slightly wrong matches that pass the mapper's 4 px
 filter), and that tail, not the keypoint noise, sets the pose error. One more bundle
 adjustment under a Cauchy loss (scale 1 px) discounts it: 0.05 -> 0.025 deg on the sample
-capture, 0.09 -> 0.06 deg on Herz-Jesu-P8 (BENCHMARKS.md).
+capture, 0.09 -> 0.05 deg on Herz-Jesu-P8 (BENCHMARKS.md).
 """
 
 from __future__ import annotations
