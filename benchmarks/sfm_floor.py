@@ -4,7 +4,7 @@
 
 WORKDIR holds an `ibr run --until sfm` of the capture whose ground truth is GT.json (run
 with the true K fixed, `--intrinsics ... --camera-model PINHOLE`, for the floor to mean
-what it says). Three things:
+what it says). Five things:
 
 1. The pose errors of that run (`ibr eval-poses`), with the alignment-free relative
    rotation error beside the Sim3-aligned one.
@@ -16,6 +16,11 @@ what it says). Three things:
    robust residual spread (1.4826 x MAD per axis), bundle-adjusted from the truth with K
    fixed, then scored like the run. What a perfect pipeline with outlier-free keypoints
    of that accuracy would measure, over --trials noise draws.
+4. Implied intrinsics: the run's tracks adjusted with the true poses held fixed, the
+   principal point (and focal lengths) free: the K the keypoints imply for the true
+   poses, and how well the true poses fit the keypoints next to the run's own poses.
+5. Principal-point sensitivity: the run re-adjusted with the given principal point moved
+   by a fraction of a pixel, scored again: how much the figure depends on the given K.
 """
 
 from __future__ import annotations
@@ -52,7 +57,9 @@ def residuals(rec) -> np.ndarray:
         cam, T = rec.cameras[image.camera_id], image.cam_from_world().matrix()
         for p in image.points2D:
             if p.has_point3D():
-                out.append(cam.img_from_cam(T[:, :3] @ rec.points3D[p.point3D_id].xyz + T[:, 3]) - p.xy)
+                uv = cam.img_from_cam(T[:, :3] @ rec.points3D[p.point3D_id].xyz + T[:, 3])
+                if uv is not None:  # None: behind the camera (a track triangulated from the truth can be)
+                    out.append(uv - p.xy)
     return np.array(out)
 
 
@@ -74,7 +81,9 @@ def alignment_conditioning(rec, truth) -> dict:
     }
 
 
-def noise_floor(rec, truth, sigma_px: float, trials: int, seed: int = 0) -> list[float]:
+def true_pose_model(rec, truth):
+    """A copy of `rec` with the true poses and K (PINHOLE) and every track triangulated
+    from the true cameras with its observed keypoints."""
     import pycolmap
 
     by_stem = {Path(n).stem: c for n, c in truth.items()}
@@ -97,6 +106,69 @@ def noise_floor(rec, truth, sigma_px: float, trials: int, seed: int = 0) -> list
         if X is not None:
             p.xyz = np.ravel(X)
             base.points3D[pid] = p
+    return base
+
+
+def _robust_ba_options(refine_focal: bool, refine_pp: bool):
+    """The sfm stage's final adjustment (Cauchy, 1 px), intrinsics free as asked."""
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = refine_focal, refine_pp, False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    ba.ceres.loss_function_scale = 1.0
+    ba.ceres.solver_options.function_tolerance = 1e-10
+    return ba
+
+
+def implied_intrinsics(rec, truth) -> dict:
+    """What the run's keypoints say about the given K and the true poses: the tracks
+    adjusted with the true poses held fixed, (a) with the true K, (b) the principal point
+    free, (c) focal lengths and principal point free; with the median residual of each
+    beside the run's own (its poses adjusted to the keypoints)."""
+    import pycolmap
+
+    def adjust(refine_focal, refine_pp):
+        r = true_pose_model(rec, truth)
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in r.images:
+            config.add_image(image_id)
+        for frame_id in r.frames:
+            config.set_constant_rig_from_world_pose(frame_id)
+        pycolmap.create_default_ceres_bundle_adjuster(_robust_ba_options(refine_focal, refine_pp), config, r).solve()
+        return r
+
+    out = {"run": {"params": list(next(iter(rec.cameras.values())).params), "median_residual_px": float(np.median(np.linalg.norm(residuals(rec), axis=1)))}}
+    for name, flags in (("true_poses_true_K", (False, False)), ("true_poses_pp_free", (False, True)), ("true_poses_f_pp_free", (True, True))):
+        r = adjust(*flags)
+        out[name] = {"params": list(next(iter(r.cameras.values())).params), "median_residual_px": float(np.median(np.linalg.norm(residuals(r), axis=1)))}
+    return out
+
+
+def principal_point_sensitivity(rec, truth, shifts_px) -> list[dict]:
+    """The run re-adjusted (Cauchy, K fixed) with the given principal point moved by each
+    (dcx, dcy) in pixels, and scored: how much the metric depends on the given K."""
+    import pycolmap
+
+    K = next(iter(truth.values())).K
+    out = []
+    for dcx, dcy in shifts_px:
+        r = pycolmap.Reconstruction(rec)
+        for cid, cam in r.cameras.items():
+            cam.params = [K[0, 0], K[1, 1], K[0, 2] + dcx, K[1, 2] + dcy]
+            r.cameras[cid] = cam
+        pycolmap.bundle_adjustment(r, _robust_ba_options(False, False))
+        e = pose_errors(cameras_from_reconstruction(r), truth)
+        out.append({"dcx_px": dcx, "dcy_px": dcy, "median_rotation_deg": e["median_rotation_deg"], "median_relative_rotation_deg": e["median_relative_rotation_deg"]})
+    return out
+
+
+def noise_floor(rec, truth, sigma_px: float, trials: int, seed: int = 0) -> list[float]:
+    import pycolmap
+
+    K = next(iter(truth.values())).K
+    base = true_pose_model(rec, truth)
     rng = np.random.default_rng(seed)
     medians = []
     for _ in range(trials):
@@ -139,6 +211,9 @@ def main() -> None:
         },
         "alignment": alignment_conditioning(rec, truth),
     }
+    doc["implied_intrinsics"] = implied_intrinsics(rec, truth)
+    shifts = [(0.0, 0.0), (0.0, -1.0), (0.0, -0.5), (0.0, 0.5), (-0.5, 0.0), (0.5, 0.0)]
+    doc["principal_point_sensitivity"] = principal_point_sensitivity(rec, truth, shifts)
     floor = noise_floor(rec, truth, mad_sigma, a.trials)
     doc["noise_floor"] = {"sigma_px": mad_sigma, "trials": a.trials, "median_rotation_deg": floor, "median_of_trials": float(np.median(floor))}
     text = json.dumps(doc, indent=1)
