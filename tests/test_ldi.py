@@ -45,8 +45,9 @@ def test_splat_keeps_the_nearest_surface_and_fill_uses_the_background():
     z = np.array([5.0, 2.0], np.float32)
     size = np.array([3.0, 1.0], np.float32)
     color = np.array([[0, 0, 1], [1, 0, 0]], np.float32)
-    zbuf, rgb, lay = splat(u, v, z, size, color, np.array([1, 0], np.int32), 20, 20)
-    assert zbuf[10, 10] == 2.0 and rgb[10, 10, 0] == 1.0 and lay[10, 10] == 0, "near surface wins"
+    zbuf, rgb, shown = splat(u, v, z, size, color, 20, 20)
+    assert zbuf[10, 10] == 2.0 and rgb[10, 10, 0] == 1.0 and shown[10, 10] == 1, "near surface wins"
+    assert shown[9, 9] == 0 and shown[0, 0] == -1
     assert zbuf[9, 9] == 5.0 and rgb[9, 9, 2] == 1.0, "the far splat covers its footprint"
     # a hole between a near (left) and a far (right) region is filled from the far one
     zb = np.full((5, 5), np.inf, np.float32)
@@ -119,9 +120,28 @@ def test_ldi_end_to_end_and_layers_one(small_depth_run):
         assert "ldi" in [r.stage for r in records]
         info = json.loads(arts["ldi"].file("ldi.json").read_text())
         assert info["references"] and all(r["covered"] > 0.5 for r in info["references"])
+        # fill_uncovered (the default) gives every pixel the depth samples miss a front sample
+        assert all(r["filled"] > 0 and abs(r["covered"] + r["filled"] - 1.0) < 1e-9 for r in info["references"])
         scores[layers] = (json.loads((wd / "out" / "metrics.json").read_text())["heldout"]["psnr"], info)
         assert (wd / "out" / "flythrough.mp4").stat().st_size > 5_000
     assert max(r["layered"] for r in scores[1][1]["references"]) == 0.0
     assert max(r["layered"] for r in scores[4][1]["references"]) > 0.0
     # depth at half resolution here: about 17.5 dB; the layers must not cost quality
     assert scores[1][0] > 16.0 and scores[4][0] > scores[1][0] - 0.2, (scores[1][0], scores[4][0])
+
+
+def test_an_observed_surface_beats_an_inferred_nearer_one_between_references():
+    cam = cam_at((0.0, 0.0, -5.0))
+    n = cam.width * cam.height
+    offsets = np.arange(n + 1)
+
+    def ldi(z, rgb, support):
+        color = np.tile(np.array(rgb, np.uint8), (n, 1))
+        return LayeredDepthImage(cam, offsets, np.full(n, z, np.float32), color, support=np.full(n, support, np.float32))
+
+    near_inferred, far_observed = ldi(2.0, (255, 0, 0), 0.0), ldi(4.0, (0, 0, 255), 1.0)
+    out = LdiProxy([near_inferred, far_observed], radius=1.0).render(cam)
+    assert (out.rgb[..., 2] > 0.99).all() and (out.depth == 4.0).all()
+    near_observed = ldi(2.0, (255, 0, 0), 1.0)
+    out = LdiProxy([near_observed, far_observed], radius=1.0).render(cam)
+    assert (out.rgb[..., 0] > 0.99).all(), "both observed: the nearer wins"

@@ -5,8 +5,9 @@ are warped: every layer sample is unprojected from its reference pixel and proje
 the novel camera, then splatted as a square whose side is the sample's footprint (the
 reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
 z-buffer, so the nearest surface wins and no cracks open. The references are blended by
-proximity where they see the same surface (depths within DEPTH_AGREE), and the nearer
-surface wins where they disagree. Small holes left over are filled from the farthest
+proximity where they see the same surface (depths within DEPTH_AGREE); where they
+disagree an observed surface wins over one the ldi stage inferred (support 0, filled where
+no depth sample landed), and otherwise the nearer one. Small holes left over are filled from the farthest
 (background) valid neighbour, repeatedly, never from the foreground; what stays empty
 gets the background colour and alpha 0.
 """
@@ -26,13 +27,13 @@ FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
 
 
 @njit(cache=True)
-def splat(u, v, z, size, color, layer, width, height):
+def splat(u, v, z, size, color, width, height):
     """Z-buffered square splats. u, v (N,) pixel coordinates, z (N,) depth, size (N,)
-    side in pixels, color (N, 3), layer (N,) int. Returns depth (H, W) (inf = empty),
-    rgb (H, W, 3), layer index (H, W) (-1 = empty)."""
+    side in pixels, color (N, 3). Returns depth (H, W) (inf = empty), rgb (H, W, 3), and
+    the index of the sample shown (H, W) int32 (-1 = empty)."""
     zbuf = np.full((height, width), np.inf, np.float32)
     rgb = np.zeros((height, width, 3), np.float32)
-    lay = np.full((height, width), -1, np.int32)
+    shown = np.full((height, width), -1, np.int32)
     for k in range(u.shape[0]):
         if not z[k] > 0:
             continue
@@ -48,8 +49,8 @@ def splat(u, v, z, size, color, layer, width, height):
                     rgb[y, x, 0] = color[k, 0]
                     rgb[y, x, 1] = color[k, 1]
                     rgb[y, x, 2] = color[k, 2]
-                    lay[y, x] = layer[k]
-    return zbuf, rgb, lay
+                    shown[y, x] = k
+    return zbuf, rgb, shown
 
 
 @njit(cache=True)
@@ -86,7 +87,7 @@ def fill_holes(zbuf, rgb, passes):
 class LayeredDepthImage:
     """One reference LDI: its camera and flat layer arrays (see pipeline.stages.ldi)."""
 
-    def __init__(self, camera: Camera, offsets, depth, color, max_layers: int | None = None):
+    def __init__(self, camera: Camera, offsets, depth, color, max_layers: int | None = None, support=None):
         self.camera = camera
         counts = np.diff(offsets)
         pixel = np.repeat(np.arange(len(counts)), counts)
@@ -98,16 +99,24 @@ class LayeredDepthImage:
         self.depth = depth[keep].astype(np.float64)
         self.color = color[keep].astype(np.float32) / 255.0
         self.layer = index[keep].astype(np.int32)
+        # support 0: a front sample the ldi stage inferred where no depth sample landed
+        self.inferred = (support[keep] == 0) if support is not None else np.zeros(int(keep.sum()), bool)
         self.nbytes = int(offsets.nbytes + depth.nbytes + color.nbytes)
 
     def warp(self, target: Camera):
+        """-> depth (H, W) (inf = empty), rgb (H, W, 3), layer index (H, W) (-1 = empty),
+        inferred (H, W) bool (the pixel shows an inferred sample)."""
         uv, z = target.project(self.points)
         f_ratio = np.sqrt(abs(np.linalg.det(target.K[:2, :2]) / np.linalg.det(self.camera.K[:2, :2])))
         with np.errstate(divide="ignore", invalid="ignore"):
             size = np.maximum(1.0, f_ratio * self.depth / z) * 1.05
         size = np.where(z > 0, np.minimum(size, 16.0), 0.0)
-        return splat(uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32), z.astype(np.float32),
-                     size.astype(np.float32), self.color, self.layer, target.width, target.height)
+        zbuf, rgb, shown = splat(uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32), z.astype(np.float32),
+                                 size.astype(np.float32), self.color, target.width, target.height)
+        empty = shown < 0
+        layer = np.where(empty, -1, self.layer[shown])
+        inferred = ~empty & self.inferred[shown]
+        return zbuf, rgb, layer, inferred
 
 
 class LdiProxy:
@@ -124,7 +133,7 @@ class LdiProxy:
         ldis = []
         for i, ref in enumerate(info["references"]):
             with np.load(ldi_artifact.file(f"ldi_{i}.npz")) as z:
-                ldis.append(LayeredDepthImage(Camera.from_json(ref["camera"]), z["offsets"], z["depth"], z["color"], layers))
+                ldis.append(LayeredDepthImage(Camera.from_json(ref["camera"]), z["offsets"], z["depth"], z["color"], layers, z["support"]))
         radius = json.loads(sfm_artifact.file("scene.json").read_text())["radius"]
         return cls(ldis, radius)
 
@@ -133,17 +142,18 @@ class LdiProxy:
         order = np.argsort(costs)[: self.blend]
         warps = [self.ldis[i].warp(camera) for i in order]
         w = 1.0 / np.maximum(costs[order], 1e-6)
-        zbuf, rgb, lay = warps[0]
-        zbuf, rgb, lay = zbuf.copy(), rgb.copy(), lay.copy()
+        zbuf, rgb, lay, inf = warps[0]
         if len(warps) > 1:
-            z2, rgb2, lay2 = warps[1]
+            z2, rgb2, lay2, inf2 = warps[1]
             f1, f2 = np.isfinite(zbuf), np.isfinite(z2)
             both = f1 & f2
             with np.errstate(invalid="ignore"):
                 same = both & (np.abs(zbuf - z2) <= DEPTH_AGREE * np.minimum(zbuf, z2))
             a = w[0] / (w[0] + w[1])
             rgb[same] = a * rgb[same] + (1 - a) * rgb2[same]
-            take2 = (f2 & ~f1) | (both & ~same & (z2 < zbuf))
+            # where they disagree an observed surface beats an inferred one, else the nearer wins
+            nearer2 = np.where(inf == inf2, z2 < zbuf, inf & ~inf2)
+            take2 = (f2 & ~f1) | (both & ~same & nearer2)
             rgb[take2], zbuf[take2], lay[take2] = rgb2[take2], z2[take2], lay2[take2]
             lay[same] = np.minimum(lay[same], lay2[same])
         covered = np.isfinite(zbuf)

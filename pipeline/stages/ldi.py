@@ -10,6 +10,13 @@ the next layer. A pixel keeps its `layers` front-most layers with at least `min_
 samples. `layers = 1` keeps only the front surface: plain depth-image warping (Chen &
 Williams 1993) with every view's colour merged in.
 
+Filtered depth maps leave textureless surfaces empty (on a tiled floor most of the image),
+and an LDI built from them alone renders those parts as background. With `fill_uncovered`
+a reference pixel that no depth sample reaches gets one front sample: the reference
+photo's own colour at a depth filled from the covered pixels around it (harmonic in
+inverse depth, pipeline.depth_fill: exact inside a plane, never beyond the nearest and
+farthest surfaces seen), marked by support 0 (inferred, not observed).
+
 Output per reference r: `ldi_<r>.npz` with offsets (H*W + 1,) int64 (pixel p's layers are
 entries offsets[p]:offsets[p+1], front to back), depth (M,) float32 z in scene units,
 color (M, 3) uint8, support (M,) float32 (summed weights); `ldi.json`: the reference
@@ -31,16 +38,22 @@ from .depth import load_depths
 from .split import read_split
 
 
+MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth needs to pin the fill
+
+
 @dataclass(frozen=True)
 class LdiParams:
     """references: number of reference LDIs. layers: layers kept per pixel (1 = depth-image
     warping). depth_tolerance: relative depth gap that separates two surfaces.
-    min_support: samples (cosine-weighted) a layer needs to be kept."""
+    min_support: samples (cosine-weighted) a layer needs to be kept.
+    fill_uncovered: give every reference pixel without a layer a front sample (its photo's
+    colour, an interpolated depth); off: such pixels stay empty."""
 
     references: int = 4
     layers: int = 4
     depth_tolerance: float = 0.02
     min_support: float = 0.5
+    fill_uncovered: bool = True
 
     def __post_init__(self):
         if self.references < 1:
@@ -100,6 +113,46 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
     )
 
 
+def complete_front_layer(offsets, depth, color, support, rgb):
+    """Give each pixel of the reference without a layer one front sample: colour from the
+    reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
+    the covered pixels' front layers, support 0. Arrays as from merge_layers (offsets
+    (H*W + 1,), depth (M,), color (M, 3), support (M,)); returns new ones, in the same order
+    per pixel, with the original samples unchanged."""
+    from scipy.ndimage import label
+
+    from ..depth_fill import harmonic_fill
+
+    h, w = rgb.shape[:2]
+    counts = np.diff(offsets)
+    covered = counts > 0
+    if covered.all() or not covered.any():
+        return offsets, depth, color, support
+    inv = np.zeros(h * w)
+    inv[covered] = 1.0 / depth[offsets[:-1][covered]]
+    # small islands of depth are mostly floaters (a wrong depth that passed the filters):
+    # kept as samples, but not trusted to pin the fill
+    islands, count = label(covered.reshape(h, w), structure=np.ones((3, 3)))
+    sizes = np.bincount(islands.ravel(), minlength=count + 1)
+    anchor = covered & (sizes[islands.ravel()] >= MIN_ANCHOR_SHARE * h * w)
+    if not anchor.any():
+        anchor = covered
+    inv = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
+    fill = ~covered
+    new_offsets = np.concatenate([[0], np.cumsum(np.where(fill, 1, counts))]).astype(offsets.dtype)
+    pixel = np.repeat(np.arange(h * w), counts)
+    old_pos = new_offsets[pixel] + np.arange(len(depth)) - offsets[pixel]
+    empty = np.nonzero(fill)[0]
+    new_pos = new_offsets[empty]
+    m = int(new_offsets[-1])
+    d2 = np.empty(m, depth.dtype)
+    c2 = np.empty((m, 3), color.dtype)
+    s2 = np.empty(m, support.dtype)
+    d2[old_pos], c2[old_pos], s2[old_pos] = depth, color, support
+    d2[new_pos], c2[new_pos], s2[new_pos] = 1.0 / inv[empty], rgb.reshape(-1, 3)[empty], 0.0
+    return new_offsets, d2, c2, s2
+
+
 def run(ctx: StageContext) -> dict:
     p: LdiParams = ctx.params
     depth_cams, depths = load_depths(ctx.inputs["depth"])
@@ -119,6 +172,9 @@ def run(ctx: StageContext) -> dict:
             ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
             continue
         offsets, depth, color, support = res
+        observed = float(np.mean(np.diff(offsets) > 0))
+        if p.fill_uncovered:
+            offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2])
         np.savez_compressed(
             ctx.out / f"ldi_{len(info['references'])}.npz",
             offsets=offsets, depth=depth.astype(np.float32),
@@ -127,7 +183,7 @@ def run(ctx: StageContext) -> dict:
         per_pixel = np.diff(offsets)
         info["references"].append({
             "name": ref.name, "camera": ref.to_json(), "samples": int(len(depth)),
-            "covered": float(np.mean(per_pixel > 0)), "layered": float(np.mean(per_pixel > 1)),
+            "covered": observed, "filled": float(np.mean(per_pixel > 0)) - observed, "layered": float(np.mean(per_pixel > 1)),
             "bytes": int(offsets.nbytes + len(depth) * (4 + 3 + 4)),
         })
     if not info["references"]:
@@ -135,13 +191,17 @@ def run(ctx: StageContext) -> dict:
     (ctx.out / "ldi.json").write_text(json.dumps(info, indent=1))
     cov = np.mean([r["covered"] for r in info["references"]])
     lay = np.mean([r["layered"] for r in info["references"]])
-    ctx.info(f"{len(info['references'])} reference LDIs: {cov:.0%} of pixels covered, {lay:.0%} with more than one layer")
+    fill = np.mean([r["filled"] for r in info["references"]])
+    ctx.info(
+        f"{len(info['references'])} reference LDIs: {cov:.0%} of pixels covered by depth samples"
+        + (f", {fill:.0%} filled" if p.fill_uncovered else "") + f", {lay:.0%} with more than one layer"
+    )
     return {"references": len(info["references"]), "covered": cov, "layered": lay}
 
 
 STAGE = Stage(
     name="ldi",
-    version="2",
+    version="3",
     params=LdiParams,
     needs=("depth", "sfm", "split"),
     run=run,

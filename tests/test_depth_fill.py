@@ -1,0 +1,63 @@
+"""Harmonic filling of missing depth (pipeline.depth_fill) and the LDI front-layer
+completion built on it."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.depth_fill import harmonic_fill
+from pipeline.ldi_layers import merge_layers
+from pipeline.stages.ldi import complete_front_layer
+
+
+def _plane_inverse_depth(h, w, a=0.002, b=-0.001, c=0.4):
+    j, i = np.meshgrid(np.arange(w), np.arange(h))
+    return c + a * j + b * i
+
+
+def test_a_hole_inside_a_plane_is_filled_with_the_plane():
+    inv = _plane_inverse_depth(60, 80)
+    known = np.ones_like(inv, bool)
+    known[10:50, 15:70] = False
+    known[30:35, 40:45] = True  # an island of depth inside the hole
+    np.testing.assert_allclose(harmonic_fill(inv, known), inv, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.01, 0.6))
+def test_the_fill_stays_between_the_known_extremes_and_keeps_known_values(seed, share):
+    rng = np.random.default_rng(seed)
+    values = rng.uniform(0.1, 2.0, (24, 32))
+    known = rng.random((24, 32)) < share
+    known[rng.integers(24), rng.integers(32)] = True
+    out = harmonic_fill(values, known)
+    np.testing.assert_array_equal(out[known], values[known])
+    assert out.min() >= values[known].min() - 1e-9 and out.max() <= values[known].max() + 1e-9
+
+
+def test_an_unknown_strip_along_the_border_continues_the_depth_beside_it():
+    values = np.full((20, 20), 1.5)
+    known = np.ones((20, 20), bool)
+    known[:, :3] = False
+    values[~known] = 0.0
+    np.testing.assert_allclose(harmonic_fill(values, known), 1.5)
+    assert (harmonic_fill(values, np.zeros_like(known)) == 0).all()
+
+
+def test_front_layer_completion_keeps_observed_samples_and_fills_the_rest():
+    h, w = 4, 5
+    rgb = np.random.default_rng(0).random((h, w, 3))
+    # pixel 0: two surfaces; pixel 6 and 7: one each; every other pixel empty
+    pix = np.array([0, 0, 6, 7])
+    z = np.array([2.0, 3.0, 2.0, 2.0])
+    color = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0.5, 0.5, 0.5]])
+    offsets, depth, col, support = merge_layers(pix, z, color, np.ones(4), h * w, 0.02, 4, 0.5)
+    o2, d2, c2, s2 = complete_front_layer(offsets, depth, col, support, rgb)
+    counts = np.diff(o2)
+    assert counts[0] == 2 and (counts[1:] == 1).all()
+    np.testing.assert_allclose(d2[o2[0]:o2[1]], [2.0, 3.0])
+    np.testing.assert_allclose(c2[o2[6]], [0, 0, 1.0])
+    filled = np.setdiff1d(np.arange(h * w), [0, 6, 7])
+    np.testing.assert_allclose(d2[o2[filled]], 2.0)  # every known front surface is at 2
+    np.testing.assert_allclose(c2[o2[filled]], rgb.reshape(-1, 3)[filled])
+    assert (s2[o2[filled]] == 0).all() and (s2[o2[[0, 6, 7]]] > 0).all()
