@@ -61,3 +61,20 @@ def test_front_layer_completion_keeps_observed_samples_and_fills_the_rest():
     np.testing.assert_allclose(d2[o2[filled]], 2.0)  # every known front surface is at 2
     np.testing.assert_allclose(c2[o2[filled]], rgb.reshape(-1, 3)[filled])
     assert (s2[o2[filled]] == 0).all() and (s2[o2[[0, 6, 7]]] > 0).all()
+
+
+def test_a_small_island_off_the_surface_is_a_floater_and_one_on_it_is_kept():
+    h, w = 50, 50
+    rgb = np.full((h, w, 3), 0.25)
+    pix = list(range(0, 10 * w))  # rows 0-9: a surface at depth 2
+    z = [2.0] * len(pix)
+    floater, on_surface = 30 * w + 10, 30 * w + 40  # isolated pixels well below it
+    pix += [floater, on_surface]
+    z += [1.0, 2.05]
+    pix, z = np.array(pix), np.array(z)
+    color = np.ones((len(pix), 3))
+    offsets, depth, col, support = merge_layers(pix, z, color, np.ones(len(pix)), h * w, 0.02, 4, 0.5)
+    o2, d2, c2, s2 = complete_front_layer(offsets, depth, col, support, rgb)
+    assert s2[o2[floater]] == 0 and abs(d2[o2[floater]] - 2.0) < 1e-6 and (c2[o2[floater]] == 0.25).all()
+    assert s2[o2[on_surface]] > 0 and d2[o2[on_surface]] == np.float64(2.05).astype(d2.dtype)
+    assert (np.diff(o2) == 1).all()

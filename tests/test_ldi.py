@@ -145,3 +145,22 @@ def test_an_observed_surface_beats_an_inferred_nearer_one_between_references():
     near_observed = ldi(2.0, (255, 0, 0), 1.0)
     out = LdiProxy([near_observed, far_observed], radius=1.0).render(cam)
     assert (out.rgb[..., 0] > 0.99).all(), "both observed: the nearer wins"
+
+
+def test_a_farther_reference_fills_only_what_the_nearest_two_miss():
+    target = cam_at((0.0, 0.0, -5.0))
+    w, h = target.width, target.height
+    n = w * h
+    left = (np.arange(n) % w) < w // 2
+
+    def ldi(cam, mask, rgb):
+        offsets = np.concatenate([[0], np.cumsum(mask)])
+        k = int(mask.sum())
+        return LayeredDepthImage(cam, offsets, np.full(k, 4.0, np.float32), np.tile(np.array(rgb, np.uint8), (k, 1)),
+                                 support=np.ones(k, np.float32))
+
+    near = [ldi(target, left, (255, 0, 0)), ldi(target, left, (255, 0, 0))]
+    far = ldi(cam_at((0.4, 0.0, -5.0)), np.ones(n, bool), (0, 0, 255))
+    out = LdiProxy(near + [far], radius=1.0).render(target)
+    assert (out.rgb[:, : w // 2 - 1, 0] > 0.99).all(), "the nearest references keep what they see"
+    assert (out.rgb[:, w // 2 + 1 : w - 6, 2] > 0.99).all(), "the farther one fills the rest"

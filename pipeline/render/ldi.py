@@ -7,9 +7,10 @@ reference pixel scaled by the focal-length and depth ratios, at least 1 px) into
 z-buffer, so the nearest surface wins and no cracks open. The references are blended by
 proximity where they see the same surface (depths within DEPTH_AGREE); where they
 disagree an observed surface wins over one the ldi stage inferred (support 0, filled where
-no depth sample landed), and otherwise the nearer one. Small holes left over are filled from the farthest
-(background) valid neighbour, repeatedly, never from the foreground; what stays empty
-gets the background colour and alpha 0.
+no depth sample landed), and otherwise the nearer one. While more than 1 % of the frame
+is still empty, the next references in order fill what they can of it (only that). Small
+holes left over are filled from the farthest (background) valid neighbour, repeatedly,
+never from the foreground; what stays empty gets the background colour and alpha 0.
 """
 
 from __future__ import annotations
@@ -17,13 +18,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..camera import Camera
 from . import BACKGROUND, RenderResult, view_costs
 
 DEPTH_AGREE = 0.03  # relative depth within which two references show the same surface
 FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
+FALLBACK_MIN_EMPTY = 0.01  # farther references are warped while this share of the frame is empty
 
 
 @njit(cache=True)
@@ -51,6 +53,32 @@ def splat(u, v, z, size, color, width, height):
                     rgb[y, x, 2] = color[k, 2]
                     shown[y, x] = k
     return zbuf, rgb, shown
+
+
+@njit(cache=True, parallel=True)
+def project_footprints(points, ref_depth, R, t, K, f_ratio):
+    """Camera.project plus each sample's splat side, fused: points (N, 3) world, ref_depth
+    (N,) z in the reference, R (3, 3), t (3,), K (3, 3) of the target, f_ratio its focal
+    length over the reference's. Returns u, v, z, size (N,) float32; size 0 behind the
+    camera, else the reference pixel's footprint, between 1 and 16 px, times 1.05."""
+    n = points.shape[0]
+    u = np.empty(n, np.float32)
+    v = np.empty(n, np.float32)
+    z = np.empty(n, np.float32)
+    size = np.zeros(n, np.float32)
+    for k in prange(n):
+        x = R[0, 0] * points[k, 0] + R[0, 1] * points[k, 1] + R[0, 2] * points[k, 2] + t[0]
+        y = R[1, 0] * points[k, 0] + R[1, 1] * points[k, 1] + R[1, 2] * points[k, 2] + t[1]
+        zz = R[2, 0] * points[k, 0] + R[2, 1] * points[k, 1] + R[2, 2] * points[k, 2] + t[2]
+        z[k] = zz
+        if zz > 0:
+            u[k] = K[0, 0] * x / zz + K[0, 1] * y / zz + K[0, 2]
+            v[k] = K[1, 1] * y / zz + K[1, 2]
+            size[k] = min(max(1.0, f_ratio * ref_depth[k] / zz), 16.0) * 1.05
+        else:
+            u[k] = 0.0
+            v[k] = 0.0
+    return u, v, z, size
 
 
 @njit(cache=True)
@@ -106,13 +134,9 @@ class LayeredDepthImage:
     def warp(self, target: Camera):
         """-> depth (H, W) (inf = empty), rgb (H, W, 3), layer index (H, W) (-1 = empty),
         inferred (H, W) bool (the pixel shows an inferred sample)."""
-        uv, z = target.project(self.points)
-        f_ratio = np.sqrt(abs(np.linalg.det(target.K[:2, :2]) / np.linalg.det(self.camera.K[:2, :2])))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            size = np.maximum(1.0, f_ratio * self.depth / z) * 1.05
-        size = np.where(z > 0, np.minimum(size, 16.0), 0.0)
-        zbuf, rgb, shown = splat(uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32), z.astype(np.float32),
-                                 size.astype(np.float32), self.color, target.width, target.height)
+        f_ratio = float(np.sqrt(abs(np.linalg.det(target.K[:2, :2]) / np.linalg.det(self.camera.K[:2, :2]))))
+        u, v, z, size = project_footprints(self.points, self.depth, target.R, target.t, target.K, f_ratio)
+        zbuf, rgb, shown = splat(u, v, z, size, self.color, target.width, target.height)
         empty = shown < 0
         layer = np.where(empty, -1, self.layer[shown])
         inferred = ~empty & self.inferred[shown]
@@ -139,7 +163,8 @@ class LdiProxy:
 
     def render(self, camera: Camera) -> RenderResult:
         costs = view_costs([l.camera for l in self.ldis], camera, self.radius)
-        order = np.argsort(costs)[: self.blend]
+        ranked = np.argsort(costs)
+        order = ranked[: self.blend]
         warps = [self.ldis[i].warp(camera) for i in order]
         w = 1.0 / np.maximum(costs[order], 1e-6)
         zbuf, rgb, lay, inf = warps[0]
@@ -156,6 +181,14 @@ class LdiProxy:
             take2 = (f2 & ~f1) | (both & ~same & nearer2)
             rgb[take2], zbuf[take2], lay[take2] = rgb2[take2], z2[take2], lay2[take2]
             lay[same] = np.minimum(lay[same], lay2[same])
+        for i in ranked[self.blend:]:
+            # what the nearest references do not see, a farther one may: it fills only that
+            empty = ~np.isfinite(zbuf)
+            if empty.mean() < FALLBACK_MIN_EMPTY:
+                break
+            z3, rgb3, lay3, _ = self.ldis[i].warp(camera)
+            take = empty & np.isfinite(z3)
+            rgb[take], zbuf[take], lay[take] = rgb3[take], z3[take], lay3[take]
         covered = np.isfinite(zbuf)
         self.last_layer = np.where(covered, lay, -1)
         zbuf, rgb = fill_holes(zbuf, rgb, FILL_PASSES)

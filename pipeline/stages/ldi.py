@@ -39,6 +39,7 @@ from .split import read_split
 
 
 MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth needs to pin the fill
+FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,7 @@ class LdiParams:
     fill_uncovered: give every reference pixel without a layer a front sample (its photo's
     colour, an interpolated depth); off: such pixels stay empty."""
 
-    references: int = 4
+    references: int = 8
     layers: int = 4
     depth_tolerance: float = 0.02
     min_support: float = 0.5
@@ -118,7 +119,9 @@ def complete_front_layer(offsets, depth, color, support, rgb):
     reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
     the covered pixels' front layers, support 0. Arrays as from merge_layers (offsets
     (H*W + 1,), depth (M,), color (M, 3), support (M,)); returns new ones, in the same order
-    per pixel, with the original samples unchanged."""
+    per pixel, with the original samples unchanged, except those of floaters: pixels of a
+    small island of depth (under MIN_ANCHOR_SHARE of the image) whose front depth is off
+    the filled surface by more than FLOATER_GAP, which get an inferred sample instead."""
     from scipy.ndimage import label
 
     from ..depth_fill import harmonic_fill
@@ -137,19 +140,23 @@ def complete_front_layer(offsets, depth, color, support, rgb):
     anchor = covered & (sizes[islands.ravel()] >= MIN_ANCHOR_SHARE * h * w)
     if not anchor.any():
         anchor = covered
-    inv = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
-    fill = ~covered
-    new_offsets = np.concatenate([[0], np.cumsum(np.where(fill, 1, counts))]).astype(offsets.dtype)
+    filled = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
+    # an island that also disagrees with the surface filled around it is a floater: its
+    # samples are replaced by an inferred one
+    floater = covered & ~anchor & (np.abs(inv - filled) > FLOATER_GAP * filled)
+    fill = ~covered | floater
     pixel = np.repeat(np.arange(h * w), counts)
-    old_pos = new_offsets[pixel] + np.arange(len(depth)) - offsets[pixel]
+    keep = ~floater[pixel]
+    new_offsets = np.concatenate([[0], np.cumsum(np.where(fill, 1, counts))]).astype(offsets.dtype)
+    old_pos = (new_offsets[pixel] + np.arange(len(depth)) - offsets[pixel])[keep]
     empty = np.nonzero(fill)[0]
     new_pos = new_offsets[empty]
     m = int(new_offsets[-1])
     d2 = np.empty(m, depth.dtype)
     c2 = np.empty((m, 3), color.dtype)
     s2 = np.empty(m, support.dtype)
-    d2[old_pos], c2[old_pos], s2[old_pos] = depth, color, support
-    d2[new_pos], c2[new_pos], s2[new_pos] = 1.0 / inv[empty], rgb.reshape(-1, 3)[empty], 0.0
+    d2[old_pos], c2[old_pos], s2[old_pos] = depth[keep], color[keep], support[keep]
+    d2[new_pos], c2[new_pos], s2[new_pos] = 1.0 / filled[empty], rgb.reshape(-1, 3)[empty], 0.0
     return new_offsets, d2, c2, s2
 
 
@@ -172,9 +179,10 @@ def run(ctx: StageContext) -> dict:
             ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
             continue
         offsets, depth, color, support = res
-        observed = float(np.mean(np.diff(offsets) > 0))
         if p.fill_uncovered:
             offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2])
+        has = np.diff(offsets) > 0
+        observed = float(np.mean(has & (support[np.minimum(offsets[:-1], len(support) - 1)] > 0)))
         np.savez_compressed(
             ctx.out / f"ldi_{len(info['references'])}.npz",
             offsets=offsets, depth=depth.astype(np.float32),
