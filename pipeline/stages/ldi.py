@@ -134,7 +134,7 @@ def complete_front_layer(offsets, depth, color, support, rgb):
     inv = np.zeros(h * w)
     inv[covered] = 1.0 / depth[offsets[:-1][covered]]
     # small islands of depth are mostly floaters (a wrong depth that passed the filters):
-    # kept as samples, but not trusted to pin the fill
+    # not trusted to pin the fill
     islands, count = label(covered.reshape(h, w), structure=np.ones((3, 3)))
     sizes = np.bincount(islands.ravel(), minlength=count + 1)
     anchor = covered & (sizes[islands.ravel()] >= MIN_ANCHOR_SHARE * h * w)
@@ -181,8 +181,8 @@ def run(ctx: StageContext) -> dict:
         offsets, depth, color, support = res
         if p.fill_uncovered:
             offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2])
-        has = np.diff(offsets) > 0
-        observed = float(np.mean(has & (support[np.minimum(offsets[:-1], len(support) - 1)] > 0)))
+        front = offsets[:-1][np.diff(offsets) > 0]  # each covered pixel's front sample
+        observed = float(np.sum(support[front] > 0)) / (len(offsets) - 1)
         np.savez_compressed(
             ctx.out / f"ldi_{len(info['references'])}.npz",
             offsets=offsets, depth=depth.astype(np.float32),
