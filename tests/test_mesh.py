@@ -190,3 +190,51 @@ def test_poisson_fill_is_trimmed_to_the_largest_gap():
     assert not np.isfinite(_depth_at_hole_centre(filled))
     V = np.asarray(filled.vertices)
     assert np.abs(V).max(axis=0)[:2].max() < 1.15, "no Poisson surface far outside the fused plane"
+
+
+def test_pixels_that_miss_the_mesh_show_the_photos_on_the_backdrop():
+    from pipeline.camera import Camera, intrinsics, look_at
+    from pipeline.render import BACKGROUND
+    from pipeline.render.mesh import MeshProxy
+
+    eye = np.array([0.0, 0.0, -5.0])
+    R = look_at(eye, np.zeros(3), np.array([0.0, -1.0, 0.0]))
+    cam = Camera(intrinsics(40.0, 40.0, 20.0, 15.0), R, -R @ eye, 40, 30)
+    square = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    photo = np.zeros((30, 40, 3), np.float32)
+    photo[:, :20] = (1.0, 0.0, 0.0)
+    photo[:, 20:] = (0.0, 0.0, 1.0)
+    grey = np.full((4, 3), 0.5)
+    on = MeshProxy(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=True).render(cam)
+    off = MeshProxy(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=False).render(cam)
+    corner = (slice(0, 5), slice(0, 5))  # off the square, the top-left of the frame
+    assert (off.alpha[corner] == 0).all() and np.allclose(off.rgb[corner], BACKGROUND)
+    assert (on.alpha[corner] == 1).all() and np.allclose(on.rgb[corner], (1.0, 0.0, 0.0), atol=1e-3)
+    assert np.allclose(on.rgb[0:5, 35:40], (0.0, 0.0, 1.0), atol=1e-3)
+    assert (on.alpha == 1).all(), "the camera is inside the backdrop: every ray leaves it"
+    assert (on.depth[corner] > 5.0).all(), "the backdrop lies beyond the mesh"
+
+
+def test_a_photo_does_not_colour_backdrop_that_the_mesh_hides_from_it():
+    from pipeline.camera import Camera, intrinsics, look_at
+    from pipeline.render.mesh import MeshProxy, cast_rays
+
+    def cam_at(eye):
+        eye = np.asarray(eye, float)
+        R = look_at(eye, np.zeros(3), np.array([0.0, -1.0, 0.0]))
+        return Camera(intrinsics(40.0, 40.0, 20.0, 15.0), R, -R @ eye, 40, 30)
+
+    target, source = cam_at((0.0, 0.0, -5.0)), cam_at((2.0, 0.0, -4.6))
+    square = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    proxy = MeshProxy(square, faces, np.full((4, 3), 0.5), "ulr", [(source, np.zeros((30, 40, 3), np.float32))],
+                      radius=1.0, background=True)
+    hits_source = np.isfinite(cast_rays(proxy.scene, source)[0]).reshape(30, 40)
+    photo = np.where(hits_source[..., None], (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)).astype(np.float32)
+    proxy = MeshProxy(square, faces, np.full((4, 3), 0.5), "ulr", [(source, photo)], radius=1.0, background=True)
+    out = proxy.render(target)
+    backdrop = ~np.isfinite(cast_rays(proxy.scene, target)[0]).reshape(30, 40) & (out.alpha > 0)
+    assert backdrop.sum() > 100
+    assert (out.rgb[backdrop][:, 1] < 0.5).all(), "the square's colour must not reach the backdrop"
+    assert (out.alpha == 0).any(), "backdrop behind the square from the only photo stays empty"

@@ -29,7 +29,7 @@ class RenderResult:
 
 # Bump a proxy's renderer version when its images change: it is part of the keys of the
 # video and evaluate stages, which render with it.
-RENDERER_VERSIONS = {"planar": "2", "mesh": "6", "ldi": "2", "gaussians": "1"}
+RENDERER_VERSIONS = {"planar": "2", "mesh": "7", "ldi": "2", "gaussians": "1"}
 
 
 def renderer_fingerprint(source, params, proxy: str | None) -> dict:

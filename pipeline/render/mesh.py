@@ -9,6 +9,12 @@ et al. 2001): penalty = angle between the novel and source rays + a resolution t
 smallest penalties, times a fade to zero near each photo's border, normalized. Because the
 threshold is the (k+1)-th penalty, a photo's weight reaches zero before it leaves the set:
 weights change continuously along a path. Pixels no photo sees get the vertex colours.
+With `background` (a mesh-stage parameter, on by default), pixels whose ray misses the mesh
+are blended the same way at the ray's exit from a sphere just beyond the mesh and the
+photos (about the mesh's centroid, BACKGROUND_MARGIN x the radius that holds 99 % of its
+vertices and every photo's centre), where the mesh does not hide that point from a photo: parts of the scene too far or too plain
+for the depth maps (a far wall, a door) then show the photos as a distant backdrop, as
+Photo Tourism's and the unstructured lumigraph's far proxies do, instead of background.
 
 ``blend = "baked"``: the mesh stage's baked texture on its UV-atlas copy of the mesh
 (view-independent); artifacts without one show the vertex colours.
@@ -29,6 +35,7 @@ from . import BACKGROUND, RenderResult, view_costs
 VISIBILITY_TOL = 0.01  # relative depth agreement for a source to see a surface point
 FEATHER_FRACTION = 0.06  # border fade, share of the smaller image side
 CANDIDATES = 6  # source photos considered per frame (nearest in view direction and position)
+BACKGROUND_MARGIN = 1.2  # backdrop sphere radius over the radius holding the mesh (99 %) and the photos
 
 
 def cast_rays(scene, camera: Camera):
@@ -44,8 +51,9 @@ def cast_rays(scene, camera: Camera):
 
 class MeshProxy:
     def __init__(self, vertices, faces, colors, blend: str = "ulr", sources=None, radius: float = 1.0, k: int = 4,
-                 uvs=None, texture=None):
+                 uvs=None, texture=None, background: bool = False):
         o3d = import_open3d()
+        self.background = background and len(vertices) > 0 and bool(sources)
         self.faces = faces.astype(np.int64)
         self.colors = colors.astype(np.float32)
         self.blend = blend
@@ -60,6 +68,11 @@ class MeshProxy:
         self.scene.add_triangles(tmesh)
         self.source_cameras: list[Camera] = [cam for cam, _ in sources or []]
         self._stack_sources(sources or [])
+        if self.background:
+            self.backdrop_center = np.asarray(vertices, np.float64).mean(axis=0)
+            r99 = np.percentile(np.linalg.norm(vertices - self.backdrop_center, axis=1), 99)
+            r_cams = max(np.linalg.norm(c.center - self.backdrop_center) for c in self.source_cameras)
+            self.backdrop_radius = float(BACKGROUND_MARGIN * max(r99, r_cams))
 
     def _stack_sources(self, sources) -> None:
         """The source photos and their ray-cast depth of the mesh as the stacked arrays of
@@ -84,7 +97,8 @@ class MeshProxy:
     def load(cls, mesh_artifact, sfm_artifact, split_artifact) -> "MeshProxy":
         o3d = import_open3d()
         m = o3d.io.read_triangle_mesh(str(mesh_artifact.file("mesh.ply")))
-        blend = mesh_artifact.meta.get("params", {}).get("blend", "ulr")
+        params = mesh_artifact.meta.get("params", {})
+        blend = params.get("blend", "ulr")
         sources = training_views(sfm_artifact, split_artifact) if blend == "ulr" else []
         radius = json.loads(sfm_artifact.file("scene.json").read_text())["radius"]
         if blend == "baked" and mesh_artifact.file("textured.npz").is_file():
@@ -92,7 +106,8 @@ class MeshProxy:
                 v, f, uvs = z["vertices"], z["faces"], z["uvs"]
             tex = read_rgb_float(mesh_artifact.file("texture.png"))
             return cls(v, f, np.full((len(v), 3), 0.5, np.float32), blend, [], radius, uvs=uvs, texture=tex)
-        return cls(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors), blend, sources, radius)
+        return cls(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors), blend, sources, radius,
+                   background=params.get("background", False))
 
     def _cast(self, camera: Camera):
         return cast_rays(self.scene, camera)
@@ -120,16 +135,41 @@ class MeshProxy:
                 blended, covered = self._ulr(camera, pts)
                 idx = np.flatnonzero(ok)
                 rgb[idx[covered]] = blended[covered]
-        depth = np.where(ok, t, 0.0).astype(np.float32).reshape(H, W)
-        return RenderResult(rgb.reshape(H, W, 3).astype(np.float32), ok.reshape(H, W).astype(np.float32), depth)
+        filled = ok.copy()
+        if self.background and self.blend == "ulr" and self.source_cameras and not ok.all():
+            miss = np.flatnonzero(~ok)
+            t_bg = self._backdrop_exit(camera.center, dirs[miss])
+            hit = np.isfinite(t_bg)
+            pts = camera.center + dirs[miss[hit]] * t_bg[hit, None]
+            blended, covered = self._ulr(camera, pts, beyond_mesh=True)
+            idx = miss[hit][covered]
+            rgb[idx] = blended[covered]
+            t = t.copy()
+            t[idx] = t_bg[hit][covered]
+            filled[idx] = True
+        depth = np.where(filled, t, 0.0).astype(np.float32).reshape(H, W)
+        return RenderResult(rgb.reshape(H, W, 3).astype(np.float32), filled.reshape(H, W).astype(np.float32), depth)
 
-    def _ulr(self, camera: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) surface points -> (N, 3) blended colours and (N,) bool: some photo sees it."""
+    def _backdrop_exit(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """(N,) ray parameter where origin + t * dirs leaves the backdrop sphere (the far
+        root), inf where the ray misses it or leaves it behind the origin."""
+        oc = origin - self.backdrop_center
+        a = np.einsum("ij,ij->i", dirs, dirs)
+        b = 2.0 * dirs @ oc
+        c = oc @ oc - self.backdrop_radius**2
+        disc = b * b - 4 * a * c
+        with np.errstate(invalid="ignore"):
+            t = (-b + np.sqrt(disc)) / (2 * a)
+        return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+    def _ulr(self, camera: Camera, pts: np.ndarray, beyond_mesh: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) surface points (backdrop points with beyond_mesh) -> (N, 3) blended
+        colours and (N,) bool: some photo sees it."""
         from .ulr_kernel import ulr_blend
 
         cands = np.asarray(self._candidates(camera), np.int64)
         return ulr_blend(
             np.ascontiguousarray(pts, np.float32), camera.center.astype(np.float32), cands,
             self._Rs, self._ts, self._Ks, self._centers, self._sizes, self._images, self._depths,
-            min(self.k, len(cands)), VISIBILITY_TOL, FEATHER_FRACTION,
+            min(self.k, len(cands)), VISIBILITY_TOL, FEATHER_FRACTION, beyond_mesh,
         )

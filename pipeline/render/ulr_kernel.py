@@ -26,7 +26,8 @@ def _bilinear(img, s, x, y, out, w):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def ulr_blend(pts, novel_center, cands, Rs, ts, Ks, centers, sizes, images, depths, k, vis_tol, feather_frac):
+def ulr_blend(pts, novel_center, cands, Rs, ts, Ks, centers, sizes, images, depths, k, vis_tol, feather_frac,
+              beyond_mesh=False):
     """Blend the candidate photos at surface points.
 
     pts (N, 3) float32 world points; novel_center (3,); cands (S,) int64 indices into the
@@ -34,6 +35,8 @@ def ulr_blend(pts, novel_center, cands, Rs, ts, Ks, centers, sizes, images, dept
     int64 (width, height), images (P, Hmax, Wmax, 3) float32 and depths (P, Hmax, Wmax) the
     photo's own ray-cast depth of the mesh (inf = miss). Returns (N, 3) colours and (N,) bool
     (some photo sees the point). Penalties, threshold and weights as MeshProxy documents.
+    A photo sees a point where its ray-cast depth agrees with the point's within vis_tol; with
+    beyond_mesh (points behind the mesh, the background) where the mesh does not hide it.
     """
     n = pts.shape[0]
     S = cands.shape[0]
@@ -68,7 +71,10 @@ def ulr_blend(pts, novel_center, cands, Rs, ts, Ks, centers, sizes, images, dept
                 if not (u >= 0 and u < w and v >= 0 and v < h):
                     continue
                 surf = depths[s, int(v), int(u)]
-                if not abs(surf - pz) < vis_tol * pz:  # an inf surface (a miss) fails
+                if beyond_mesh:
+                    if surf < pz * (1 - vis_tol):  # the mesh is in front of it
+                        continue
+                elif not abs(surf - pz) < vis_tol * pz:  # an inf surface (a miss) fails
                     continue
                 b0, b1, b2 = centers[s, 0] - x0, centers[s, 1] - x1, centers[s, 2] - x2
                 d_src = max(np.sqrt(b0 * b0 + b1 * b1 + b2 * b2), 1e-12)

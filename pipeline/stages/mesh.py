@@ -56,7 +56,9 @@ class MeshParams:
     TSDF surface as fused). poisson_depth: octree depth of the Poisson solve (9: cells of
     about 1/512 of the scene's extent). fill_max_gap: Poisson surface farther than this
     share of the scene radius from the fused surface is dropped (how large a hole may be
-    closed)."""
+    closed). background: with blend "ulr", pixels that miss the mesh are blended from the
+    photos on a sphere just beyond it (far background: doors, walls and floor the depth
+    maps did not reach) instead of left empty."""
 
     voxel_size: float = 0.0
     voxel_fraction: float = 0.004
@@ -70,6 +72,7 @@ class MeshParams:
     fill_holes: str = "poisson"
     poisson_depth: int = 9
     fill_max_gap: float = 0.3
+    background: bool = True
 
     def __post_init__(self):
         if self.blend not in ("ulr", "baked"):
