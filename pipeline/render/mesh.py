@@ -12,9 +12,10 @@ weights change continuously along a path. Pixels no photo sees get the vertex co
 With `background` (a mesh-stage parameter, on by default), pixels whose ray misses the mesh
 are blended the same way at the ray's exit from a sphere just beyond the mesh and the
 photos (about the mesh's centroid, BACKGROUND_MARGIN x the radius that holds 99 % of its
-vertices and every photo's centre), where the mesh does not hide that point from a photo: parts of the scene too far or too plain
-for the depth maps (a far wall, a door) then show the photos as a distant backdrop, as
-Photo Tourism's and the unstructured lumigraph's far proxies do, instead of background.
+vertices and every photo's centre), where the mesh does not hide that point from a photo:
+parts of the scene too far or too plain for the depth maps (a far wall, a door) then show
+the photos as a distant backdrop, as Photo Tourism's and the unstructured lumigraph's far
+proxies do, instead of background.
 
 ``blend = "baked"``: the mesh stage's baked texture on its UV-atlas copy of the mesh
 (view-independent); artifacts without one show the vertex colours.
