@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 from pipeline.camera import cameras_from_reconstruction  # noqa: E402
 from pipeline.eval_poses import load_gt_cameras, match_names, pose_errors  # noqa: E402
 from pipeline.geometry import rotation_angle_deg  # noqa: E402
+from pipeline.sfm_refine import RefineOptions, ba_options  # noqa: E402
 
 
 def _model(workdir: Path):
@@ -110,16 +111,15 @@ def true_pose_model(rec, truth):
 
 
 def _robust_ba_options(refine_focal: bool, refine_pp: bool):
-    """The sfm stage's final adjustment (Cauchy, 1 px), intrinsics free as asked."""
-    import pycolmap
-
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.print_summary = False
-    ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = refine_focal, refine_pp, False
-    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    ba.ceres.loss_function_scale = 1.0
+    """The sfm stage's final adjustment (pipeline.sfm_refine: Cauchy, 1 px), focal length
+    and principal point free as asked, run to a tighter tolerance."""
+    ba = ba_options(RefineOptions(refine_intrinsics=refine_focal), refine_pp)
     ba.ceres.solver_options.function_tolerance = 1e-10
     return ba
+
+
+def _median_residual(rec) -> float:
+    return float(np.median(np.linalg.norm(residuals(rec), axis=1)))
 
 
 def implied_intrinsics(rec, truth) -> dict:
@@ -139,10 +139,10 @@ def implied_intrinsics(rec, truth) -> dict:
         pycolmap.create_default_ceres_bundle_adjuster(_robust_ba_options(refine_focal, refine_pp), config, r).solve()
         return r
 
-    out = {"run": {"params": list(next(iter(rec.cameras.values())).params), "median_residual_px": float(np.median(np.linalg.norm(residuals(rec), axis=1)))}}
+    out = {"run": {"params": list(next(iter(rec.cameras.values())).params), "median_residual_px": _median_residual(rec)}}
     for name, flags in (("true_poses_true_K", (False, False)), ("true_poses_pp_free", (False, True)), ("true_poses_f_pp_free", (True, True))):
         r = adjust(*flags)
-        out[name] = {"params": list(next(iter(r.cameras.values())).params), "median_residual_px": float(np.median(np.linalg.norm(residuals(r), axis=1)))}
+        out[name] = {"params": list(next(iter(r.cameras.values())).params), "median_residual_px": _median_residual(r)}
     return out
 
 

@@ -38,7 +38,8 @@ class RefineOptions:
     principal_point: str = "auto"
 
 
-def _ba_options(opts: RefineOptions, refine_pp: bool):
+def ba_options(opts: RefineOptions, refine_pp: bool):
+    """pycolmap.BundleAdjustmentOptions of the final adjustment under `opts`."""
     import pycolmap
 
     ba = pycolmap.BundleAdjustmentOptions()
@@ -54,7 +55,7 @@ def _ba_options(opts: RefineOptions, refine_pp: bool):
     return ba
 
 
-def principal_point_covariance(rec, ba_options) -> dict | None:
+def principal_point_covariance(rec, ba) -> dict | None:
     """{camera_id: (2, 2) covariance of the principal point in px^2}, scaled by the mean
     reprojection error squared; None where pycolmap cannot estimate it."""
     import pycolmap
@@ -66,7 +67,7 @@ def principal_point_covariance(rec, ba_options) -> dict | None:
     # the principal point's covariance does not depend on the gauge, but the estimate needs
     # one fixed: without it a reconstruction can come out rank-deficient by one
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba_options, config, rec)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)
     cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
     if cov is None:
         return None
@@ -87,11 +88,11 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None):
     free, kept per `principal_point`. Returns the reconstruction to use (`rec` is changed)."""
     import pycolmap
 
-    pycolmap.bundle_adjustment(rec, _ba_options(opts, refine_pp=False))
+    pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False))
     if not opts.refine_intrinsics or opts.principal_point == "off":
         return rec
     with_pp = pycolmap.Reconstruction(rec)
-    ba = _ba_options(opts, refine_pp=True)
+    ba = ba_options(opts, refine_pp=True)
     pycolmap.bundle_adjustment(with_pp, ba)
     if opts.principal_point == "on":
         info("principal point refined")
