@@ -54,7 +54,7 @@ class MeshProxy:
     def __init__(self, vertices, faces, colors, blend: str = "ulr", sources=None, radius: float = 1.0, k: int = 4,
                  uvs=None, texture=None, background: bool = False):
         o3d = import_open3d()
-        self.background = background and len(vertices) > 0 and bool(sources)
+        self.background = background and blend == "ulr" and len(vertices) > 0 and bool(sources)
         self.faces = faces.astype(np.int64)
         self.colors = colors.astype(np.float32)
         self.blend = blend
@@ -136,20 +136,18 @@ class MeshProxy:
                 blended, covered = self._ulr(camera, pts)
                 idx = np.flatnonzero(ok)
                 rgb[idx[covered]] = blended[covered]
+        depth = np.where(ok, t, 0.0)
         filled = ok.copy()
-        if self.background and self.blend == "ulr" and self.source_cameras and not ok.all():
+        if self.background and not ok.all():
             miss = np.flatnonzero(~ok)
             t_bg = self._backdrop_exit(camera.center, dirs[miss])
             hit = np.isfinite(t_bg)
             pts = camera.center + dirs[miss[hit]] * t_bg[hit, None]
             blended, covered = self._ulr(camera, pts, beyond_mesh=True)
             idx = miss[hit][covered]
-            rgb[idx] = blended[covered]
-            t = t.copy()
-            t[idx] = t_bg[hit][covered]
-            filled[idx] = True
-        depth = np.where(filled, t, 0.0).astype(np.float32).reshape(H, W)
-        return RenderResult(rgb.reshape(H, W, 3).astype(np.float32), filled.reshape(H, W).astype(np.float32), depth)
+            rgb[idx], depth[idx], filled[idx] = blended[covered], t_bg[hit][covered], True
+        return RenderResult(rgb.reshape(H, W, 3).astype(np.float32), filled.reshape(H, W).astype(np.float32),
+                            depth.astype(np.float32).reshape(H, W))
 
     def _backdrop_exit(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """(N,) ray parameter where origin + t * dirs leaves the backdrop sphere (the far

@@ -181,14 +181,14 @@ def run(ctx: StageContext) -> dict:
         offsets, depth, color, support = res
         if p.fill_uncovered:
             offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2])
-        front = offsets[:-1][np.diff(offsets) > 0]  # each covered pixel's front sample
-        observed = float(np.sum(support[front] > 0)) / (len(offsets) - 1)
+        per_pixel = np.diff(offsets)
+        front = offsets[:-1][per_pixel > 0]  # each covered pixel's front sample
+        observed = float(np.sum(support[front] > 0)) / len(per_pixel)
         np.savez_compressed(
             ctx.out / f"ldi_{len(info['references'])}.npz",
             offsets=offsets, depth=depth.astype(np.float32),
             color=np.clip(np.round(color * 255), 0, 255).astype(np.uint8), support=support.astype(np.float32),
         )
-        per_pixel = np.diff(offsets)
         info["references"].append({
             "name": ref.name, "camera": ref.to_json(), "samples": int(len(depth)),
             "covered": observed, "filled": float(np.mean(per_pixel > 0)) - observed, "layered": float(np.mean(per_pixel > 1)),
