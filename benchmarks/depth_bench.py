@@ -24,17 +24,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.cache import Cache  # noqa: E402
-from pipeline.eval_depth import depth_errors  # noqa: E402
-from pipeline.eval_poses import load_gt_cameras  # noqa: E402
-from pipeline.stages.depth import load_depths  # noqa: E402
+from pipeline.core.cache import Cache  # noqa: E402
+from pipeline.eval.depth import depth_errors  # noqa: E402
+from pipeline.eval.poses import load_gt_cameras  # noqa: E402
+from pipeline.stages.depth import read_depth  # noqa: E402
 
 
 def ours(sample: Path, wd: Path) -> dict:
     doc = json.loads((wd / "out" / "run.json").read_text())
     step = next(s for s in doc["stages"] if s["stage"] == "depth")
     art = Cache(wd).load("depth", step["key"])
-    cams, depths = load_depths(art)
+    maps = read_depth(art)
+    cams, depths = maps.cameras, maps.depths
     res = depth_errors(cams, depths, load_gt_cameras(sample / "ground_truth_cameras.json"), sample / "depth")
     res.pop("per_view")
     res["seconds_per_view"] = art.meta["seconds"] / max(1, len(depths))

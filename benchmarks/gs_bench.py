@@ -42,7 +42,8 @@ def machine() -> dict:
 
 
 def _capture(tmp: Path, views: int, width: int, height: int):
-    from pipeline.cli import build_config, run_pipeline
+    from pipeline.core.config import build_config
+    from pipeline.core.run import run_pipeline
     from sample_data_gen import generate
 
     photos = tmp / "capture"
@@ -69,15 +70,16 @@ def speed(counts: list[int], kernels: list[str], iterations: int = 30, warmup: i
 
     import torch
 
-    from pipeline.colmap_io import model_points, read_model
-    from pipeline.stages.gaussians import _training_views
+    from pipeline.methods.gs.stage import training_images
+    from pipeline.stages.sfm import read_sfm
 
     out = {"machine": machine(), "torch_threads": torch.get_num_threads(), "capture": "sample_data_gen 24 views 480x360", "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
         arts = _capture(Path(tmp), 24, 480, 360)
-        xyz, rgb, _ = model_points(read_model(arts["sfm"].file("sparse/0")))
-        cams, images = _training_views(arts["sfm"], arts["split"], 1.0)
-        radius = json.loads(arts["sfm"].file("scene.json").read_text())["radius"]
+        sfm = read_sfm(arts["sfm"])
+        xyz, rgb, _ = sfm.points
+        cams, images = training_images(arts["sfm"], arts["split"], 1.0)
+        radius = sfm.radius
         for kernel in kernels:
             os.environ["IBR_RASTER_KERNELS"] = kernel  # read by every TileBins
             rng = np.random.default_rng(0)
@@ -90,11 +92,11 @@ def speed(counts: list[int], kernels: list[str], iterations: int = 30, warmup: i
 
 def _speed_run(n, kernel, rng, xyz, rgb, cams, images, radius, iterations, warmup) -> dict:
     """One timed training run with n Gaussians: s/iteration and its split by phase."""
-    from pipeline.gs import rasterize
-    from pipeline.gs.model import init_from_points
-    from pipeline.gs.train import Trainer
+    from pipeline.methods.gs import rasterize
+    from pipeline.methods.gs.model import init_from_points
+    from pipeline.methods.gs.train import Trainer
     from pipeline.render import BACKGROUND
-    from pipeline.stages.gaussians import GaussiansParams, train_config
+    from pipeline.methods.gs.stage import GaussiansParams, train_config
 
     p = GaussiansParams(iterations=10**6, densify_from=10**6, opacity_reset_every=0, sh_increase_every=1, coarse_levels=0)
     pts, cols = _points_at_count(xyz, rgb, n, rng)
@@ -172,17 +174,16 @@ def quality(presets: list[str], names: list[str]) -> dict:
 
 
 def render_speed(workdir: Path, frames: int = 30) -> dict:
-    from pipeline.cache import Cache
-    from pipeline.camera import cameras_from_reconstruction
-    from pipeline.colmap_io import read_model
-    from pipeline.render.gaussians import GaussianProxy
+    from pipeline.core.cache import Cache
+    from pipeline.core.registry import get_method
+    from pipeline.stages.sfm import read_sfm
 
     run = json.loads((workdir / "out" / "run.json").read_text())
     keys = {s["stage"]: s["key"] for s in run["stages"]}
     cache = Cache(workdir)
-    g, sfm = cache.load("gaussians", keys["gaussians"]), cache.load("sfm", keys["sfm"])
-    proxy = GaussianProxy.load(g, sfm)
-    cams = cameras_from_reconstruction(read_model(sfm.file("sparse/0")))
+    arts = {n: cache.load(n, keys[n]) for n in ("gaussians", "sfm")}
+    proxy = get_method("gs").load_renderer(arts)
+    cams = read_sfm(arts["sfm"]).cameras
     cams = [_resized(c, 640, 360) for c in cams]
     proxy.render(cams[0])
     t0 = time.perf_counter()
@@ -197,7 +198,7 @@ def render_speed(workdir: Path, frames: int = 30) -> dict:
 def _resized(cam, width: int, height: int):
     """The camera with the same centre and field of view along x at another size (the
     aspect ratio may change: cy is rescaled by height)."""
-    from pipeline.camera import Camera
+    from pipeline.geometry.camera import Camera
 
     K = cam.K.copy()
     s = width / cam.width

@@ -38,13 +38,13 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[])
     a = ap.parse_args()
 
-    from pipeline.camera import cameras_from_reconstruction
-    from pipeline.cli import build_config, run_pipeline
-    from pipeline.colmap_io import read_model
-    from pipeline.imaging import read_rgb_float
-    from pipeline.render.ldi import LdiProxy
+    from pipeline.core.config import build_config
+    from pipeline.core.registry import get_method
+    from pipeline.core.run import run_pipeline
+    from pipeline.io.images import read_rgb_float
     from pipeline.stages.evaluate import novel_cameras
     from pipeline.stages.ingest import read_manifest
+    from pipeline.stages.sfm import read_sfm
     from pipeline.stages.split import read_split
 
     full_layers = 4
@@ -56,20 +56,18 @@ def main() -> None:
         seconds[layers] = {r.stage: round(r.seconds, 2) for r in records}
         arts[layers] = art
         metrics[layers] = json.loads((a.workdir / "out" / "metrics.json").read_text())
-    proxies = {n: LdiProxy.load(arts[n]["ldi"], arts[n]["sfm"]) for n in arts}
-    sfm, ingest = arts[1]["sfm"], arts[1]["ingest"]
-    cams = cameras_from_reconstruction(read_model(sfm.file("sparse/0")))
-    by_name = {c.name: c for c in cams}
-    jobs = [(by_name[n], str(sfm.file("images/" + n))) for n in read_split(arts[1]["split"])["test"]]
-    jobs += novel_cameras(ingest, read_manifest(ingest), cams)
+    proxies = {n: get_method("ldi").load_renderer(arts[n]) for n in arts}
+    sfm = read_sfm(arts[1]["sfm"])
+    jobs = [(sfm.camera(n), str(sfm.image_path(n))) for n in read_split(arts[1]["split"]).test]
+    jobs += novel_cameras(read_manifest(arts[1]["ingest"]), sfm.cameras)
     hidden = {1: [], full_layers: []}
     shares = []
     for cam, img in jobs:
         truth = read_rgb_float(img)
         if truth.shape[:2] != (cam.height, cam.width):
             cam = cam.scaled(truth.shape[1], truth.shape[0])
-        full = proxies[full_layers].render(cam)
-        mask = proxies[full_layers].last_layer >= 1
+        full, shown_layer = proxies[full_layers].render_with_layers(cam)
+        mask = shown_layer >= 1
         shares.append(float(mask.mean()))
         one = proxies[1].render(cam)
         for n, res in ((1, one), (full_layers, full)):
@@ -79,7 +77,7 @@ def main() -> None:
     # render speed at 640x360
     from benchmarks.gs_bench import _resized
 
-    frames = [_resized(c, 640, 360) for c in cams]
+    frames = [_resized(c, 640, 360) for c in sfm.cameras]
     proxies[full_layers].render(frames[0])
     t0 = time.perf_counter()
     for c in frames:

@@ -25,11 +25,12 @@ sys.path.insert(0, str(ROOT))
 
 
 def main():
-    from pipeline.cache import Cache
-    from pipeline.colmap_io import model_cameras
-    from pipeline.eval_poses import load_gt_cameras, pose_errors
-    from pipeline.geometry import Sim3
-    from pipeline.o3d import import_open3d
+    from pipeline.core.cache import Cache
+    from pipeline.io.colmap import model_cameras
+    from pipeline.eval.poses import load_gt_cameras, pose_errors
+    from pipeline.geometry.transforms import Sim3
+    from pipeline.io.o3d import import_open3d
+    from pipeline.stages.split import read_split
 
     o3d = import_open3d()
     sample, wd = Path(sys.argv[1]), Path(sys.argv[2])
@@ -46,8 +47,8 @@ def main():
     p_est = np.asarray(est.sample_points_uniformly(200_000).points)
     p_gt = np.asarray(gt.sample_points_uniformly(400_000).points)
     # keep the true samples some training camera sees
-    split = json.loads(cache.path("split", keys["split"]).joinpath("split.json").read_text())
-    train = [gt_cams[n] for n in gt_cams if n in set(split["train"])]
+    split = read_split(cache.load("split", keys["split"]))
+    train = [gt_cams[n] for n in gt_cams if n in set(split.train)]
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt))
     seen = np.zeros(len(p_gt), bool)

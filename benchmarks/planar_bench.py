@@ -32,21 +32,21 @@ def metrics(wd: Path) -> dict:
 
 
 def render_fps(wd: Path, width: int = 640, height: int = 360, frames: int = 60) -> float:
-    from pipeline.cache import Cache
-    from pipeline.render import load_proxy, render
+    from pipeline.core.cache import Cache
+    from pipeline.core.registry import get_method
     from pipeline.stages.path import load_path
 
     doc = json.loads((wd / "out" / "run.json").read_text())
     keys = {s["stage"]: s["key"] for s in doc["stages"]}
     cache = Cache(wd)
     arts = {n: cache.load(n, keys[n]) for n in ("sfm", "planar", "path")}
-    proxy = load_proxy("planar", arts)
+    proxy = get_method("planar").load_renderer(arts)
     cams, _ = load_path(arts["path"])
     cams = [c.scaled(width, height) for c in cams[:: max(1, len(cams) // frames)][:frames]]
-    render(proxy, cams[0])
+    proxy.render(cams[0])
     t0 = time.perf_counter()
     for c in cams:
-        render(proxy, c)
+        proxy.render(c)
     return len(cams) / (time.perf_counter() - t0)
 
 

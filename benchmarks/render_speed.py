@@ -18,9 +18,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def main():
-    from pipeline.cache import Cache
-    from pipeline.render import load_proxy, render
-    from pipeline.stages import METHODS
+    from pipeline.core.cache import Cache
+    from pipeline.core.registry import get_method
     from pipeline.stages.path import load_path
 
     ap = argparse.ArgumentParser()
@@ -29,21 +28,21 @@ def main():
     a = ap.parse_args()
     wd = Path(a.workdir)
     doc = json.loads((wd / "out" / "run.json").read_text())
-    method = doc["config"]["method"]
-    proxy_stage = METHODS[method]
+    method = get_method(doc["config"]["method"])
+    proxy_stage = method.proxy.name
     cache = Cache(wd)
     arts = {s["stage"]: cache.load(s["stage"], s["key"]) for s in doc["stages"]}
-    proxy = load_proxy(proxy_stage, arts)
+    proxy = method.load_renderer(arts)
     cams, _ = load_path(arts["path"])
     step = max(1, len(cams) // a.frames)
     cams = [c.scaled(640, 360) for c in cams[::step][: a.frames]]
-    render(proxy, cams[0])
+    proxy.render(cams[0])
     t0 = time.perf_counter()
     for c in cams:
-        render(proxy, c)
+        proxy.render(c)
     fps = len(cams) / (time.perf_counter() - t0)
     params = doc["config"]["params"].get(proxy_stage, {})
-    print(json.dumps({"method": method, "params": params, "fps_640x360": round(fps, 2), "frames": len(cams)}))
+    print(json.dumps({"method": method.name, "params": params, "fps_640x360": round(fps, 2), "frames": len(cams)}))
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ def direct_pycolmap(images: Path, work: Path) -> float:
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
     # the stage's final bundle adjustments (Cauchy loss, principal-point test): the same
     # pycolmap calls, through the same thin function
-    from pipeline.sfm_refine import RefineOptions, refine
+    from pipeline.stages.sfm.refine import RefineOptions, refine
 
     rec = refine(rec, RefineOptions())
     (work / "raw").mkdir()

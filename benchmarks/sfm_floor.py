@@ -35,10 +35,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.camera import cameras_from_reconstruction  # noqa: E402
-from pipeline.eval_poses import load_gt_cameras, match_names, pose_errors  # noqa: E402
-from pipeline.geometry import rotation_angle_deg  # noqa: E402
-from pipeline.sfm_refine import RefineOptions, ba_options  # noqa: E402
+from pipeline.geometry.camera import cameras_from_reconstruction  # noqa: E402
+from pipeline.eval.poses import load_gt_cameras, match_names, pose_errors  # noqa: E402
+from pipeline.geometry.transforms import rotation_angle_deg  # noqa: E402
+from pipeline.stages.sfm.refine import RefineOptions, ba_options  # noqa: E402
 
 
 def _model(workdir: Path):
@@ -111,7 +111,7 @@ def true_pose_model(rec, truth):
 
 
 def _robust_ba_options(refine_focal: bool, refine_pp: bool):
-    """The sfm stage's final adjustment (pipeline.sfm_refine: Cauchy, 1 px), focal length
+    """The sfm stage's final adjustment (pipeline.stages.sfm.refine: Cauchy, 1 px), focal length
     and principal point free as asked, run to a tighter tolerance."""
     ba = ba_options(RefineOptions(refine_intrinsics=refine_focal), refine_pp)
     ba.ceres.solver_options.function_tolerance = 1e-10

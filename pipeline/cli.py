@@ -16,12 +16,13 @@ import click
 from rich.table import Table
 
 from . import __version__
-from .cache import Cache, WorkdirLock, folder_size
-from .config import find_preset, merge, parse_set, read_toml
-from .dag import StageRecord, effective_config, execute, export_outputs, plan, write_run_json
-from .errors import IbrError, InputError, StageFailed
-from .progress import console
-from .workdir import check_workdir, default_workdir, last_run, resolve_existing
+from .core.cache import Cache, WorkdirLock, folder_size
+from .core.config import build_config
+from .core.dag import StageRecord
+from .core.errors import IbrError, InputError, StageFailed
+from .core.progress import console
+from .core.run import run_pipeline
+from .core.workdir import check_workdir, default_workdir, last_run, resolve_existing
 
 
 def _fail(e: BaseException, verbose: bool) -> int:
@@ -52,89 +53,6 @@ def cli():
     """ibr: a folder of photos -> structure from motion -> an IBR proxy -> a fly-through MP4."""
 
 
-def build_config(preset: str | None, sets: tuple[str, ...], flags: dict) -> dict:
-    """Effective configuration: workflows/default.toml, the preset, flags, then --set."""
-    from .config import WORKFLOWS_DIR
-
-    cfg: dict = {}
-    default = WORKFLOWS_DIR / "default.toml"
-    if default.is_file():
-        cfg = read_toml(default)
-    if preset:
-        cfg = merge(cfg, read_toml(find_preset(preset)))
-    for (stage, param), value in flags.items():
-        if value is not None:
-            cfg = merge(cfg, {stage: {param: value}})
-    for item in sets:
-        stage, param, value = parse_set(item)
-        cfg = merge(cfg, {stage: {param: value}})
-    return cfg
-
-
-def _check_stage_names(cfg: dict) -> None:
-    from .stages import STAGES
-
-    for name, section in cfg.items():
-        if name == "run":
-            continue
-        if not isinstance(section, dict) or name not in STAGES:
-            raise InputError(f"configuration names unknown stage {name!r}; stages: {', '.join(STAGES)}")
-
-
-def run_pipeline(
-    photos: Path,
-    workdir: Path,
-    cfg: dict,
-    until: str | None = None,
-    with_eval: bool = False,
-    wait_lock: float = 0.0,
-    show_progress: bool = True,
-    extra_targets: tuple[str, ...] = (),
-) -> tuple[list[StageRecord], dict]:
-    """Plan and run one capture. Returns the stage records and the artifacts by stage."""
-    from .stages import EVAL_STAGE, FINAL_STAGE, METHODS, STAGES, available_methods
-
-    _check_stage_names(cfg)
-    method = cfg.get("run", {}).get("method", "planar")
-    if method not in METHODS:
-        raise InputError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
-    proxy = METHODS[method]
-    if until:
-        if until not in STAGES and until not in METHODS:
-            raise InputError(f"--until {until!r}: no such stage; stages: {', '.join(STAGES)}")
-        targets = [METHODS.get(until, until)]
-    elif FINAL_STAGE in STAGES:
-        targets = [FINAL_STAGE]
-    else:  # until the video stage exists, a full run ends with the proxy
-        targets = [proxy]
-    needs_proxy = with_eval or any(t == proxy or _needs_proxy(STAGES, t) for t in targets)
-    if needs_proxy and proxy not in STAGES:
-        raise InputError(
-            f"method {method!r} is not built yet in ibr {__version__} (its stage {proxy!r} is missing); "
-            f"available: {', '.join(available_methods()) or 'none yet (use --until sfm)'}"
-        )
-    if with_eval:
-        if EVAL_STAGE not in STAGES:
-            raise InputError("--eval: the evaluate stage is not built yet in this version of ibr")
-        targets.append(EVAL_STAGE)
-    targets.extend(extra_targets)
-    steps = plan(STAGES, targets, cfg, photos, proxy)
-    cache = Cache(workdir)
-    with WorkdirLock(workdir, wait_lock):
-        records, artifacts = execute(steps, cache, photos, method, show_progress, proxy)
-        out = workdir / "out"
-        write_run_json(out, {"photos": str(photos), "method": method, **effective_config(steps, method)}, records)
-        export_outputs(steps, artifacts, out)
-    return records, artifacts
-
-
-def _needs_proxy(stages, name: str) -> bool:
-    from .dag import PROXY
-
-    st = stages.get(name)
-    return st is not None and any(d == PROXY or _needs_proxy(stages, d) for d in st.needs)
-
-
 def _summary_table(records: list[StageRecord]) -> Table:
     t = Table(title="stages", title_justify="left", show_edge=False)
     t.add_column("stage")
@@ -158,7 +76,7 @@ def _human(n: int) -> str:
 @cli.command()
 @click.argument("photos", type=click.Path(path_type=Path))
 @click.option("--workdir", "-w", type=click.Path(path_type=Path), help="cache and outputs [default: ./ibr-work/<photo folder name>]")
-@click.option("--method", "-m", type=str, help="proxy: planar, mesh, ldi or gs")
+@click.option("--method", "-m", type=str, help="the method (`ibr methods` lists them)")
 @click.option("--config", "-c", "preset", help="a workflows/ preset name (default, fast, quality) or a .toml file")
 @click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="override one stage parameter (repeatable)")
 @click.option("--until", help="stop after this stage (e.g. sfm)")
@@ -174,7 +92,7 @@ def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camer
     try:
         if not photos.is_dir():
             raise InputError(f"photo folder {photos} does not exist" if not photos.exists() else f"{photos} is not a folder")
-        workdir = check_workdir(workdir or default_workdir(photos), photos)
+        workdir = workdir or default_workdir(photos)
         flags = {
             ("run", "method"): method,
             ("ingest", "max_size"): max_size,
@@ -223,7 +141,8 @@ def _print_outputs(workdir: Path, artifacts: dict) -> None:
 @click.option("--verbose", "-v", is_flag=True)
 def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
     """Run several methods on one capture (shared stages once): a metrics table and a side-by-side MP4."""
-    from .compare import side_by_side, write_report
+    from .core.compare import side_by_side, write_report
+    from .stages.path import load_path
 
     try:
         if not photos.is_dir():
@@ -232,7 +151,7 @@ def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
         if not names:
             raise InputError("--methods: name at least one method")
         workdir = check_workdir(workdir or default_workdir(photos), photos)
-        rows, videos = [], []
+        rows, videos, fps = [], [], 30.0
         for m in names:
             t0 = time.perf_counter()
             cfg = build_config(preset, sets, {("run", "method"): m})
@@ -241,7 +160,7 @@ def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
             rows.append({"method": m, "heldout": metrics["heldout"], "novel": metrics["novel"], "seconds": time.perf_counter() - t0,
                          "computed": [r.stage for r in records if r.computed]})
             videos.append((m, arts["video"].file("flythrough.mp4")))
-            fps = json.loads(arts["path"].file("path.json").read_text())["fps"]
+            fps = load_path(arts["path"])[1]["fps"]
         out = workdir / "out"
         md, js = write_report(out, rows)
         mp4 = out / "compare.mp4"
@@ -354,8 +273,8 @@ def _model_dir(path: Path) -> Path:
 @click.option("--json", "as_json", is_flag=True)
 def eval_poses_cmd(model, gt, as_json):
     """Pose errors of a workdir's (or a model folder's) cameras against GT cameras JSON."""
-    from .colmap_io import model_cameras
-    from .eval_poses import load_gt_cameras, pose_errors
+    from .io.colmap import model_cameras
+    from .eval.poses import load_gt_cameras, pose_errors
 
     try:
         res = pose_errors(model_cameras(_model_dir(model)), load_gt_cameras(gt))
@@ -378,7 +297,7 @@ def batch(batch_file, workers, scheduler, retry):
     """Run every job of a batch file (see workflows/batch.toml): a summary table and batch.json."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .batch import default_workers, load_batch, run_dask, run_local, write_summary
+    from .core.batch import default_workers, load_batch, run_dask, run_local, write_summary
 
     try:
         jobs = load_batch(batch_file)
@@ -423,9 +342,9 @@ def batch(batch_file, workers, scheduler, retry):
 @click.option("--json", "as_json", is_flag=True)
 def eval_depth_cmd(workdir, gt_depth_dir, gt_cameras, as_json):
     """Depth accuracy of a workdir's depth stage against true depth maps (<stem>.npy, metres)."""
-    from .eval_depth import depth_errors
-    from .eval_poses import load_gt_cameras
-    from .stages.depth import load_depths
+    from .eval.depth import depth_errors
+    from .eval.poses import load_gt_cameras
+    from .stages.depth import read_depth
 
     try:
         wd = resolve_existing(workdir)
@@ -433,8 +352,8 @@ def eval_depth_cmd(workdir, gt_depth_dir, gt_cameras, as_json):
         key = next((s["key"] for s in doc["stages"] if s["stage"] == "depth"), None)
         if key is None:
             raise InputError(f"{wd}: the last run has no depth stage (run with --until depth or a mesh/ldi method)")
-        art = Cache(wd).load("depth", key)
-        cams, depths = load_depths(art)
+        dmaps = read_depth(Cache(wd).load("depth", key))
+        cams, depths = dmaps.cameras, dmaps.depths
         gt = load_gt_cameras(gt_cameras or Path(gt_depth_dir).parent / "ground_truth_cameras.json")
         res = depth_errors(cams, depths, gt, gt_depth_dir)
     except Exception as e:  # noqa: BLE001
@@ -444,6 +363,50 @@ def eval_depth_cmd(workdir, gt_depth_dir, gt_cameras, as_json):
         return
     for k in ("accuracy_1pct", "completeness", "median_rel_error", "views"):
         click.echo(f"{k:18s} {res[k]:.4g}" if isinstance(res[k], float) else f"{k:18s} {res[k]}")
+
+
+@cli.command("methods")
+def methods_cmd():
+    """List the methods: name, the stages a run of it computes, and what it is."""
+    from .core.dag import resolve_order
+    from .core.registry import FINAL_STAGE, methods, stages
+
+    t = Table(title="methods (ibr run PHOTOS --method NAME)", title_justify="left", show_edge=False)
+    for col in ("method", "stages", "what it is"):
+        t.add_column(col)
+    all_stages = stages()
+    for m in methods().values():
+        order = resolve_order(all_stages, [FINAL_STAGE], m)
+        t.add_row(m.name, " -> ".join(order), m.help + (" [GPU]" if m.wants_gpu else ""))
+    console.print(t)
+
+
+@cli.command("params")
+@click.argument("stage", required=False)
+@click.option("--toml", "as_toml", is_flag=True, help="print every default as TOML (workflows/default.toml)")
+def params_cmd(stage, as_toml):
+    """Describe the parameters of STAGE (or of every stage): name, type, default, meaning."""
+    from .core.params import describe, toml_value
+    from .core.registry import default_toml, dependency_order, stages
+    from .core.run import RunParams
+
+    if as_toml:
+        click.echo(default_toml(), nl=False)
+        return
+    all_stages = stages()
+    declared = {"run": RunParams, **{n: all_stages[n].params for n in dependency_order(all_stages)}}
+    if stage is not None and stage not in declared:
+        console.print(f"[red]ibr:[/] unknown stage {stage!r}; stages: {', '.join(declared)}")
+        sys.exit(2)
+    import textwrap
+
+    for name in [stage] if stage else list(declared):
+        summary = all_stages[name].summary if name in all_stages else "the run itself"
+        click.echo(f"[{name}] {summary}")
+        for info in describe(declared[name]):
+            click.echo(f"  {name}.{info.name} = {toml_value(info.default)}  ({info.type})")
+            click.echo(textwrap.fill(info.help, 88, initial_indent="      ", subsequent_indent="      "))
+        click.echo()
 
 
 def main() -> None:

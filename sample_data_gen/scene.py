@@ -31,9 +31,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.imaging import sample_bilinear
-from pipeline.o3d import import_open3d
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.io.images import sample_bilinear
+from pipeline.io.o3d import import_open3d
 
 LIGHT_DIR = np.array([0.45, -0.55, 0.70]) / np.linalg.norm([0.45, -0.55, 0.70])
 TEXTURE_SIZE = 2048

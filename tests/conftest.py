@@ -25,7 +25,8 @@ def small_capture(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def small_run(small_capture, tmp_path_factory):
     """The small capture run through sfm once: (photos, workdir, records)."""
-    from pipeline.cli import build_config, run_pipeline
+    from pipeline.core.config import build_config
+    from pipeline.core.run import run_pipeline
 
     wd = tmp_path_factory.mktemp("small_run") / "work"
     records, _ = run_pipeline(small_capture, wd, build_config(None, (), {}), until="sfm", show_progress=False)
@@ -40,7 +41,8 @@ def small_depth_run(small_run, tmp_path_factory):
     """The small run with depth maps (at half resolution, SMALL_DEPTH): (photos, workdir)."""
     import shutil
 
-    from pipeline.cli import build_config, run_pipeline
+    from pipeline.core.config import build_config
+    from pipeline.core.run import run_pipeline
 
     photos, wd, _ = small_run
     wd2 = tmp_path_factory.mktemp("small_depth") / "w"

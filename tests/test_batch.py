@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from pipeline.batch import load_batch, run_dask, run_local
-from pipeline.errors import InputError
+from pipeline.core.batch import load_batch, run_dask, run_local
+from pipeline.core.errors import InputError
 
 FAST = 'set = { "path.duration" = 1.0, "path.fps" = 8.0 }'
 

@@ -3,8 +3,8 @@ import os
 
 import pytest
 
-from pipeline.cache import Cache, WorkdirLock, canonical_json, stage_key
-from pipeline.errors import LockedError
+from pipeline.core.cache import Cache, WorkdirLock, canonical_json, stage_key
+from pipeline.core.errors import LockedError
 
 
 def test_key_is_deterministic_and_sensitive():

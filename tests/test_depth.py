@@ -6,9 +6,9 @@ import json
 import cv2
 import numpy as np
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.colmap_dense import read_colmap_array, write_colmap_array
-from pipeline.mvs import SweepOptions, geometric_filter, normals_from_depth, plane_sweep
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.io.colmap_dense import read_colmap_array, write_colmap_array
+from pipeline.stages.depth.mvs import SweepOptions, geometric_filter, normals_from_depth, plane_sweep
 
 
 def test_colmap_bin_roundtrip_and_pycolmap_reads_it(tmp_path):
@@ -104,8 +104,9 @@ def test_geometric_filter_drops_inconsistent_depths():
 def test_view_without_sources_is_skipped_with_a_warning(small_run, tmp_path, monkeypatch):
     import shutil
 
-    from pipeline.cli import build_config, run_pipeline
-    from pipeline.stages import depth as depth_stage
+    from pipeline.core.config import build_config
+    from pipeline.core.run import run_pipeline
+    from pipeline.stages.depth import stage as depth_stage
 
     photos, wd, _ = small_run
     wd2 = tmp_path / "w"

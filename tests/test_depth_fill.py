@@ -1,13 +1,13 @@
-"""Harmonic filling of missing depth (pipeline.depth_fill) and the LDI front-layer
+"""Harmonic filling of missing depth (pipeline.methods.ldi.depth_fill) and the LDI front-layer
 completion built on it."""
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.depth_fill import harmonic_fill
-from pipeline.ldi_layers import merge_layers
-from pipeline.stages.ldi import complete_front_layer
+from pipeline.methods.ldi.depth_fill import harmonic_fill
+from pipeline.methods.ldi.layers import merge_layers
+from pipeline.methods.ldi.stage import complete_front_layer
 
 
 def _plane_inverse_depth(h, w, a=0.002, b=-0.001, c=0.4):

@@ -4,8 +4,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from pipeline.camera import Camera, camera_from_opengl_c2w, intrinsics, look_at, opengl_c2w
-from pipeline.geometry import is_rotation, matrix_from_quat, quat_from_matrix, rotation_angle_deg, umeyama
+from pipeline.geometry.camera import Camera, camera_from_opengl_c2w, intrinsics, look_at, opengl_c2w
+from pipeline.geometry.transforms import is_rotation, matrix_from_quat, quat_from_matrix, rotation_angle_deg, umeyama
 
 
 def _camera(seed=0):

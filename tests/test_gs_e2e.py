@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from conftest import ibr_cmd
-from pipeline.cli import build_config, run_pipeline
+from pipeline.core.config import build_config
+from pipeline.core.run import run_pipeline
 
 GS = (
     "gaussians.iterations=300",
@@ -91,27 +92,24 @@ def test_killed_training_resumes_from_its_checkpoint(gs_workdir, tmp_path):
     # alignment) and densification amplifies that, so compare counts and quality.
     _, ref = run_pipeline(photos, base, cfg, until="gaussians", show_progress=False)
     assert ref["gaussians"].key == arts["gaussians"].key
-    from pipeline.camera import cameras_from_reconstruction
-    from pipeline.colmap_io import read_model
-    from pipeline.imaging import read_rgb_float
-    from pipeline.render.gaussians import GaussianProxy
-    from pipeline.stages.evaluate import score
+    from pipeline.core.registry import get_method
+    from pipeline.eval.metrics import score
+    from pipeline.stages.sfm import read_sfm
     from pipeline.stages.split import read_split
 
-    sfm = arts["sfm"]
-    test = set(read_split(arts["split"])["test"])
-    cams = [c for c in cameras_from_reconstruction(read_model(sfm.file("sparse/0"))) if c.name in test]
+    sfm = read_sfm(arts["sfm"])
+    views = sfm.views(read_split(arts["split"]).test)
     psnr = {}
     for name, art in (("resumed", arts), ("uninterrupted", ref)):
-        proxy = GaussianProxy.load(art["gaussians"], sfm)
-        psnr[name] = np.mean([score(proxy.render(c).rgb, read_rgb_float(sfm.file("images/" + c.name)))[0] for c in cams])
+        renderer = get_method("gs").load_renderer(art)
+        psnr[name] = np.mean([score(renderer.render(c).rgb, photo)[0] for c, photo in views])
     n_a, n_b = arts["gaussians"].data["count"], ref["gaussians"].data["count"]
     assert abs(n_a - n_b) <= 0.1 * n_b, (n_a, n_b)
     assert abs(psnr["resumed"] - psnr["uninterrupted"]) < 0.5, psnr
 
 def test_gsplat_backend_without_cuda_is_a_clear_error(gs_workdir):
-    from pipeline.errors import StageFailed
-    from pipeline.gs.rasterize import gsplat_available
+    from pipeline.core.errors import StageFailed
+    from pipeline.methods.gs.rasterize import gsplat_available
 
     if gsplat_available():
         pytest.skip("this machine has CUDA and gsplat")

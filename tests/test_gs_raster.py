@@ -13,12 +13,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.gs import raster_cpp
-from pipeline.gs.projection import DILATION, covariances, project_gaussians, quat_to_rotmat
-from pipeline.gs.rasterize import TileBins, composite_cpu, rasterization
-from pipeline.gs.reference import composite_reference
-from pipeline.gs.sh import eval_sh, num_sh_bases, rgb_to_sh
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.methods.gs import raster_cpp
+from pipeline.methods.gs.projection import DILATION, covariances, project_gaussians, quat_to_rotmat
+from pipeline.methods.gs.rasterize import TileBins, composite_cpu, rasterization
+from pipeline.methods.gs.reference import composite_reference
+from pipeline.methods.gs.sh import eval_sh, num_sh_bases, rgb_to_sh
 
 F64 = torch.float64
 
@@ -184,7 +184,7 @@ def test_cpp_projection_matches_the_torch_definition_and_its_gradients(seed):
     screen, faint (opacity-limited boxes) and with unnormalized quaternions."""
     if raster_cpp._compiler() is None:
         pytest.skip("no C++ compiler on this machine")
-    from pipeline.gs.rasterize import project
+    from pipeline.methods.gs.rasterize import project
 
     g = torch.Generator().manual_seed(seed)
     n = 300
@@ -236,7 +236,7 @@ def test_sh_basis_is_orthonormal_on_the_sphere():
     """The 16 real SH basis functions satisfy integral Y_i Y_j dOmega = delta_ij (Monte
     Carlo over uniform directions), which pins every constant and sign pattern up to a
     sign per function."""
-    from pipeline.gs.sh import sh_basis
+    from pipeline.methods.gs.sh import sh_basis
 
     d = torch.randn(400_000, 3, dtype=F64, generator=torch.Generator().manual_seed(0))
     d = d / d.norm(dim=-1, keepdim=True)
@@ -253,7 +253,7 @@ def test_eval_sh_gradient_matches_finite_differences():
 
 
 def test_ssim_backward_matches_autograd():
-    from pipeline.gs.losses import ssim, ssim_autograd
+    from pipeline.methods.gs.losses import ssim, ssim_autograd
 
     g = torch.Generator().manual_seed(3)
     ref = torch.rand(23, 31, 3, dtype=F64, generator=g)
@@ -268,7 +268,7 @@ def test_ssim_backward_matches_autograd():
 
 
 def test_cpu_and_gsplat_backends_agree():
-    from pipeline.gs.rasterize import gsplat_available
+    from pipeline.methods.gs.rasterize import gsplat_available
 
     if not gsplat_available():
         pytest.skip("gsplat backend needs CUDA and the gsplat package; this machine has neither")
@@ -286,7 +286,7 @@ def test_cpu_and_gsplat_backends_agree():
 
 
 def test_rendered_depth_is_the_expected_z_of_an_opaque_gaussian(kernels):
-    from pipeline.render.gaussians import GaussianProxy
+    from pipeline.methods.gs.render import GaussianRenderer
 
     g = {
         "means": torch.tensor([[0.0, 0.0, 3.0]]),
@@ -296,7 +296,7 @@ def test_rendered_depth_is_the_expected_z_of_an_opaque_gaussian(kernels):
         "sh0": torch.zeros(1, 1, 3),
         "shN": torch.zeros(1, 0, 3),
     }
-    proxy = GaussianProxy(g, 0, near=0.01, backend="cpu")
+    proxy = GaussianRenderer(g, 0, near=0.01, backend="cpu")
     cam = Camera(intrinsics(40.0, 40.0, 20.0, 15.0), np.eye(3), np.zeros(3), 40, 30)
     res = proxy.render(cam)
     assert res.alpha[15, 20] > 0.9
@@ -319,8 +319,8 @@ def test_loading_the_cpp_kernels_keeps_denormals():
 
 
 def test_without_a_compiler_the_numba_kernels_are_used(monkeypatch, tmp_path, caplog):
-    from pipeline.gs import raster_cpu
-    from pipeline.gs.rasterize import cpu_kernels
+    from pipeline.methods.gs import raster_cpu
+    from pipeline.methods.gs.rasterize import cpu_kernels
 
     monkeypatch.setattr(raster_cpp, "_compiler", lambda: None)
     monkeypatch.setenv("IBR_KERNEL_CACHE", str(tmp_path))

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.gs.model import init_from_points, read_ply, write_ply
-from pipeline.gs.rasterize import rasterization
-from pipeline.gs.train import TrainConfig, Trainer
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.methods.gs.model import init_from_points, read_ply, write_ply
+from pipeline.methods.gs.rasterize import rasterization
+from pipeline.methods.gs.train import TrainConfig, Trainer
 
 W, H = 64, 48
 
@@ -187,7 +187,7 @@ def test_ply_round_trip_in_the_inria_layout(tmp_path):
 
 
 def test_training_images_are_capped_at_max_size():
-    from pipeline.stages.gaussians import training_scale
+    from pipeline.methods.gs.stage import training_scale
 
     assert training_scale(4000, 3000, 1.0, 1600) == pytest.approx(0.4)
     assert training_scale(479, 359, 1.0, 1600) == 1.0

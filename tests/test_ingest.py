@@ -7,7 +7,9 @@ import numpy as np
 from click.testing import CliRunner
 from PIL import Image
 
-from pipeline.cli import build_config, cli, run_pipeline
+from pipeline.cli import cli
+from pipeline.core.config import build_config
+from pipeline.core.run import run_pipeline
 from pipeline.stages.ingest import decode_rgb8
 
 
@@ -127,13 +129,8 @@ def test_workdir_inside_photos_is_refused(tmp_path):
     assert res.exit_code == 2 and "inside the photo folder" in res.output
 
 
-def test_unbuilt_method_says_so(tmp_path, monkeypatch):
-    from pipeline import stages
-
-    monkeypatch.setitem(stages.METHODS, "future", "future_proxy")
+def test_unknown_method_says_which_exist(tmp_path):
     photos = _folder(tmp_path / "p", n=3)
     res = CliRunner().invoke(cli, ["run", str(photos), "--workdir", str(tmp_path / "w"), "--method", "future"])
     assert res.exit_code == 2
-    assert "'future' is not built yet" in res.output
-    res = CliRunner().invoke(cli, ["run", str(photos), "--workdir", str(tmp_path / "w"), "--method", "nonsense"])
-    assert res.exit_code == 2 and "unknown method" in res.output
+    assert "unknown method 'future'" in res.output and "gs" in res.output and "planar" in res.output

@@ -4,10 +4,10 @@ filling from the background only, the stage end to end and a camera far outside.
 import numpy as np
 import pytest
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.render.ldi import LayeredDepthImage, LdiProxy, fill_holes, splat
-from pipeline.ldi_layers import merge_layers
-from pipeline.stages.ldi import LdiParams, build_ldi, choose_references
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, fill_holes, splat
+from pipeline.methods.ldi.layers import merge_layers
+from pipeline.methods.ldi.stage import LdiParams, build_ldi, choose_references
 
 
 def cam_at(eye, target=(0.0, 0.0, 0.0), w=40, h=30, f=40.0):
@@ -95,7 +95,7 @@ def test_a_camera_far_outside_renders_what_it_can():
     views = [(c, *depth_for(c)) for c in (ref, side)]
     offsets, depth, color, _ = build_ldi(ref, views, LdiParams())
     color8 = np.clip(np.round(color * 255), 0, 255).astype(np.uint8)
-    proxy = LdiProxy([LayeredDepthImage(ref, offsets, depth, color8)], radius=1.0)
+    proxy = LdiRenderer([LayeredDepthImage(ref, offsets, depth, color8)], radius=1.0)
     near = proxy.render(ref)
     assert near.alpha.mean() > 0.95
     away = cam_at((0.0, 0.0, -50.0), target=(0.0, 0.0, -100.0))  # looking away from the scene
@@ -109,7 +109,8 @@ def test_ldi_end_to_end_and_layers_one(small_depth_run):
     import json
 
     from conftest import SMALL_DEPTH
-    from pipeline.cli import build_config, run_pipeline
+    from pipeline.core.config import build_config
+    from pipeline.core.run import run_pipeline
 
     photos, wd = small_depth_run
     fast = SMALL_DEPTH + ("path.duration=1", "path.fps=10")
@@ -140,10 +141,10 @@ def test_an_observed_surface_beats_an_inferred_nearer_one_between_references():
         return LayeredDepthImage(cam, offsets, np.full(n, z, np.float32), color, support=np.full(n, support, np.float32))
 
     near_inferred, far_observed = ldi(2.0, (255, 0, 0), 0.0), ldi(4.0, (0, 0, 255), 1.0)
-    out = LdiProxy([near_inferred, far_observed], radius=1.0).render(cam)
+    out = LdiRenderer([near_inferred, far_observed], radius=1.0).render(cam)
     assert (out.rgb[..., 2] > 0.99).all() and (out.depth == 4.0).all()
     near_observed = ldi(2.0, (255, 0, 0), 1.0)
-    out = LdiProxy([near_observed, far_observed], radius=1.0).render(cam)
+    out = LdiRenderer([near_observed, far_observed], radius=1.0).render(cam)
     assert (out.rgb[..., 0] > 0.99).all(), "both observed: the nearer wins"
 
 
@@ -161,6 +162,6 @@ def test_a_farther_reference_fills_only_what_the_nearest_two_miss():
 
     near = [ldi(target, left, (255, 0, 0)), ldi(target, left, (255, 0, 0))]
     far = ldi(cam_at((0.4, 0.0, -5.0)), np.ones(n, bool), (0, 0, 255))
-    out = LdiProxy(near + [far], radius=1.0).render(target)
+    out = LdiRenderer(near + [far], radius=1.0).render(target)
     assert (out.rgb[:, : w // 2 - 1, 0] > 0.99).all(), "the nearest references keep what they see"
     assert (out.rgb[:, w // 2 + 1 : w - 6, 2] > 0.99).all(), "the farther one fills the rest"

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from conftest import SMALL_DEPTH as DEPTH
-from pipeline.cli import build_config, run_pipeline
-from pipeline.errors import StageFailed
+from pipeline.core.config import build_config
+from pipeline.core.run import run_pipeline
+from pipeline.core.errors import StageFailed
+from pipeline.stages.sfm import read_sfm
 
 
 @pytest.fixture(scope="module")
@@ -26,9 +28,8 @@ def test_mesh_is_fused_decimated_and_exported(depth_run):
     glb = trimesh.load(arts["mesh"].file("mesh.glb"), force="mesh")
     assert len(glb.faces) == info["faces"]
     # the surface lies where the true scene is: vertices close to the SfM points' extent
-    from pipeline.colmap_io import model_points, read_model
 
-    xyz, _, _ = model_points(read_model(arts["sfm"].file("sparse/0")))
+    xyz, _, _ = read_sfm(arts["sfm"]).points
     lo, hi = np.percentile(xyz, 1, axis=0), np.percentile(xyz, 99, axis=0)
     v = np.asarray(glb.vertices)
     inside = np.all((v > lo - 0.2 * (hi - lo)) & (v < hi + 0.2 * (hi - lo)), axis=1)
@@ -36,21 +37,20 @@ def test_mesh_is_fused_decimated_and_exported(depth_run):
 
 
 def test_depth_that_covers_almost_nothing_is_a_clear_error(depth_run, monkeypatch):
-    from pipeline.stages import mesh as mesh_stage
+    from pipeline.methods.mesh import stage as mesh_stage
 
     photos, wd = depth_run
-    real = mesh_stage.load_depths
+    real = mesh_stage.read_depth
 
     def nearly_empty(art):
-        cams, depths = real(art)
-        out = {}
-        for n, d in depths.items():
-            e = np.zeros_like(d)
-            e[10:12, 10:12] = d[10:12, 10:12]
-            out[n] = e
-        return cams, out
+        maps = real(art)
+        for d in maps.depths.values():
+            keep = d[10:12, 10:12].copy()
+            d[:] = 0
+            d[10:12, 10:12] = keep
+        return maps
 
-    monkeypatch.setattr(mesh_stage, "load_depths", nearly_empty)
+    monkeypatch.setattr(mesh_stage, "read_depth", nearly_empty)
     with pytest.raises(StageFailed) as e:
         run_pipeline(photos, wd, build_config(None, DEPTH + ("mesh.max_faces=2500",), {}), until="mesh", show_progress=False)
     assert e.value.stage == "mesh" and e.value.exit_code == 2
@@ -60,23 +60,21 @@ def test_depth_that_covers_almost_nothing_is_a_clear_error(depth_run, monkeypatc
 def test_view_dependent_rendering_reproduces_a_source_photo(depth_run):
     import cv2
 
-    from pipeline.render import load_proxy, render
-    from pipeline.camera import cameras_from_reconstruction
-    from pipeline.colmap_io import read_model
+    from pipeline.core.registry import get_method
 
     photos, wd = depth_run
     _, arts = run_pipeline(photos, wd, build_config(None, DEPTH + ("mesh.max_faces=20000",), {}), until="mesh", show_progress=False)
     arts = dict(arts)
-    ulr = load_proxy("mesh", arts)
-    cams = {c.name: c for c in cameras_from_reconstruction(read_model(arts["sfm"].file("sparse/0")))}
+    ulr = get_method("mesh").load_renderer(arts)
+    cams = read_sfm(arts["sfm"]).cameras_by_name
     cam = cams["view_005.png"]  # a training view: the ULR blend should return its own photo
     photo = cv2.cvtColor(cv2.imread(str(arts["sfm"].file("images/view_005.png"))), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
-    res = render(ulr, cam)
+    res = ulr.render(cam)
     hit = res.alpha > 0.5
     assert hit.mean() > 0.3
     err_ulr = np.abs(res.rgb[hit] - photo[hit]).mean()
     ulr.blend = "baked"
-    err_baked = np.abs(render(ulr, cam).rgb[hit] - photo[hit]).mean()
+    err_baked = np.abs(ulr.render(cam).rgb[hit] - photo[hit]).mean()
     assert err_ulr < 0.6 * err_baked, (err_ulr, err_baked)
 
 
@@ -84,9 +82,7 @@ def test_textured_glb_and_baked_texture_rendering(depth_run):
     import cv2
     import trimesh
 
-    from pipeline.camera import cameras_from_reconstruction
-    from pipeline.colmap_io import read_model
-    from pipeline.render import load_proxy, render
+    from pipeline.core.registry import get_method
 
     photos, wd = depth_run
     # On the TSDF surface: the Poisson fill (tested below) closes the objects' backs and
@@ -101,11 +97,11 @@ def test_textured_glb_and_baked_texture_rendering(depth_run):
     assert len(glb.faces) == info["textured_faces"]
     assert glb.visual.uv.shape == (len(glb.vertices), 2)
     assert glb.visual.material.baseColorTexture.size == (512, 512)
-    baked = load_proxy("mesh", arts)
+    baked = get_method("mesh").load_renderer(arts)
     assert baked.texture is not None
-    cams = {c.name: c for c in cameras_from_reconstruction(read_model(arts["sfm"].file("sparse/0")))}
+    cams = read_sfm(arts["sfm"]).cameras_by_name
     photo = cv2.cvtColor(cv2.imread(str(arts["sfm"].file("images/view_005.png"))), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
-    res = render(baked, cams["view_005.png"])
+    res = baked.render(cams["view_005.png"])
     hit = res.alpha > 0.5
     assert hit.mean() > 0.3
     err = np.abs(res.rgb[hit] - photo[hit]).mean()
@@ -120,11 +116,11 @@ def _plane_with_hole(hole_depth: float):
     """A 2 x 2 grid of the plane z = 2 facing two cameras at the origin side, with a
     0.6 x 0.6 hole in the middle, and depth maps of it: the hole has no depth where
     hole_depth is 0, else the depth maps see a surface at hole_depth through it."""
-    from pipeline.o3d import import_open3d
+    from pipeline.io.o3d import import_open3d
 
     o3d = import_open3d()
 
-    from pipeline.camera import Camera, intrinsics
+    from pipeline.geometry.camera import Camera, intrinsics
 
     n = 81
     xs = np.linspace(-1, 1, n)
@@ -153,7 +149,7 @@ def _plane_with_hole(hole_depth: float):
 
 
 def _depth_at_hole_centre(mesh) -> float:
-    from pipeline.o3d import import_open3d
+    from pipeline.io.o3d import import_open3d
 
     o3d = import_open3d()
 
@@ -164,7 +160,7 @@ def _depth_at_hole_centre(mesh) -> float:
 
 
 def test_poisson_fill_closes_a_hole_that_no_depth_map_saw_into():
-    from pipeline.stages.mesh import fill_holes
+    from pipeline.methods.mesh.stage import fill_holes
 
     mesh, cams, depths = _plane_with_hole(hole_depth=0.0)
     assert not np.isfinite(_depth_at_hole_centre(mesh)), "the input has a hole"
@@ -173,7 +169,7 @@ def test_poisson_fill_closes_a_hole_that_no_depth_map_saw_into():
 
 
 def test_poisson_fill_is_carved_where_the_depth_maps_see_through_the_hole():
-    from pipeline.stages.mesh import fill_holes
+    from pipeline.methods.mesh.stage import fill_holes
 
     mesh, cams, depths = _plane_with_hole(hole_depth=4.0)  # a real opening: a wall behind it
     filled = fill_holes(mesh, cams, depths, octree_depth=7, max_gap=0.5)
@@ -183,7 +179,7 @@ def test_poisson_fill_is_carved_where_the_depth_maps_see_through_the_hole():
 
 
 def test_poisson_fill_is_trimmed_to_the_largest_gap():
-    from pipeline.stages.mesh import fill_holes
+    from pipeline.methods.mesh.stage import fill_holes
 
     mesh, cams, depths = _plane_with_hole(hole_depth=0.0)
     filled = fill_holes(mesh, cams, depths, octree_depth=7, max_gap=0.1)  # the hole's centre is 0.3 from the rim
@@ -193,9 +189,9 @@ def test_poisson_fill_is_trimmed_to_the_largest_gap():
 
 
 def test_pixels_that_miss_the_mesh_show_the_photos_on_the_backdrop():
-    from pipeline.camera import Camera, intrinsics, look_at
+    from pipeline.geometry.camera import Camera, intrinsics, look_at
     from pipeline.render import BACKGROUND
-    from pipeline.render.mesh import MeshProxy
+    from pipeline.methods.mesh.render import MeshRenderer
 
     eye = np.array([0.0, 0.0, -5.0])
     R = look_at(eye, np.zeros(3), np.array([0.0, -1.0, 0.0]))
@@ -206,8 +202,8 @@ def test_pixels_that_miss_the_mesh_show_the_photos_on_the_backdrop():
     photo[:, :20] = (1.0, 0.0, 0.0)
     photo[:, 20:] = (0.0, 0.0, 1.0)
     grey = np.full((4, 3), 0.5)
-    on = MeshProxy(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=True).render(cam)
-    off = MeshProxy(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=False).render(cam)
+    on = MeshRenderer(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=True).render(cam)
+    off = MeshRenderer(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=False).render(cam)
     corner = (slice(0, 5), slice(0, 5))  # off the square, the top-left of the frame
     assert (off.alpha[corner] == 0).all() and np.allclose(off.rgb[corner], BACKGROUND)
     assert (on.alpha[corner] == 1).all() and np.allclose(on.rgb[corner], (1.0, 0.0, 0.0), atol=1e-3)
@@ -217,8 +213,9 @@ def test_pixels_that_miss_the_mesh_show_the_photos_on_the_backdrop():
 
 
 def test_a_photo_does_not_colour_backdrop_that_the_mesh_hides_from_it():
-    from pipeline.camera import Camera, intrinsics, look_at
-    from pipeline.render.mesh import MeshProxy, cast_rays
+    from pipeline.geometry.camera import Camera, intrinsics, look_at
+    from pipeline.geometry.raycast import cast_rays
+    from pipeline.methods.mesh.render import MeshRenderer
 
     def cam_at(eye):
         eye = np.asarray(eye, float)
@@ -228,11 +225,11 @@ def test_a_photo_does_not_colour_backdrop_that_the_mesh_hides_from_it():
     target, source = cam_at((0.0, 0.0, -5.0)), cam_at((2.0, 0.0, -4.6))
     square = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
     faces = np.array([[0, 1, 2], [0, 2, 3]])
-    proxy = MeshProxy(square, faces, np.full((4, 3), 0.5), "ulr", [(source, np.zeros((30, 40, 3), np.float32))],
+    proxy = MeshRenderer(square, faces, np.full((4, 3), 0.5), "ulr", [(source, np.zeros((30, 40, 3), np.float32))],
                       radius=1.0, background=True)
     hits_source = np.isfinite(cast_rays(proxy.scene, source)[0]).reshape(30, 40)
     photo = np.where(hits_source[..., None], (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)).astype(np.float32)
-    proxy = MeshProxy(square, faces, np.full((4, 3), 0.5), "ulr", [(source, photo)], radius=1.0, background=True)
+    proxy = MeshRenderer(square, faces, np.full((4, 3), 0.5), "ulr", [(source, photo)], radius=1.0, background=True)
     out = proxy.render(target)
     backdrop = ~np.isfinite(cast_rays(proxy.scene, target)[0]).reshape(30, 40) & (out.alpha > 0)
     assert backdrop.sum() > 100

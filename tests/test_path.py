@@ -5,14 +5,19 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.errors import InputError
-from pipeline.geometry import is_rotation, rotation_angle_deg
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.core.errors import InputError
+from pipeline.geometry.transforms import is_rotation, rotation_angle_deg
+from pipeline.stages.sfm import SceneFrame
 from pipeline.stages.path import PathParams, interp_path, load_keyframes, loop_path, order_views, file_path
 
 K = intrinsics(300, 300, 160, 120)
 UP = np.array([0, 0, 1.0])
-SCENE = {"center": [0, 0, 0.5], "up": [0, 0, 1.0], "radius": 4.0}
+def scene_frame(center, radius):
+    return SceneFrame(np.asarray(center, float), np.array([0, 0, 1.0]), radius, 0.0, np.eye(4))
+
+
+SCENE = scene_frame([0, 0, 0.5], 4.0)
 
 
 def arc_cameras(n=12, shuffle=False, jitter=0.0, seed=0):
@@ -84,7 +89,7 @@ def test_same_place_cameras_pan_or_refuse():
     assert np.all(np.isfinite(positions)) and np.allclose(positions, eye, atol=1e-9)
     _, dr = _steps(positions, rots)
     assert dr.sum() > 50  # it pans across the 60 degrees
-    scene = {"center": eye.tolist(), "up": [0, 0, 1.0], "radius": 1.0}
+    scene = scene_frame(eye, 1.0)
     with pytest.raises(InputError, match="orbit radius 0"):
         loop_path(cams, scene, 60, PathParams(kind="orbit"))
     same = [cams[0]] * 4

@@ -2,9 +2,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.render.planar import blend_weights, plane_homography
-from pipeline.stages.planar import PlanarParams, plane_for_view, ransac_plane
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.methods.planar.render import blend_weights, plane_homography
+from pipeline.methods.planar.stage import PlanarParams, plane_for_view, ransac_plane
 
 K = intrinsics(300, 300, 160, 120)
 UP = np.array([0, 0, 1.0])

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from conftest import shared_dataset
-from pipeline.cache import Cache
-from pipeline.camera import Camera, intrinsics
-from pipeline.cli import build_config, run_pipeline
-from pipeline.colmap_io import model_cameras
-from pipeline.eval_poses import load_gt_cameras, pose_errors
-from pipeline.geometry import rotation_angle_deg
+from pipeline.core.cache import Cache
+from pipeline.geometry.camera import Camera, intrinsics
+from pipeline.core.config import build_config
+from pipeline.core.run import run_pipeline
+from pipeline.io.colmap import model_cameras
+from pipeline.eval.poses import load_gt_cameras, pose_errors
+from pipeline.geometry.transforms import rotation_angle_deg
 
 
 def _sfm_dir(photos: Path, workdir: Path) -> Path:

@@ -10,10 +10,12 @@ import numpy as np
 from click.testing import CliRunner
 
 from conftest import ibr_cmd
-from pipeline.cache import Cache, WorkdirLock
-from pipeline.cli import build_config, cli, run_pipeline
-from pipeline.colmap_io import model_cameras
-from pipeline.eval_poses import load_gt_cameras, pose_errors
+from pipeline.core.cache import Cache, WorkdirLock
+from pipeline.cli import cli
+from pipeline.core.config import build_config
+from pipeline.core.run import run_pipeline
+from pipeline.io.colmap import model_cameras
+from pipeline.eval.poses import load_gt_cameras, pose_errors
 
 
 def _cfg(*sets):
@@ -110,7 +112,7 @@ def test_kill_during_sfm_leaves_no_trusted_artifact(small_run, tmp_path):
     # with mapping on one thread): on this 12-view capture poses differ by up to ~0.1 deg,
     # within its 0.4 deg error against the truth. The resumed run must be as good a
     # reconstruction as the uninterrupted one, and agree with it to that jitter.
-    from pipeline.geometry import rotation_angle_deg
+    from pipeline.geometry.transforms import rotation_angle_deg
 
     gt = load_gt_cameras(photos / "ground_truth_cameras.json")
     err_a, err_b = pose_errors(list(a.values()), gt), pose_errors(list(b.values()), gt)

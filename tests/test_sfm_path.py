@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from pipeline.camera import Camera, intrinsics, look_at
-from pipeline.stages.sfm import path_jumps
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.stages.sfm.stage import path_jumps
 
 K = intrinsics(500.0, 500.0, 320.0, 240.0)
 

@@ -5,9 +5,9 @@ the principal-point decision."""
 import numpy as np
 import pytest
 
-from pipeline.camera import Camera, cameras_from_reconstruction, intrinsics, look_at
-from pipeline.eval_poses import pose_errors
-from pipeline.sfm_refine import RefineOptions, refine
+from pipeline.geometry.camera import Camera, cameras_from_reconstruction, intrinsics, look_at
+from pipeline.eval.poses import pose_errors
+from pipeline.stages.sfm.refine import RefineOptions, refine
 
 W, H, F = 640, 480, 500.0
 

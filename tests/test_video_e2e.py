@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pipeline.cli import build_config, cli, run_pipeline
-from pipeline.stages.evaluate import score
-from pipeline.stages.video import Mp4Writer
+from pipeline.cli import cli
+from pipeline.core.config import build_config
+from pipeline.core.run import run_pipeline
+from pipeline.eval.metrics import score
+from pipeline.io.video import Mp4Writer
 
 FAST = ("path.duration=1.5", "path.fps=10")
 

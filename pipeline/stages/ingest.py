@@ -21,9 +21,10 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from ..cache import sha256_file
-from ..dag import Stage, StageContext
-from ..errors import InputError
+from ..core.cache import Artifact, sha256_file
+from ..core.errors import InputError
+from ..core.params import Params, param
+from ..core.stage import Stage, StageContext
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 HEIC_SUFFIXES = {".heic", ".heif"}
@@ -42,14 +43,8 @@ def _heic_available() -> bool:
 
 
 @dataclass(frozen=True)
-class IngestParams:
-    """max_size: longest side in pixels after downscaling (0 keeps the original size)."""
-
-    max_size: int = 0
-
-    def __post_init__(self):
-        if self.max_size < 0:
-            raise ValueError("max_size must be >= 0")
+class IngestParams(Params):
+    max_size: int = param(0, "longest side in pixels after downscaling; 0 keeps the original size", ge=0)
 
 
 @dataclass(frozen=True)
@@ -92,7 +87,7 @@ def _candidates(folder: Path) -> list[Path]:
     return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes), key=lambda p: p.name)
 
 
-def fingerprint(source_path: Path, params: IngestParams, proxy=None) -> dict:
+def fingerprint(source_path: Path, params: IngestParams, method=None) -> dict:
     """Content of the source that decides the output: names and sha256 of every file."""
     src = find_source(source_path)
     fp = {"images": [[p.name, sha256_file(p)] for p in _candidates(src.images)]}
@@ -161,21 +156,22 @@ def _unique_name(stem: str, used: set[str]) -> str:
     return name
 
 
-def run(ctx: StageContext) -> dict:
-    p: IngestParams = ctx.params
-    src = find_source(ctx.source)
-    heic = _heic_available()
-    candidates = _candidates(src.images)
-    if not heic:
+def _usable_candidates(ctx: StageContext, folder: Path) -> list[Path]:
+    """The photo files of `folder`, HEIC left out (with a warning) where it cannot be read."""
+    candidates = _candidates(folder)
+    if not _heic_available():
         skipped_heic = [c.name for c in candidates if c.suffix.lower() in HEIC_SUFFIXES]
         if skipped_heic:
             ctx.warn(f"skipping {len(skipped_heic)} HEIC file(s) (install pillow-heif to read them): {', '.join(skipped_heic)}")
         candidates = [c for c in candidates if c.suffix.lower() not in HEIC_SUFFIXES]
     if not candidates:
-        raise InputError(f"no photos in {src.images} (looked for {', '.join(sorted(IMAGE_SUFFIXES))})")
+        raise InputError(f"no photos in {folder} (looked for {', '.join(sorted(IMAGE_SUFFIXES))})")
+    return candidates
 
-    out_images = ctx.out / "images"
-    out_images.mkdir()
+
+def _ingest_photos(ctx: StageContext, src: Source, candidates: list[Path], out_images: Path) -> tuple[list, list, list]:
+    """Decode, downscale and write each photo once. Returns (entries, duplicates, unreadable)."""
+    p: IngestParams = ctx.params
     seen: dict[str, str] = {}
     # the plan hashed every photo for the key already; hash again only what it did not see
     planned = dict(ctx.fingerprint["images"]) if ctx.fingerprint else {}
@@ -210,10 +206,38 @@ def run(ctx: StageContext) -> dict:
                 "source_height": int(h0),
             }
         )
+    return entries, duplicates, unreadable
+
+
+def _copy_extras(src: Source, out: Path, manifest: dict) -> None:
+    """The imported COLMAP model, the true cameras and the novel views, where present."""
+    if src.colmap_model is not None:
+        dst = out / "colmap_model"
+        dst.mkdir()
+        for f in sorted(src.colmap_model.iterdir()):
+            if f.name in MODEL_FILES:
+                shutil.copyfile(f, dst / f.name)
+    if src.gt_cameras is not None:
+        shutil.copyfile(src.gt_cameras, out / "ground_truth_cameras.json")
+        manifest["ground_truth_cameras"] = "ground_truth_cameras.json"
+    if src.novel is not None:
+        nov = out / "novel"
+        (nov / "images").mkdir(parents=True)
+        for f in _candidates(src.novel / "images"):
+            _write_png(nov / "images" / f"{f.stem}.png", decode_rgb8(f))
+        shutil.copyfile(src.novel / "ground_truth_cameras.json", nov / "ground_truth_cameras.json")
+        manifest["novel"] = "novel"
+
+
+def run(ctx: StageContext) -> dict:
+    src = find_source(ctx.source)
+    candidates = _usable_candidates(ctx, src.images)
+    out_images = ctx.out / "images"
+    out_images.mkdir()
+    entries, duplicates, unreadable = _ingest_photos(ctx, src, candidates, out_images)
     if len(entries) < MIN_IMAGES:
         detail = f"; {len(unreadable)} unreadable" if unreadable else ""
         raise InputError(f"only {len(entries)} usable photo(s) in {src.images}{detail}; at least {MIN_IMAGES} are needed")
-
     manifest = {
         "source_kind": "colmap" if src.colmap_model is not None else "photos",
         "images": entries,
@@ -221,22 +245,7 @@ def run(ctx: StageContext) -> dict:
         "unreadable": unreadable,
         "sizes": sorted({(e["width"], e["height"]) for e in entries}),
     }
-    if src.colmap_model is not None:
-        dst = ctx.out / "colmap_model"
-        dst.mkdir()
-        for f in sorted(src.colmap_model.iterdir()):
-            if f.name in MODEL_FILES:
-                shutil.copyfile(f, dst / f.name)
-    if src.gt_cameras is not None:
-        shutil.copyfile(src.gt_cameras, ctx.out / "ground_truth_cameras.json")
-        manifest["ground_truth_cameras"] = "ground_truth_cameras.json"
-    if src.novel is not None:
-        nov = ctx.out / "novel"
-        (nov / "images").mkdir(parents=True)
-        for f in _candidates(src.novel / "images"):
-            _write_png(nov / "images" / f"{f.stem}.png", decode_rgb8(f))
-        shutil.copyfile(src.novel / "ground_truth_cameras.json", nov / "ground_truth_cameras.json")
-        manifest["novel"] = "novel"
+    _copy_extras(src, ctx.out, manifest)
     (ctx.out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     ctx.info(f"{len(entries)} photos" + (f", {len(duplicates)} duplicate(s)" if duplicates else "") + (f", {len(unreadable)} unreadable" if unreadable else ""))
     return {"num_images": len(entries), "source_kind": manifest["source_kind"]}
@@ -253,5 +262,72 @@ STAGE = Stage(
 )
 
 
-def read_manifest(artifact) -> dict:
-    return json.loads(artifact.file("manifest.json").read_text())
+@dataclass(frozen=True)
+class Photo:
+    """One ingested photo: `name` in the artifact's images/, `source` its file name in the
+    photo folder, sizes in pixels (after downscaling, and of the original)."""
+
+    name: str
+    source: str
+    sha256: str
+    width: int
+    height: int
+    source_width: int
+    source_height: int
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The typed contents of an ingest artifact. source_kind: "photos" or "colmap" (a
+    COLMAP project whose model sfm imports). duplicates, unreadable: [file, reason or twin]."""
+
+    artifact: Artifact
+    source_kind: str
+    photos: list[Photo]
+    duplicates: list
+    unreadable: list
+    sizes: list[tuple[int, int]]
+    has_ground_truth: bool
+    has_novel: bool
+
+    def image_path(self, name: str) -> Path:
+        return self.artifact.file(f"images/{name}")
+
+    @property
+    def images_dir(self) -> Path:
+        return self.artifact.file("images")
+
+    @property
+    def colmap_model(self) -> Path | None:
+        """The imported COLMAP model folder, for source_kind "colmap"."""
+        return self.artifact.file("colmap_model") if self.source_kind == "colmap" else None
+
+    @property
+    def ground_truth_cameras(self) -> Path | None:
+        """The capture's true cameras JSON (sample captures, benchmarks), if it had one."""
+        return self.artifact.file("ground_truth_cameras.json") if self.has_ground_truth else None
+
+    def novel_views(self) -> list[tuple[str, Path]]:
+        """(name in the true-cameras JSON, image path) of the capture's novel test views."""
+        if not self.has_novel:
+            return []
+        names = json.loads(self.artifact.file("novel/ground_truth_cameras.json").read_text())
+        return [(n, self.artifact.file(f"novel/images/{n.rsplit('.', 1)[0]}.png")) for n in names]
+
+    @property
+    def novel_cameras(self) -> Path | None:
+        return self.artifact.file("novel/ground_truth_cameras.json") if self.has_novel else None
+
+
+def read_manifest(artifact: Artifact) -> Manifest:
+    doc = json.loads(artifact.file("manifest.json").read_text())
+    return Manifest(
+        artifact=artifact,
+        source_kind=doc["source_kind"],
+        photos=[Photo(**e) for e in doc["images"]],
+        duplicates=doc["duplicates"],
+        unreadable=doc["unreadable"],
+        sizes=[tuple(s) for s in doc["sizes"]],
+        has_ground_truth="ground_truth_cameras" in doc,
+        has_novel="novel" in doc,
+    )

@@ -24,53 +24,41 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from ..camera import Camera, OPENGL_FROM_OPENCV, cameras_from_reconstruction, intrinsics, look_at
-from ..cache import sha256_file
-from ..colmap_io import read_model
-from ..dag import Stage, StageContext
-from ..errors import InputError
-from ..geometry import is_rotation
+from ..core.cache import Artifact, sha256_file
+from ..core.errors import InputError
+from ..core.params import ParamError, Params, param
+from ..core.stage import Stage, StageContext
+from ..geometry.camera import OPENGL_FROM_OPENCV, Camera, intrinsics, look_at
+from ..geometry.transforms import is_rotation
+from .sfm import SceneFrame, read_sfm
 
-KINDS = ("interp", "orbit", "ellipse", "spiral", "file")
+PathKind = Literal["interp", "orbit", "ellipse", "spiral", "file"]
 
 
 @dataclass(frozen=True)
-class PathParams:
-    """kind: see the module docstring. duration: seconds. fps: frames per second.
-    width, height: output pixels (0: from the photos, longest side capped at max_size;
-    height 0 keeps the aspect); both are rounded down to even numbers for H.264.
-    keyframes: interp keyframes. smoothing: interp window (views) for positions/rotations.
-    ease: share of the duration spent accelerating (and again decelerating).
-    file: keyframe JSON for kind = file. turns: orbits/spirals per video.
-    """
+class PathParams(Params):
+    kind: PathKind = param("interp", "interp: a spline through the views; orbit, ellipse, spiral: around the scene centre; file: a keyframe JSON")
+    duration: float = param(8.0, "seconds of video", gt=0)
+    fps: float = param(30.0, "frames per second", gt=0)
+    width: int = param(0, "output pixels; 0: from the photos, longest side capped at max_size (rounded down to even)", ge=0)
+    height: int = param(0, "output pixels; 0 keeps the photos' aspect ratio", ge=0)
+    max_size: int = param(960, "longest output side when width is 0", ge=0)
+    keyframes: int = param(12, "interp: keyframes of the spline through the views", ge=2)
+    smoothing: int = param(3, "interp: moving-average window (views) over positions and rotations", ge=1)
+    ease: float = param(0.15, "share of the duration spent accelerating, and again decelerating", ge=0, lt=0.5)
+    turns: float = param(1.0, "orbits / spirals per video", gt=0)
+    file: str = param("", "keyframe JSON for kind = file (ours or nerfstudio's camera path)")
 
-    kind: str = "interp"
-    duration: float = 8.0
-    fps: float = 30.0
-    width: int = 0
-    height: int = 0
-    max_size: int = 960
-    keyframes: int = 12
-    smoothing: int = 3
-    ease: float = 0.15
-    turns: float = 1.0
-    file: str = ""
-
-    def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"path.kind = {self.kind!r}: expected one of {', '.join(KINDS)}")
-        if self.duration <= 0 or self.fps <= 0:
-            raise ValueError("path.duration and path.fps must be positive")
+    def check(self) -> None:
         if self.kind == "file" and not self.file:
-            raise ValueError("path.kind = 'file' needs path.file = 'keyframes.json'")
-        if not 0 <= self.ease < 0.5:
-            raise ValueError("path.ease must be in [0, 0.5)")
+            raise ParamError("file", self.file, "path.kind = 'file' needs path.file = 'keyframes.json'")
 
 
-def fingerprint(source, params: PathParams, proxy=None):
+def fingerprint(source, params: PathParams, method=None):
     """The keyframe file's content decides the path."""
     if params.kind != "file":
         return None
@@ -174,8 +162,8 @@ def interp_path(cams: list[Camera], frames: int, p: PathParams, keep_order: bool
     return positions, np.transpose(R_c2w, (0, 2, 1))
 
 
-def _frame_basis(scene: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    up = np.asarray(scene["up"], float)
+def _frame_basis(scene: SceneFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    up = np.asarray(scene.up, float)
     a = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
     e1 = np.cross(up, a)
     e1 /= np.linalg.norm(e1)
@@ -183,15 +171,15 @@ def _frame_basis(scene: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return up, e1, e2
 
 
-def loop_path(cams: list[Camera], scene: dict, frames: int, p: PathParams) -> tuple[np.ndarray, np.ndarray]:
+def loop_path(cams: list[Camera], scene: SceneFrame, frames: int, p: PathParams) -> tuple[np.ndarray, np.ndarray]:
     """orbit / ellipse / spiral around the scene centre, looking at it."""
-    center = np.asarray(scene["center"], float)
+    center = np.asarray(scene.center, float)
     up, e1, e2 = _frame_basis(scene)
     rel = np.array([c.center for c in cams]) - center
     height = float(np.mean(rel @ up))
     flat = np.stack([rel @ e1, rel @ e2], axis=1)
     radius = float(np.median(np.linalg.norm(flat, axis=1)))
-    if radius < 1e-6 * max(scene.get("radius", 1.0), 1e-9):
+    if radius < 1e-6 * max(scene.radius, 1e-9):
         raise InputError(
             f"path.kind = {p.kind!r}: the cameras sit on the scene's vertical axis (orbit radius 0); "
             "use path.kind = 'interp' or a keyframe file"
@@ -292,9 +280,8 @@ def output_size(cams: list[Camera], p: PathParams) -> tuple[int, int, float]:
 
 def run(ctx: StageContext) -> dict:
     p: PathParams = ctx.params
-    sfm = ctx.inputs["sfm"]
-    cams = cameras_from_reconstruction(read_model(sfm.file("sparse/0")))
-    scene = json.loads(sfm.file("scene.json").read_text())
+    sfm = read_sfm(ctx.inputs["sfm"])
+    cams, scene = sfm.cameras, sfm.frame
     frames = max(2, int(round(p.duration * p.fps)))
     w, h, s = output_size(cams, p)
     fy = float(np.median([c.K[1, 1] for c in cams])) * h / np.median([c.height for c in cams])
@@ -317,7 +304,7 @@ def run(ctx: StageContext) -> dict:
     return doc
 
 
-def load_path(artifact) -> tuple[list[Camera], dict]:
+def load_path(artifact: Artifact) -> tuple[list[Camera], dict]:
     """The path's cameras in frame order and its path.json."""
     doc = json.loads(artifact.file("path.json").read_text())
     data = np.load(artifact.file("path.npz"))

@@ -11,16 +11,19 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-from ..dag import Stage, StageContext
+from ..core.cache import Artifact
+from ..core.params import ParamError, Params, param
+from ..core.stage import Stage, StageContext
+from .sfm import read_sfm
 
 
 @dataclass(frozen=True)
-class SplitParams:
-    holdout_every: int = 8
+class SplitParams(Params):
+    holdout_every: int = param(8, "every n-th registered view (sorted names) is held out for scoring; 0 = none", ge=0)
 
-    def __post_init__(self):
-        if self.holdout_every < 0 or self.holdout_every == 1:
-            raise ValueError("split.holdout_every must be 0 (none) or >= 2")
+    def check(self) -> None:
+        if self.holdout_every == 1:
+            raise ParamError("holdout_every", 1, "expected 0 (none) or >= 2")
 
 
 def split_names(names: list[str], every: int) -> tuple[list[str], list[str]]:
@@ -33,26 +36,22 @@ def split_names(names: list[str], every: int) -> tuple[list[str], list[str]]:
 
 
 def run(ctx: StageContext) -> dict:
-    report = json.loads(ctx.inputs["sfm"].file("report.json").read_text())
-    train, test = split_names(report["registered"], ctx.params.holdout_every)
+    train, test = split_names(read_sfm(ctx.inputs["sfm"]).registered, ctx.params.holdout_every)
     (ctx.out / "split.json").write_text(json.dumps({"train": train, "test": test}, indent=1))
     return {"train": len(train), "test": len(test)}
 
 
-def read_split(artifact) -> dict:
-    return json.loads(artifact.file("split.json").read_text())
+@dataclass(frozen=True)
+class Split:
+    """Registered image names that build the proxy (train) and that are held out (test)."""
+
+    train: list[str]
+    test: list[str]
 
 
-def training_views(sfm_artifact, split_artifact) -> list:
-    """[(Camera, (H, W, 3) float32 RGB in [0, 1])] of the training views: the undistorted
-    model's cameras and photos, sorted by name."""
-    from ..camera import cameras_from_reconstruction
-    from ..colmap_io import read_model
-    from ..imaging import read_rgb_float
-
-    train = set(read_split(split_artifact)["train"])
-    cams = cameras_from_reconstruction(read_model(sfm_artifact.file("sparse/0")))
-    return [(c, read_rgb_float(sfm_artifact.file("images/" + c.name))) for c in cams if c.name in train]
+def read_split(artifact: Artifact) -> Split:
+    doc = json.loads(artifact.file("split.json").read_text())
+    return Split(list(doc["train"]), list(doc["test"]))
 
 
 STAGE = Stage(

@@ -1,0 +1,263 @@
+"""The plan of a run and its execution against the cache.
+
+`plan` resolves the stages a run's targets need (expanding PROXY and RENDERER with the
+run's method), validates every stage's parameters and computes every key, all before
+anything runs. `execute` then takes each planned stage from the cache when its artifact
+is published and intact, and runs it otherwise.
+
+A key is the sha256 of the stage's name, version, parameters, its inputs' keys and its
+fingerprint (pipeline.core.cache.stage_key): it changes exactly when one of them does.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .cache import Artifact, Cache, folder_size, stage_key
+from .errors import IbrError, InputError, StageFailed
+from .params import build_params, params_dict
+from .progress import StageProgress
+from .stage import PROXY, RENDERER, Method, Stage, StageContext
+
+
+@dataclass
+class PlannedStage:
+    """A stage with its parameters and key, ready to run or to take from the cache.
+    input_keys: stage name -> key of each input."""
+
+    stage: Stage
+    params: object
+    key: str
+    input_keys: dict[str, str]
+    fingerprint: object = None
+
+
+@dataclass
+class StageRecord:
+    """What happened to one planned stage in a run."""
+
+    stage: str
+    key: str
+    computed: bool
+    seconds: float
+    size: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
+def inputs_of(stage: Stage, method: Method | None) -> list[str]:
+    """The real stage names `stage` needs, PROXY and RENDERER expanded with `method`."""
+    out: list[str] = []
+    for dep in stage.needs:
+        if dep in (PROXY, RENDERER):
+            if method is None:
+                raise InputError(f"stage {stage.name} needs a method's proxy: pass --method")
+            names = [method.proxy.name] if dep == PROXY else list(method.renderer_stages)
+        else:
+            names = [dep]
+        out.extend(n for n in names if n not in out)
+    return out
+
+
+def resolve_order(stages: dict[str, Stage], targets: list[str], method: Method | None) -> list[str]:
+    """Stage names needed for `targets` (stage names or PROXY), in dependency order."""
+    order: list[str] = []
+    visiting: set[str] = set()
+
+    def visit(name: str) -> None:
+        if name == PROXY:
+            if method is None:
+                raise InputError("this run needs a proxy: pass --method")
+            name = method.proxy.name
+        if name in order:
+            return
+        if name not in stages:
+            raise InputError(f"stage {name!r} is not part of this version of ibr; stages: {', '.join(stages)}")
+        if name in visiting:
+            raise RuntimeError(f"stage dependency cycle through {name}")
+        visiting.add(name)
+        for dep in inputs_of(stages[name], method):
+            visit(dep)
+        visiting.discard(name)
+        order.append(name)
+
+    for t in targets:
+        visit(t)
+    return order
+
+
+def validate_config(stages: dict[str, Stage], config: dict) -> dict[str, object]:
+    """Every stage section of `config` built into its parameter dataclass (validated).
+    Unknown sections are input errors; `[run]` is the run's own (pipeline.core.run)."""
+    out = {}
+    for name, section in config.items():
+        if name == "run":
+            continue
+        if name not in stages:
+            raise InputError(f"configuration names unknown stage {name!r}; stages: {', '.join(stages)}")
+        out[name] = build_params(name, stages[name].params, section)
+    return out
+
+
+def plan(
+    stages: dict[str, Stage],
+    targets: list[str],
+    config: dict,
+    source: Path | None,
+    method: Method | None = None,
+) -> list[PlannedStage]:
+    """Parameters and keys of every stage the targets need. Computes no stage; every
+    parameter is validated before any fingerprint (which may hash the photos) is taken."""
+    order = resolve_order(stages, targets, method)
+    built = validate_config(stages, config)
+    params = {name: built[name] if name in built else build_params(name, stages[name].params, {}) for name in order}
+    planned: dict[str, PlannedStage] = {}
+    for name in order:
+        st = stages[name]
+        input_keys = {dep: planned[dep].key for dep in inputs_of(st, method)}
+        fp = st.fingerprint(source, params[name], method) if st.fingerprint else None
+        key = stage_key(name, st.version, params_dict(params[name]), input_keys, fp)
+        planned[name] = PlannedStage(st, params[name], key, input_keys, fp)
+    return list(planned.values())
+
+
+def library_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for mod in ("numpy", "pycolmap", "torch", "open3d", "cv2"):
+        try:
+            m = __import__(mod)
+            out[mod] = getattr(m, "__version__", "?")
+        except Exception:  # noqa: BLE001 - versions are informative only
+            pass
+    return out
+
+
+def execute(
+    steps: list[PlannedStage],
+    cache: Cache,
+    source: Path | None,
+    method: Method | None = None,
+    show_progress: bool = True,
+) -> tuple[list[StageRecord], dict[str, Artifact]]:
+    """Run each planned stage unless its artifact is cached and intact. Hold the lock."""
+    records: list[StageRecord] = []
+    artifacts: dict[str, Artifact] = {}
+    for step in steps:
+        name = step.stage.name
+        t0 = time.perf_counter()
+        art, reason = cache.lookup(name, step.key)
+        if art is not None:
+            rec = StageRecord(name, step.key, False, time.perf_counter() - t0, 0, art.meta.get("warnings", []))
+        else:
+            if reason not in ("", "not computed"):
+                StageProgress(name).warn(f"cached artifact {step.key[:12]} is damaged ({reason}); recomputing")
+            art, rec = run_stage(step, cache, artifacts, source=source, method=method, show_progress=show_progress)
+        artifacts[name] = art
+        records.append(rec)
+    return records, artifacts
+
+
+def run_stage(
+    step: PlannedStage,
+    cache: Cache,
+    artifacts: dict[str, Artifact],
+    *,
+    source: Path | None,
+    method: Method | None,
+    show_progress: bool,
+) -> tuple[Artifact, StageRecord]:
+    """Run one stage into a temporary folder and publish it under its key."""
+    name = step.stage.name
+    progress = StageProgress(name, enabled=show_progress)
+    tmp = cache.begin(name)
+    ctx = StageContext(
+        stage=name,
+        params=step.params,
+        inputs={dep: artifacts[dep] for dep in step.input_keys},
+        out=tmp,
+        progress=progress,
+        source=source,
+        method=method,
+        fingerprint=step.fingerprint,
+        scratch=cache.resume_dir(name, step.key),
+    )
+    t0 = time.perf_counter()
+    try:
+        data = step.stage.run(ctx) or {}
+    except BaseException as e:
+        progress.close()
+        cache.discard(tmp)
+        if isinstance(e, (KeyboardInterrupt, SystemExit)):
+            raise
+        if not isinstance(e, IbrError):
+            e.ibr_traceback = traceback.format_exc()  # type: ignore[attr-defined]
+        raise StageFailed(name, e) from e
+    progress.close()
+    seconds = time.perf_counter() - t0
+    fp = step.fingerprint
+    meta = {
+        "version": step.stage.version,
+        "params": params_dict(step.params),
+        "inputs": step.input_keys,
+        "source": fp if fp is None or len(json.dumps(fp)) < 100_000 else "(large)",
+        "seconds": round(seconds, 3),
+        "warnings": progress.warnings,
+        "libraries": library_versions(),
+        "data": data,
+    }
+    art = cache.publish(name, step.key, tmp, meta)
+    shutil.rmtree(ctx.scratch, ignore_errors=True)
+    return art, StageRecord(name, step.key, True, seconds, folder_size(art.path), progress.warnings)
+
+
+def export_outputs(steps: list[PlannedStage], artifacts: dict[str, Artifact], out_dir: Path) -> list[Path]:
+    """Copy each stage's declared exports into <workdir>/out/. Returns the paths written."""
+    written = []
+    for step in steps:
+        for rel, dest in step.stage.exports:
+            src = artifacts[step.stage.name].file(rel)
+            if not src.exists():
+                continue
+            target = out_dir / dest
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                if src.is_dir():
+                    if target.exists():
+                        shutil.rmtree(target)
+                    shutil.copytree(src, target)
+                else:
+                    tmp = target.with_name(target.name + ".part")
+                    shutil.copyfile(src, tmp)
+                    tmp.replace(target)
+            except OSError as e:
+                raise InputError(f"cannot write {target}: {e.strerror or e}; the cache is intact") from None
+            written.append(target)
+    return written
+
+
+def write_run_json(out_dir: Path, config: dict, records: list[StageRecord]) -> Path:
+    """<workdir>/out/run.json: the effective configuration and every stage key used."""
+    doc = {
+        "config": config,
+        "stages": [
+            {"stage": r.stage, "key": r.key, "computed": r.computed, "seconds": round(r.seconds, 3)} for r in records
+        ],
+    }
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / "run.json"
+        tmp = path.with_name("run.json.part")
+        tmp.write_text(json.dumps(doc, indent=2))
+        tmp.replace(path)
+    except OSError as e:
+        raise InputError(f"cannot write {out_dir / 'run.json'}: {e.strerror or e}; the cache is intact") from None
+    return path
+
+
+def effective_config(steps: list[PlannedStage], method: Method | None) -> dict:
+    return {"method": method.name if method else None, "params": {s.stage.name: params_dict(s.params) for s in steps}}

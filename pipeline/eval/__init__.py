@@ -1,0 +1,1 @@
+"""Scoring against ground truth: view quality (PSNR, SSIM), poses, depth maps."""

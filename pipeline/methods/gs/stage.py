@@ -1,0 +1,169 @@
+"""gaussians: 3D Gaussian Splatting (Kerbl et al. 2023) trained on the training views.
+
+Initialised from the SfM points, trained with train.py (CPU kernels, or gsplat
+where CUDA is present), written as the standard Inria `point_cloud.ply` (exported to
+`out/gaussians.ply`) with `gaussians.json` (count, SH degree, training statistics).
+
+Checkpoints: every CHECKPOINT_SECONDS of training the full trainer state (parameters,
+Adam moments, densification statistics, random state) is saved as `.npz` in the stage's
+resume folder (`<workdir>/cache/gaussians/.resume-<key>/`); a run of the same key that
+finds one resumes from it. The folder is deleted when the artifact is published.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from ...core.errors import InputError
+from ...core.params import param
+from ...core.stage import Stage, StageContext
+from ...render import BACKGROUND
+from ...stages.sfm import read_sfm
+from ...stages.split import read_split
+from .config import TrainConfig
+
+CHECKPOINT_SECONDS = float(os.environ.get("IBR_CHECKPOINT_SECONDS", "30"))
+CHECKPOINT = "checkpoint.npz"
+
+
+@dataclass(frozen=True)
+class GaussiansParams(TrainConfig):
+    """The training schedule (pipeline.methods.gs.config.TrainConfig) and the training
+    images' size."""
+
+    resolution: float = param(1.0, "training image size as a fraction of the undistorted photos", gt=0, le=1)
+    max_size: int = param(1600, "and at most this many pixels on the longest side, as the Inria code (0 = no limit)", ge=0)
+
+
+def train_config(p: GaussiansParams) -> TrainConfig:
+    names = {f.name for f in fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in asdict(p).items() if k in names})
+
+
+def training_scale(width: int, height: int, resolution: float, max_size: int) -> float:
+    """Scale factor of the training images: `resolution`, lowered so that the longest
+    side is at most `max_size` (0 = no limit)."""
+    s = resolution
+    if max_size > 0:
+        s = min(s, max_size / max(width, height))
+    return s
+
+
+def training_images(sfm_artifact, split_artifact, resolution: float, max_size: int = 0):
+    """The training views' cameras and (H, W, 3) float32 photos, downscaled by
+    `training_scale`."""
+    import cv2
+
+    cams, images = [], []
+    for cam, img in read_sfm(sfm_artifact).views(read_split(split_artifact).train):
+        scale = training_scale(cam.width, cam.height, resolution, max_size)
+        if scale < 1:
+            w, h = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+            cam = cam.scaled(w, h)
+        cams.append(cam)
+        images.append(img)
+    return cams, images
+
+
+def save_checkpoint(path: Path, state: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".part.npz")
+    np.savez(tmp, **state)
+    os.replace(tmp, path)
+
+
+def _resume(ctx: StageContext, new_trainer):
+    """A trainer, resumed from the stage's checkpoint where there is a readable one.
+    Returns (trainer, the iteration it resumed from)."""
+    trainer = new_trainer()
+    ckpt = ctx.scratch / CHECKPOINT if ctx.scratch else None
+    if ckpt is None or not ckpt.is_file():
+        return trainer, 0
+    try:
+        with np.load(ckpt) as z:
+            trainer.load_state({k: z[k] for k in z.files})
+    except (OSError, ValueError, KeyError) as e:
+        ctx.warn(f"ignoring an unreadable checkpoint ({e}); training from the start")
+        return new_trainer(), 0
+    ctx.info(f"resumed training from the checkpoint at iteration {trainer.step}")
+    return trainer, trainer.step
+
+
+def _train(ctx: StageContext, trainer, backend: str) -> list[float]:
+    """Train to the last iteration, checkpointing every CHECKPOINT_SECONDS; the losses."""
+    p: GaussiansParams = ctx.params
+    ckpt = ctx.scratch / CHECKPOINT if ctx.scratch else None
+    task = ctx.progress.task(f"training ({backend})", p.iterations)
+    task.advance(trainer.step)
+    last_ckpt = time.perf_counter()
+    losses = []
+    while trainer.step < p.iterations:
+        losses.append(trainer.train_step())
+        task.advance(1, f"training ({backend}) {trainer.count:,} Gaussians, loss {np.mean(losses[-50:]):.4f}")
+        if ckpt is not None and time.perf_counter() - last_ckpt > CHECKPOINT_SECONDS and trainer.step < p.iterations:
+            save_checkpoint(ckpt, trainer.state())
+            last_ckpt = time.perf_counter()
+    task.done()
+    return losses
+
+
+def run(ctx: StageContext) -> dict:
+    from .model import init_from_points, write_ply
+    from .rasterize import resolve_backend
+    from .train import Trainer
+
+    p: GaussiansParams = ctx.params
+    sfm = read_sfm(ctx.inputs["sfm"])
+    xyz, rgb, _ = sfm.points
+    if len(xyz) < 4:
+        raise InputError(f"gaussians: the SfM model has {len(xyz)} points; at least 4 are needed to initialise Gaussians")
+    cams, images = training_images(ctx.inputs["sfm"], ctx.inputs["split"], p.resolution, p.max_size)
+    if not cams:
+        raise InputError("gaussians: no training views (every view is held out)")
+    extent = 1.1 * sfm.radius  # Inria: 1.1 x the cameras' distance from their centre
+    try:
+        backend = resolve_backend(p.backend)
+    except RuntimeError as e:
+        raise InputError(f"gaussians.backend={p.backend}: {e}; use backend=cpu or auto") from None
+
+    trainer, resumed_from = _resume(
+        ctx, lambda: Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, BACKGROUND)
+    )
+    t0 = time.perf_counter()
+    losses = _train(ctx, trainer, backend)
+    seconds = time.perf_counter() - t0
+    write_ply(ctx.out / "point_cloud.ply", trainer.gaussians())
+    steps = max(1, trainer.step - resumed_from)
+    report = {
+        "count": trainer.count,
+        "sh_degree": p.sh_degree,
+        "iterations": p.iterations,
+        "resumed_from": resumed_from,
+        "backend": backend,
+        "train_seconds": round(seconds, 2),
+        "seconds_per_iteration": round(seconds / steps, 4),
+        "timings_s": {k: round(v, 2) for k, v in trainer.timings.items()},
+        "final_loss": float(np.mean(losses[-50:])) if losses else None,
+        "training_views": len(cams),
+        "training_size": [cams[0].width, cams[0].height],
+    }
+    (ctx.out / "gaussians.json").write_text(json.dumps(report, indent=1))
+    ctx.info(f"{trainer.count:,} Gaussians after {p.iterations} iterations, {seconds:.0f} s ({report['seconds_per_iteration']:.3f} s/iteration)")
+    return {"count": trainer.count, "train_seconds": report["train_seconds"], "resumed_from": resumed_from}
+
+
+STAGE = Stage(
+    name="gaussians",
+    version="1",
+    params=GaussiansParams,
+    needs=("sfm", "split"),
+    run=run,
+    summary="train 3D Gaussians on the training views (CPU kernels or gsplat); Inria .ply",
+    exports=(("point_cloud.ply", "gaussians.ply"),),
+)

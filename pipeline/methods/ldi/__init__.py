@@ -1,0 +1,28 @@
+"""ldi: layered depth images (Shade et al. 1998) in a few reference cameras, built from the
+filtered depth maps (stage.py, layers.py, depth_fill.py) and rendered by z-buffered
+forward splatting of the nearest references (render.py)."""
+
+from __future__ import annotations
+
+from ...core.stage import Method
+from .stage import STAGE
+
+
+def load(artifacts):
+    from ...stages.sfm import read_sfm
+    from .render import LayeredDepthImage, LdiRenderer
+    from .stage import read_ldis
+
+    params, refs = read_ldis(artifacts["ldi"])
+    ldis = [LayeredDepthImage(r.camera, r.offsets, r.depth, r.color, params.layers, r.support) for r in refs]
+    return LdiRenderer(ldis, read_sfm(artifacts["sfm"]).radius)
+
+
+METHOD = Method(
+    name="ldi",
+    proxy=STAGE,
+    load=load,
+    renderer_version="2",
+    render_inputs=("sfm",),
+    help="layered depth images: depth maps warped into a few references, surfaces behind the front kept as layers",
+)

@@ -1,0 +1,192 @@
+"""Rendering layered depth images by forward splatting (Shade et al. 1998).
+
+For a novel camera, the one or two reference LDIs nearest it (pipeline.render.view_costs)
+are warped: every layer sample is unprojected from its reference pixel and projected into
+the novel camera, then splatted as a square whose side is the sample's footprint (the
+reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
+z-buffer, so the nearest surface wins and no cracks open. The references are blended by
+proximity where they see the same surface (depths within DEPTH_AGREE); where they
+disagree an observed surface wins over one the ldi stage inferred (support 0, filled where
+no depth sample landed), and otherwise the nearer one. While more than 1 % of the frame
+is still empty, the next references in order fill what they can of it (only that). Small
+holes left over are filled from the farthest (background) valid neighbour, repeatedly,
+never from the foreground; what stays empty gets the background colour and alpha 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from ...geometry.camera import Camera
+from ...render import BACKGROUND, RenderResult, view_costs
+
+DEPTH_AGREE = 0.03  # relative depth within which two references show the same surface
+FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
+FALLBACK_MIN_EMPTY = 0.01  # farther references are warped while this share of the frame is empty
+
+
+@njit(cache=True)
+def splat(u, v, z, size, color, width, height):
+    """Z-buffered square splats. u, v (N,) pixel coordinates, z (N,) depth, size (N,)
+    side in pixels, color (N, 3). Returns depth (H, W) (inf = empty), rgb (H, W, 3), and
+    the index of the sample shown (H, W) int32 (-1 = empty)."""
+    zbuf = np.full((height, width), np.inf, np.float32)
+    rgb = np.zeros((height, width, 3), np.float32)
+    shown = np.full((height, width), -1, np.int32)
+    for k in range(u.shape[0]):
+        if not z[k] > 0:
+            continue
+        h = 0.5 * size[k]
+        x0 = max(0, int(np.floor(u[k] - h)))
+        x1 = min(width, int(np.floor(u[k] + h)) + 1)
+        y0 = max(0, int(np.floor(v[k] - h)))
+        y1 = min(height, int(np.floor(v[k] + h)) + 1)
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                if z[k] < zbuf[y, x]:
+                    zbuf[y, x] = z[k]
+                    rgb[y, x, 0] = color[k, 0]
+                    rgb[y, x, 1] = color[k, 1]
+                    rgb[y, x, 2] = color[k, 2]
+                    shown[y, x] = k
+    return zbuf, rgb, shown
+
+
+@njit(cache=True, parallel=True)
+def project_footprints(points, ref_depth, R, t, K, f_ratio):
+    """Camera.project plus each sample's splat side, fused: points (N, 3) world, ref_depth
+    (N,) z in the reference, R (3, 3), t (3,), K (3, 3) of the target, f_ratio its focal
+    length over the reference's. Returns u, v, z, size (N,) float32; size 0 behind the
+    camera, else the reference pixel's footprint, between 1 and 16 px, times 1.05."""
+    n = points.shape[0]
+    u = np.empty(n, np.float32)
+    v = np.empty(n, np.float32)
+    z = np.empty(n, np.float32)
+    size = np.zeros(n, np.float32)
+    for k in prange(n):
+        x = R[0, 0] * points[k, 0] + R[0, 1] * points[k, 1] + R[0, 2] * points[k, 2] + t[0]
+        y = R[1, 0] * points[k, 0] + R[1, 1] * points[k, 1] + R[1, 2] * points[k, 2] + t[1]
+        zz = R[2, 0] * points[k, 0] + R[2, 1] * points[k, 1] + R[2, 2] * points[k, 2] + t[2]
+        z[k] = zz
+        if zz > 0:
+            u[k] = K[0, 0] * x / zz + K[0, 1] * y / zz + K[0, 2]
+            v[k] = K[1, 1] * y / zz + K[1, 2]
+            size[k] = min(max(1.0, f_ratio * ref_depth[k] / zz), 16.0) * 1.05
+        else:
+            u[k] = 0.0
+            v[k] = 0.0
+    return u, v, z, size
+
+
+@njit(cache=True)
+def fill_holes(zbuf, rgb, passes):
+    """Fill empty pixels (zbuf = inf) from their farthest valid 8-neighbour, `passes` times."""
+    h, w = zbuf.shape
+    for _ in range(passes):
+        nz = zbuf.copy()
+        nrgb = rgb.copy()
+        changed = 0
+        for y in range(h):
+            for x in range(w):
+                if np.isfinite(zbuf[y, x]):
+                    continue
+                best = -1.0
+                by, bx = -1, -1
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        yy, xx = y + dy, x + dx
+                        if 0 <= yy < h and 0 <= xx < w and np.isfinite(zbuf[yy, xx]) and zbuf[yy, xx] > best:
+                            best = zbuf[yy, xx]
+                            by, bx = yy, xx
+                if by >= 0:
+                    nz[y, x] = best
+                    nrgb[y, x] = rgb[by, bx]
+                    changed += 1
+        zbuf[:] = nz
+        rgb[:] = nrgb
+        if changed == 0:
+            break
+    return zbuf, rgb
+
+
+class LayeredDepthImage:
+    """One reference LDI: its camera and flat layer arrays (see pipeline.stages.ldi)."""
+
+    def __init__(self, camera: Camera, offsets, depth, color, max_layers: int | None = None, support=None):
+        self.camera = camera
+        counts = np.diff(offsets)
+        pixel = np.repeat(np.arange(len(counts)), counts)
+        index = np.arange(len(depth)) - offsets[pixel]  # layer index within its pixel
+        keep = index < max_layers if max_layers else np.ones(len(depth), bool)
+        y, x = np.divmod(pixel[keep], camera.width)
+        uv = np.stack([x + 0.5, y + 0.5], axis=1)
+        self.points = camera.unproject(uv, depth[keep].astype(np.float64))
+        self.depth = depth[keep].astype(np.float64)
+        self.color = color[keep].astype(np.float32) / 255.0
+        self.layer = index[keep].astype(np.int32)
+        # support 0: a front sample the ldi stage inferred where no depth sample landed
+        self.inferred = (support[keep] == 0) if support is not None else np.zeros(int(keep.sum()), bool)
+        self.nbytes = int(offsets.nbytes + depth.nbytes + color.nbytes)
+
+    def warp(self, target: Camera):
+        """-> depth (H, W) (inf = empty), rgb (H, W, 3), layer index (H, W) (-1 = empty),
+        inferred (H, W) bool (the pixel shows an inferred sample)."""
+        f_ratio = float(np.sqrt(abs(np.linalg.det(target.K[:2, :2]) / np.linalg.det(self.camera.K[:2, :2]))))
+        u, v, z, size = project_footprints(self.points, self.depth, target.R, target.t, target.K, f_ratio)
+        zbuf, rgb, shown = splat(u, v, z, size, self.color, target.width, target.height)
+        empty = shown < 0
+        layer = np.where(empty, -1, self.layer[shown])
+        inferred = ~empty & self.inferred[shown]
+        return zbuf, rgb, layer, inferred
+
+
+class LdiRenderer:
+    """Warps the reference LDIs nearest the target camera and composites them.
+    radius: the scene radius (scene units) that scales camera distances in view_costs."""
+
+    def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = 2):
+        self.ldis = ldis
+        self.radius = radius
+        self.blend = blend
+
+    def render(self, camera: Camera) -> RenderResult:
+        return self.render_with_layers(camera)[0]
+
+    def render_with_layers(self, camera: Camera) -> tuple[RenderResult, np.ndarray]:
+        """The render and the (H, W) int32 index of the layer each pixel shows (-1 where
+        no layer reached it before hole filling; 0 is the front layer)."""
+        costs = view_costs([l.camera for l in self.ldis], camera, self.radius)
+        ranked = np.argsort(costs)
+        order = ranked[: self.blend]
+        warps = [self.ldis[i].warp(camera) for i in order]
+        w = 1.0 / np.maximum(costs[order], 1e-6)
+        zbuf, rgb, lay, inf = warps[0]
+        if len(warps) > 1:
+            z2, rgb2, lay2, inf2 = warps[1]
+            f1, f2 = np.isfinite(zbuf), np.isfinite(z2)
+            both = f1 & f2
+            with np.errstate(invalid="ignore"):
+                same = both & (np.abs(zbuf - z2) <= DEPTH_AGREE * np.minimum(zbuf, z2))
+            a = w[0] / (w[0] + w[1])
+            rgb[same] = a * rgb[same] + (1 - a) * rgb2[same]
+            # where they disagree an observed surface beats an inferred one, else the nearer wins
+            nearer2 = np.where(inf == inf2, z2 < zbuf, inf & ~inf2)
+            take2 = (f2 & ~f1) | (both & ~same & nearer2)
+            rgb[take2], zbuf[take2], lay[take2] = rgb2[take2], z2[take2], lay2[take2]
+            lay[same] = np.minimum(lay[same], lay2[same])
+        for i in ranked[self.blend:]:
+            # what the nearest references do not see, a farther one may: it fills only that
+            empty = ~np.isfinite(zbuf)
+            if empty.mean() < FALLBACK_MIN_EMPTY:
+                break
+            z3, rgb3, lay3, _ = self.ldis[i].warp(camera)
+            take = empty & np.isfinite(z3)
+            rgb[take], zbuf[take], lay[take] = rgb3[take], z3[take], lay3[take]
+        covered = np.isfinite(zbuf)
+        shown_layer = np.where(covered, lay, -1)
+        zbuf, rgb = fill_holes(zbuf, rgb, FILL_PASSES)
+        filled = np.isfinite(zbuf)
+        rgb[~filled] = BACKGROUND
+        depth = np.where(filled, zbuf, 0.0).astype(np.float32)
+        return RenderResult(rgb.astype(np.float32), filled.astype(np.float32), depth), shown_layer

@@ -1,0 +1,227 @@
+"""ldi: layered depth images (Shade et al. 1998) built from the filtered depth maps.
+
+A few reference cameras are chosen among the training views, spread over the capture
+(farthest-point sampling of their centres). Every training view's depth map is
+unprojected with its colours and projected into each reference; per reference pixel the
+samples are sorted by depth and merged into layers: a sample within `depth_tolerance`
+(relative) of the current layer's front joins it (colour and depth averaged, weighted by
+the cosine between the sample's and the reference's viewing rays), a farther one starts
+the next layer. A pixel keeps its `layers` front-most layers with at least `min_support`
+samples. `layers = 1` keeps only the front surface: plain depth-image warping (Chen &
+Williams 1993) with every view's colour merged in.
+
+Filtered depth maps leave textureless surfaces empty (on a tiled floor most of the image),
+and an LDI built from them alone renders those parts as background. With `fill_uncovered`
+a reference pixel that no depth sample reaches gets one front sample: the reference
+photo's own colour at a depth filled from the covered pixels around it (harmonic in
+inverse depth, depth_fill.py: exact inside a plane, never beyond the nearest and
+farthest surfaces seen), marked by support 0 (inferred, not observed).
+
+Output per reference r: `ldi_<r>.npz` with offsets (H*W + 1,) int64 (pixel p's layers are
+entries offsets[p]:offsets[p+1], front to back), depth (M,) float32 z in scene units,
+color (M, 3) uint8, support (M,) float32 (summed weights); `ldi.json`: the reference
+cameras, sizes and layer statistics.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...core.cache import Artifact
+from ...core.errors import InputError
+from ...core.params import Params, param
+from ...core.stage import Stage, StageContext
+from ...geometry.camera import Camera
+from ...io.images import read_rgb_float
+from ...stages.depth import read_depth
+from ...stages.split import read_split
+
+
+MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth needs to pin the fill
+FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
+
+
+@dataclass(frozen=True)
+class LdiParams(Params):
+    references: int = param(8, "reference LDIs, spread over the capture", ge=1)
+    layers: int = param(4, "layers kept per pixel; 1 = plain depth-image warping", ge=1)
+    depth_tolerance: float = param(0.02, "relative depth gap that separates two surfaces", gt=0, lt=1)
+    min_support: float = param(0.5, "cosine-weighted samples a layer needs to be kept", ge=0)
+    fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
+
+
+def choose_references(cams: list[Camera], k: int) -> list[int]:
+    """Indices of k cameras spread over the capture: farthest-point sampling of the
+    centres, starting from the camera nearest their centroid."""
+    c = np.array([cam.center for cam in cams])
+    k = min(k, len(cams))
+    chosen = [int(np.argmin(np.linalg.norm(c - c.mean(axis=0), axis=1)))]
+    d = np.linalg.norm(c - c[chosen[0]], axis=1)
+    while len(chosen) < k:
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(c - c[i], axis=1))
+    return sorted(chosen)
+
+
+def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
+    """One LDI for `ref` from views = [(camera, depth (H, W), rgb float (H, W, 3))]."""
+    pix_all, z_all, c_all, w_all = [], [], [], []
+    for cam, depth, rgb in views:
+        ok = depth > 0
+        if not ok.any():
+            continue
+        i, j = np.nonzero(ok)
+        uv = np.stack([j + 0.5, i + 0.5], axis=1)
+        pts = cam.unproject(uv, depth[ok].astype(np.float64))
+        uvr, zr = ref.project(pts)
+        inside = ref.in_frame(uvr, zr)
+        if not inside.any():
+            continue
+        pts, uvr, zr = pts[inside], uvr[inside], zr[inside]
+        d_src = pts - cam.center
+        d_ref = pts - ref.center
+        cos = np.sum(d_src * d_ref, axis=1) / (np.linalg.norm(d_src, axis=1) * np.linalg.norm(d_ref, axis=1) + 1e-12)
+        px = np.floor(uvr).astype(np.int64)
+        pix_all.append(px[:, 1] * ref.width + px[:, 0])
+        z_all.append(zr)
+        c_all.append(rgb[i[inside], j[inside]])
+        w_all.append(np.clip(cos, 0.05, 1.0))
+    if not pix_all:
+        return None
+    from .layers import merge_layers  # numba: imported when an LDI is built, not with the registry
+
+    pix, z = np.concatenate(pix_all), np.concatenate(z_all)
+    order = np.lexsort((z, pix))
+    return merge_layers(
+        pix[order], z[order], np.concatenate(c_all)[order], np.concatenate(w_all)[order],
+        ref.width * ref.height, p.depth_tolerance, p.layers, p.min_support,
+    )
+
+
+def complete_front_layer(offsets, depth, color, support, rgb):
+    """Give each pixel of the reference without a layer one front sample: colour from the
+    reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
+    the covered pixels' front layers, support 0. Arrays as from merge_layers (offsets
+    (H*W + 1,), depth (M,), color (M, 3), support (M,)); returns new ones, in the same order
+    per pixel, with the original samples unchanged, except those of floaters: pixels of a
+    small island of depth (under MIN_ANCHOR_SHARE of the image) whose front depth is off
+    the filled surface by more than FLOATER_GAP, which get an inferred sample instead."""
+    from scipy.ndimage import label
+
+    from .depth_fill import harmonic_fill
+
+    h, w = rgb.shape[:2]
+    counts = np.diff(offsets)
+    covered = counts > 0
+    if covered.all() or not covered.any():
+        return offsets, depth, color, support
+    inv = np.zeros(h * w)
+    inv[covered] = 1.0 / depth[offsets[:-1][covered]]
+    # small islands of depth are mostly floaters (a wrong depth that passed the filters):
+    # not trusted to pin the fill
+    islands, count = label(covered.reshape(h, w), structure=np.ones((3, 3)))
+    sizes = np.bincount(islands.ravel(), minlength=count + 1)
+    anchor = covered & (sizes[islands.ravel()] >= MIN_ANCHOR_SHARE * h * w)
+    if not anchor.any():
+        anchor = covered
+    filled = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
+    # an island that also disagrees with the surface filled around it is a floater: its
+    # samples are replaced by an inferred one
+    floater = covered & ~anchor & (np.abs(inv - filled) > FLOATER_GAP * filled)
+    fill = ~covered | floater
+    pixel = np.repeat(np.arange(h * w), counts)
+    keep = ~floater[pixel]
+    new_offsets = np.concatenate([[0], np.cumsum(np.where(fill, 1, counts))]).astype(offsets.dtype)
+    old_pos = (new_offsets[pixel] + np.arange(len(depth)) - offsets[pixel])[keep]
+    empty = np.nonzero(fill)[0]
+    new_pos = new_offsets[empty]
+    m = int(new_offsets[-1])
+    d2 = np.empty(m, depth.dtype)
+    c2 = np.empty((m, 3), color.dtype)
+    s2 = np.empty(m, support.dtype)
+    d2[old_pos], c2[old_pos], s2[old_pos] = depth[keep], color[keep], support[keep]
+    d2[new_pos], c2[new_pos], s2[new_pos] = 1.0 / filled[empty], rgb.reshape(-1, 3)[empty], 0.0
+    return new_offsets, d2, c2, s2
+
+
+def run(ctx: StageContext) -> dict:
+    p: LdiParams = ctx.params
+    dmaps = read_depth(ctx.inputs["depth"])
+    train = set(read_split(ctx.inputs["split"]).train)
+    names = sorted(n for n in dmaps.depths if n in train)
+    if not names:
+        raise InputError("ldi: the depth stage produced no depth maps for the training views")
+    # photos at the depth maps' resolution
+    views = [(dmaps.cameras[n], dmaps.depths[n], read_rgb_float(dmaps.image_path(n))) for n in names]
+    cams = [v[0] for v in views]
+    refs = choose_references(cams, p.references)
+    info = {"references": []}
+    for r in ctx.progress.track(refs, "building layered depth images"):
+        ref = cams[r]
+        res = build_ldi(ref, views, p)
+        if res is None:
+            ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
+            continue
+        offsets, depth, color, support = res
+        if p.fill_uncovered:
+            offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2])
+        per_pixel = np.diff(offsets)
+        front = offsets[:-1][per_pixel > 0]  # each covered pixel's front sample
+        observed = float(np.sum(support[front] > 0)) / len(per_pixel)
+        np.savez_compressed(
+            ctx.out / f"ldi_{len(info['references'])}.npz",
+            offsets=offsets, depth=depth.astype(np.float32),
+            color=np.clip(np.round(color * 255), 0, 255).astype(np.uint8), support=support.astype(np.float32),
+        )
+        info["references"].append({
+            "name": ref.name, "camera": ref.to_json(), "samples": int(len(depth)),
+            "covered": observed, "filled": float(np.mean(per_pixel > 0)) - observed, "layered": float(np.mean(per_pixel > 1)),
+            "bytes": int(offsets.nbytes + len(depth) * (4 + 3 + 4)),
+        })
+    if not info["references"]:
+        raise InputError("ldi: no reference LDI could be built (the depth maps project into none of them)")
+    (ctx.out / "ldi.json").write_text(json.dumps(info, indent=1))
+    cov = np.mean([r["covered"] for r in info["references"]])
+    lay = np.mean([r["layered"] for r in info["references"]])
+    fill = np.mean([r["filled"] for r in info["references"]])
+    ctx.info(
+        f"{len(info['references'])} reference LDIs: {cov:.0%} of pixels covered by depth samples"
+        + (f", {fill:.0%} filled" if p.fill_uncovered else "") + f", {lay:.0%} with more than one layer"
+    )
+    return {"references": len(info["references"]), "covered": cov, "layered": lay}
+
+
+STAGE = Stage(
+    name="ldi",
+    version="3",
+    params=LdiParams,
+    needs=("depth", "sfm", "split"),
+    run=run,
+    summary="layered depth images in a few reference cameras from the filtered depth maps",
+)
+
+
+@dataclass(frozen=True)
+class ReferenceLdi:
+    """One reference LDI as stored: its camera and flat layer arrays (see the module
+    docstring: offsets (H*W + 1,), depth (M,), color (M, 3) uint8, support (M,))."""
+
+    camera: Camera
+    offsets: np.ndarray
+    depth: np.ndarray
+    color: np.ndarray
+    support: np.ndarray
+
+
+def read_ldis(artifact: Artifact) -> tuple[LdiParams, list[ReferenceLdi]]:
+    """The parameters an ldi artifact was built with and its reference LDIs."""
+    info = json.loads(artifact.file("ldi.json").read_text())
+    refs = []
+    for i, ref in enumerate(info["references"]):
+        with np.load(artifact.file(f"ldi_{i}.npz")) as z:
+            refs.append(ReferenceLdi(Camera.from_json(ref["camera"]), z["offsets"], z["depth"], z["color"], z["support"]))
+    return STAGE.params_of(artifact), refs

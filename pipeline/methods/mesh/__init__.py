@@ -1,0 +1,36 @@
+"""mesh: TSDF fusion of the depth maps into one surface, Poisson hole filling and a baked
+UV texture (stage.py, texture.py), rendered view-dependently from the photos by
+unstructured lumigraph blending (render.py, ulr_kernel.py) or with the baked texture."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...core.stage import Method
+from .stage import STAGE
+
+
+def load(artifacts):
+    from ...stages.sfm import read_sfm
+    from ...stages.split import read_split
+    from .render import MeshRenderer
+    from .stage import read_mesh
+
+    params = STAGE.params_of(artifacts["mesh"])
+    mesh = read_mesh(artifacts["mesh"], with_atlas=params.blend == "baked")
+    sfm = read_sfm(artifacts["sfm"])
+    if params.blend == "baked" and mesh.texture is not None:
+        grey = np.full((len(mesh.atlas_vertices), 3), 0.5, np.float32)
+        return MeshRenderer(mesh.atlas_vertices, mesh.atlas_faces, grey, "baked", [], sfm.radius, uvs=mesh.uvs, texture=mesh.texture)
+    sources = sfm.views(read_split(artifacts["split"]).train) if params.blend == "ulr" else []
+    return MeshRenderer(mesh.vertices, mesh.faces, mesh.colors, params.blend, sources, sfm.radius, background=params.background)
+
+
+METHOD = Method(
+    name="mesh",
+    proxy=STAGE,
+    load=load,
+    renderer_version="7",
+    render_inputs=("sfm", "split"),
+    help="fused mesh (TSDF + Poisson) with view-dependent texture mapping from the photos",
+)

@@ -1,0 +1,27 @@
+"""planar: Photo Tourism planes (Snavely, Seitz & Szeliski 2006), a plane per training
+photo (stage.py) and the renderer that warps the nearest photos through them (render.py)."""
+
+from __future__ import annotations
+
+from ...core.stage import Method
+from .stage import STAGE
+
+
+def load(artifacts):
+    from ...stages.sfm import read_sfm
+    from .render import PlanarRenderer, PlanarView
+    from .stage import read_planes
+
+    sfm = read_sfm(artifacts["sfm"])
+    views = [PlanarView.of(sfm.camera(v["name"]), v["normal"], v["offset"], sfm.image(v["name"])) for v in read_planes(artifacts["planar"])]
+    return PlanarRenderer(views, sfm.radius)
+
+
+METHOD = Method(
+    name="planar",
+    proxy=STAGE,
+    load=load,
+    renderer_version="2",
+    render_inputs=("sfm",),
+    help="Photo Tourism planes: a plane per photo, the nearest photos warped and blended (fast, flat)",
+)

@@ -1,0 +1,131 @@
+"""Rendering with Photo Tourism planar proxies.
+
+For a novel camera, the k training photos nearest in viewing direction and position are
+warped into it through their planes (a homography each) and blended. The per-photo weight
+is unstructured-lumigraph style: w_i = (1 - c_i / c_(k+1))^2 for the k best costs c_i
+(angle between viewing directions in radians + distance between centres over the scene
+radius), so a photo's weight reaches zero exactly when it leaves the k best: weights change
+continuously along a path and nothing pops. Per pixel, each photo's weight is multiplied by
+a feather that fades to zero at its image border; pixels no photo covers get the background. Coverage (alpha) uses a one-pixel ramp, so the frame edges are not greyed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ...geometry.camera import Camera
+from ...render import BACKGROUND, RenderResult, view_costs
+
+
+FEATHER_FRACTION = 0.08  # of the smaller image side
+
+
+@dataclass
+class PlanarView:
+    """A training photo and its plane n . X + d = 0 (world coordinates)."""
+
+    camera: Camera
+    normal: np.ndarray  # (3,) world
+    offset: float  # d
+    image: np.ndarray  # (H, W, 3) float32
+    feather_px: float  # blending weight ramps from 0 at the border to 1 this far inside
+
+    @classmethod
+    def of(cls, camera: Camera, normal, offset: float, image: np.ndarray) -> "PlanarView":
+        feather_px = max(1.0, FEATHER_FRACTION * min(image.shape[:2]))
+        return cls(camera, np.asarray(normal, np.float64), float(offset), image, feather_px)
+
+
+def blend_weights(costs: np.ndarray, k: int) -> dict[int, float]:
+    """Indices of the k cheapest views -> weight (1 - c / c_(k+1))^2, continuous in the costs."""
+    order = np.argsort(costs)
+    if len(costs) > k:
+        ref = costs[order[k]]
+    else:
+        ref = costs[order[-1]] * 1.5 + 1e-6
+    ref = max(ref, 1e-9)
+    out = {}
+    for i in order[:k]:
+        w = (1.0 - costs[i] / ref) ** 2
+        if w > 0:
+            out[int(i)] = float(w)
+    if not out:  # all costs equal: share evenly
+        out = {int(i): 1.0 for i in order[:k]}
+    return out
+
+
+def plane_homography(src: Camera, dst: Camera, normal: np.ndarray, offset: float):
+    """Homography taking dst pixels to src pixels through the world plane n.X + d = 0,
+    with the plane's normal and distance in dst's frame. Returns (H, n_dst, delta) or None
+    when the plane passes through dst's centre."""
+    n = dst.R @ normal
+    delta = float(n @ dst.t - offset)
+    if abs(delta) < 1e-9:
+        return None
+    if delta < 0:
+        n, delta = -n, -delta
+    R = src.R @ dst.R.T
+    t = src.t - R @ dst.t
+    H = src.K @ (R + np.outer(t, n) / delta) @ np.linalg.inv(dst.K)
+    return H, n, delta
+
+
+class PlanarRenderer:
+    """Blends the k photos nearest the target camera, each warped through its plane."""
+
+    def __init__(self, views: list[PlanarView], radius: float, k: int = 3):
+        if k < 2:
+            raise ValueError("planar blending needs k >= 2: with one view, the choice pops when two views tie")
+        self.views = views
+        self.radius = radius
+        self.k = k
+
+    def render(self, camera: Camera) -> RenderResult:
+        H, W = camera.height, camera.width
+        weights = blend_weights(view_costs([v.camera for v in self.views], camera, self.radius), self.k)
+        acc = np.zeros((H, W, 3), np.float32)
+        wsum = np.zeros((H, W), np.float32)
+        dsum = np.zeros((H, W), np.float32)
+        cover = np.zeros((H, W), np.float32)
+        u, v = np.meshgrid(np.arange(W, dtype=np.float32) + 0.5, np.arange(H, dtype=np.float32) + 0.5)
+        Kinv = np.linalg.inv(camera.K)
+        for i, w in weights.items():
+            view = self.views[i]
+            hom = plane_homography(view.camera, camera, view.normal, view.offset)
+            if hom is None:
+                continue
+            Hm, n, delta = hom
+            # in front of the novel camera (a > 0) and of the source camera (homogeneous w > 0)
+            a_row = n @ Kinv
+            a = a_row[0] * u + a_row[1] * v + a_row[2]
+            wz = Hm[2, 0] * u + Hm[2, 1] * v + Hm[2, 2]
+            front = (a > 1e-9) & (wz > 1e-9)
+            if not front.any():
+                continue
+            # source pixel coordinates (COLMAP convention) of every novel pixel
+            with np.errstate(divide="ignore", invalid="ignore"):
+                xs = (Hm[0, 0] * u + Hm[0, 1] * v + Hm[0, 2]) / wz
+                ys = (Hm[1, 0] * u + Hm[1, 1] * v + Hm[1, 2]) / wz
+            sh, sw = view.image.shape[:2]
+            edge = np.minimum(np.minimum(xs, sw - xs), np.minimum(ys, sh - ys))
+            edge = np.where(front, edge, -1.0)
+            feather = np.clip(edge / view.feather_px, 0.0, 1.0)
+            inside = np.clip(edge, 0.0, 1.0)  # coverage: a one-pixel ramp at the border
+            # cv2.remap samples at integer positions; COLMAP's pixel centres are at +0.5
+            warped = cv2.remap(view.image, (xs - 0.5).astype(np.float32), (ys - 0.5).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            wi = (w * feather).astype(np.float32)
+            acc += wi[..., None] * warped
+            wsum += wi
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dsum += wi * np.where(front, delta / a, 0.0).astype(np.float32)
+            np.maximum(cover, inside.astype(np.float32), out=cover)
+        covered = (wsum > 1e-8) & (cover > 0)
+        safe = np.where(covered, wsum, 1.0)
+        rgb = acc / safe[..., None]
+        alpha = np.where(covered, cover, 0.0).astype(np.float32)
+        rgb = rgb * alpha[..., None] + BACKGROUND * (1.0 - alpha[..., None])
+        depth = np.where(covered, dsum / safe, 0.0).astype(np.float32)
+        return RenderResult(rgb.astype(np.float32), alpha, depth)

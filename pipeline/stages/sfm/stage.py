@@ -1,0 +1,562 @@
+"""sfm: structure from motion with pycolmap, undistorted to PINHOLE, plus a scene frame.
+
+Feature extraction (SIFT), matching (exhaustive up to `exhaustive_max_images`,
+sequential beyond it or when asked), incremental (default) or global mapping, the
+largest model kept, then a final bundle adjustment under a robust loss; unless the
+intrinsics are given it also refines the principal point when that is well determined
+(pycolmap keeps it at the image centre; DESIGN-NOTES.md says why that matters). See
+refine.py.
+
+An ingested COLMAP project (`images/` + `sparse/0/`) is imported instead of
+reconstructed.
+
+Output::
+
+    sparse/0/          undistorted PINHOLE model (COLMAP binary; opens in COLMAP's GUI)
+    images/            undistorted images, named as in the model
+    raw_sparse/0/      the model before undistortion
+    scene.json         normalized scene frame: centre, up, radius, normalized_from_world (4x4)
+    transforms.json    nerfstudio-style cameras (OpenGL camera axes)
+    report.json        registered / unregistered images, reprojection error, timings
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ...core.cache import Artifact
+from ...core.errors import InputError
+from ...core.params import ParamError, Params, param
+from ...core.stage import Stage, StageContext
+from ...geometry.camera import Camera, cameras_from_reconstruction, opengl_c2w
+from ...io.colmap import model_points, point_visibility, read_model
+from ..ingest import Manifest, read_manifest
+from .refine import RefineOptions, refine
+
+Matcher = Literal["auto", "exhaustive", "sequential"]
+Mapper = Literal["incremental", "global"]
+Loss = Literal["cauchy", "soft_l1", "huber", "trivial"]
+
+
+@dataclass(frozen=True)
+class SfmParams(Params):
+    camera_model: str = param("auto", "COLMAP camera model, or auto: PINHOLE when intrinsics are given, else SIMPLE_RADIAL")
+    intrinsics: str = param("", "known intrinsics 'fx,fy,cx,cy' in pixels of the original photos, or a K.txt path; fixes the camera; empty: estimated")
+    matcher: Matcher = param("auto", "feature matching: auto is exhaustive up to exhaustive_max_images, else sequential")
+    exhaustive_max_images: int = param(60, "captures up to this many photos are matched exhaustively", ge=2)
+    sequential_overlap: int = param(10, "sequential matching: each photo is matched with this many next ones", ge=1)
+    mapper: Mapper = param("incremental", "incremental (COLMAP) or global (GLOMAP) mapping")
+    refine_principal_point: Literal["auto", "on", "off"] = param("auto", "refine the principal point in the final bundle adjustment: auto keeps it when well determined")
+    refine_loss: Loss = param("cauchy", "robust loss of the final bundle adjustment; trivial is plain least squares")
+    refine_loss_scale: float = param(1.0, "residual in pixels where the robust loss starts to discount", gt=0)
+    max_features: int = param(8192, "SIFT features per photo", ge=100)
+    accurate_features: bool = param(True, "affine-adapted, domain-size-pooled SIFT (DSP-SIFT): slower extraction, better poses")
+    seed: int = param(0, "random seed of RANSAC and mapping")
+
+    def check(self) -> None:
+        try:
+            parse_intrinsics(self.intrinsics)
+        except InputError as e:
+            raise ParamError("intrinsics", self.intrinsics, str(e)) from None
+
+
+def parse_intrinsics(text: str) -> tuple[float, float, float, float] | None:
+    """'fx,fy,cx,cy' or a K.txt path -> (fx, fy, cx, cy); '' -> None."""
+    if not text:
+        return None
+    p = Path(text)
+    if p.suffix.lower() == ".txt" or p.is_file():
+        if not p.is_file():
+            raise InputError(f"intrinsics file {p} does not exist")
+        vals = [float(v) for v in p.read_text().replace(",", " ").split()]
+        if len(vals) == 9:
+            K = np.array(vals).reshape(3, 3)
+            return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        if len(vals) == 4:
+            return tuple(vals)  # type: ignore[return-value]
+        raise InputError(f"intrinsics file {p}: expected a 3x3 matrix or fx fy cx cy, found {len(vals)} numbers")
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"intrinsics {text!r}: expected fx,fy,cx,cy") from None
+    if len(vals) != 4 or min(vals[0], vals[1]) <= 0:
+        raise InputError(f"intrinsics {text!r}: expected fx,fy,cx,cy with positive focal lengths")
+    return tuple(vals)  # type: ignore[return-value]
+
+
+def _quiet_pycolmap():
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2  # glog: errors only; the stage reports what matters
+    pycolmap.logging.verbose_level = 0
+
+
+def _match(ctx: StageContext, db: Path, matcher: str, overlap: int) -> None:
+    import pycolmap
+
+    task = ctx.progress.task(f"{matcher} matching", None)
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(db)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = overlap
+        pycolmap.match_sequential(db, pairing_options=pairing)
+    task.done()
+
+
+def _map(ctx: StageContext, db: Path, images: Path, out: Path, fixed_camera: bool, num_photos: int):
+    """Map the matched database into `out`; the model with the most registered images."""
+    import pycolmap
+
+    p: SfmParams = ctx.params
+    out.mkdir()
+    if p.mapper == "incremental":
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = p.seed
+        if fixed_camera:
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+            opts.mapper.abs_pose_refine_focal_length = False
+            opts.mapper.abs_pose_refine_extra_params = False
+        reg = ctx.progress.task("registering images", num_photos)
+        recs = pycolmap.incremental_mapping(db, images, out, options=opts, next_image_callback=lambda: reg.advance())
+        reg.done()
+    else:
+        opts = pycolmap.GlobalPipelineOptions()
+        opts.random_seed = p.seed
+        if fixed_camera:
+            opts.mapper.bundle_adjustment.refine_focal_length = False
+            opts.mapper.bundle_adjustment.refine_principal_point = False
+            opts.mapper.bundle_adjustment.refine_extra_params = False
+        task = ctx.progress.task("global mapping", None)
+        recs = pycolmap.global_mapping(db, images, out, options=opts)
+        task.done()
+    if not recs:
+        raise InputError(f"no model could be reconstructed from the {num_photos} photos (too few matches between them)")
+    return max(recs.values(), key=lambda r: r.num_reg_images())
+
+
+# Photos matched sequentially are taken to be in capture order (a video, a walk). Between
+# two consecutive ones the camera should neither turn round nor leap: a turn over this many
+# degrees together with a step over this many times the median step is a mis-registration.
+JUMP_MIN_TURN_DEG = 90.0
+JUMP_MIN_STEP_RATIO = 5.0
+MEND_OVERLAP = 3
+
+
+def path_jumps(cameras: list[Camera]) -> list[tuple[str, str, float]]:
+    """(name, next name, turn in degrees) for each consecutive pair, in name order, where
+    the camera turns by more than JUMP_MIN_TURN_DEG and moves more than JUMP_MIN_STEP_RATIO
+    times the median step between consecutive cameras."""
+    from ...geometry.transforms import rotation_angle_deg
+
+    cams = sorted(cameras, key=lambda c: c.name)
+    if len(cams) < 3:
+        return []
+    steps = np.linalg.norm(np.diff([c.center for c in cams], axis=0), axis=1)
+    median = float(np.median(steps))
+    out = []
+    for a, b, step in zip(cams[:-1], cams[1:], steps):
+        turn = rotation_angle_deg(a.R, b.R)
+        if turn > JUMP_MIN_TURN_DEG and step > JUMP_MIN_STEP_RATIO * median:
+            out.append((a.name, b.name, turn))
+    return out
+
+
+def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixed_camera: bool, num_photos: int):
+    """Where the sequentially matched path jumps, match again with only the nearest
+    MEND_OVERLAP neighbours and map again; keep that model when it jumps less and registers
+    as many photos. Returns (reconstruction, whether it is the re-matched one).
+
+    Why: in a scene that looks alike from several sides (a can on a tiled floor, a
+    symmetric building) photos a few frames apart can match across the symmetry, and one
+    such pair is enough to put the rest of the sequence on the wrong side; fewer
+    long-range pairs prevent it (DESIGN-NOTES.md)."""
+    import pycolmap
+
+    p: SfmParams = ctx.params
+    jumps = path_jumps(cameras_from_reconstruction(rec))
+    if not jumps:
+        return rec, False
+    where = "the camera path jumps between consecutive photos: " + ", ".join(f"{a} -> {b} ({t:.0f} deg)" for a, b, t in jumps[:5])
+    unmended = f"{where}; if the photos are in capture order, the poses there are probably wrong"
+    if p.sequential_overlap <= MEND_OVERLAP:
+        ctx.warn(unmended)
+        return rec, False
+    ctx.info(f"{where}; matching again with {MEND_OVERLAP} neighbours")
+    database = pycolmap.Database.open(str(db))
+    database.clear_matches()
+    database.clear_two_view_geometries()
+    database.close()
+    _match(ctx, db, "sequential", MEND_OVERLAP)
+    retry = _map(ctx, db, images, work / "mapping_mended", fixed_camera, num_photos)
+    retry_jumps = path_jumps(cameras_from_reconstruction(retry))
+    if len(retry_jumps) < len(jumps) and retry.num_reg_images() >= rec.num_reg_images():
+        if retry_jumps:
+            ctx.warn(f"the camera path still jumps: {', '.join(f'{a} -> {b}' for a, b, _ in retry_jumps[:5])}")
+        else:
+            ctx.info(f"matching with {MEND_OVERLAP} neighbours gave a continuous path")
+        return retry, True
+    ctx.warn(unmended)
+    return rec, False
+
+
+def _reader_options(p: SfmParams, manifest: Manifest):
+    """pycolmap's image reader options: the camera model and, when the intrinsics are
+    given, their values scaled to the ingested photos. Returns (options, fixed camera)."""
+    import pycolmap
+
+    intr = parse_intrinsics(p.intrinsics)
+    reader = pycolmap.ImageReaderOptions()
+    model = p.camera_model if p.camera_model != "auto" else ("PINHOLE" if intr else "SIMPLE_RADIAL")
+    reader.camera_model = model
+    if intr:
+        if len(manifest.sizes) > 1:
+            raise InputError("--intrinsics fixes one camera, but the photos come in several sizes")
+        e0 = manifest.photos[0]
+        sx, sy = e0.width / e0.source_width, e0.height / e0.source_height
+        fx, fy, cx, cy = intr[0] * sx, intr[1] * sy, intr[2] * sx, intr[3] * sy
+        if model == "PINHOLE":
+            reader.camera_params = f"{fx},{fy},{cx},{cy}"
+        elif model == "SIMPLE_PINHOLE":
+            reader.camera_params = f"{(fx + fy) / 2},{cx},{cy}"
+        else:
+            raise InputError(f"--intrinsics needs camera model PINHOLE or SIMPLE_PINHOLE, not {model}")
+    return reader, intr is not None
+
+
+def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, reader) -> None:
+    """SIFT features of every photo into the database, one camera per image size."""
+    import pycolmap
+
+    p: SfmParams = ctx.params
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = p.max_features
+    # Affine-adapted, domain-size-pooled SIFT: more accurate keypoints (BENCHMARKS.md, SfM).
+    extraction.sift.estimate_affine_shape = p.accurate_features
+    extraction.sift.domain_size_pooling = p.accurate_features
+    # One camera per image size: COLMAP's AUTO mode would give each EXIF-less PNG its own.
+    groups: dict[tuple[int, int], list[str]] = {}
+    for e in manifest.photos:
+        groups.setdefault((e.width, e.height), []).append(e.name)
+    task = ctx.progress.task("extracting features", len(manifest.photos))
+    for group in groups.values():
+        pycolmap.extract_features(
+            db, images, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader, extraction_options=extraction
+        )
+        task.advance(len(group))
+    task.done()
+
+
+def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
+    """Features, matching, mapping and the final robust bundle adjustment. Returns the
+    reconstruction and a description of the matching used."""
+    import pycolmap
+
+    p: SfmParams = ctx.params
+    images = manifest.images_dir
+    num = len(manifest.photos)
+    reader, fixed_camera = _reader_options(p, manifest)
+    pycolmap.set_random_seed(p.seed)  # RANSAC in two-view verification
+    db = work / "database.db"
+    _extract(ctx, db, images, manifest, reader)
+    matcher = p.matcher if p.matcher != "auto" else ("exhaustive" if num <= p.exhaustive_max_images else "sequential")
+    _match(ctx, db, matcher, p.sequential_overlap)
+    rec = _map(ctx, db, images, work / "mapping", fixed_camera, num)
+    if matcher == "sequential":
+        rec, mended = _mend_path_jumps(ctx, db, images, work, rec, fixed_camera, num)
+        if mended:
+            matcher = f"sequential, then {MEND_OVERLAP} neighbours (the path jumped)"
+    task = ctx.progress.task(f"final bundle adjustment ({p.refine_loss} loss)", None)
+    opts = RefineOptions(
+        loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not fixed_camera, principal_point=p.refine_principal_point
+    )
+    rec = refine(rec, opts, info=ctx.info)
+    task.done()
+    return rec, matcher
+
+
+def _import_model(ctx: StageContext, manifest: Manifest):
+    """Read an ingested COLMAP project's model and rename/rescale it to the ingested images."""
+    rec = read_model(manifest.colmap_model)
+    by_source = {e.source: e for e in manifest.photos}
+    rescaled: set[int] = set()
+    for image in list(rec.images.values()):
+        e = by_source.get(image.name)
+        if e is None:
+            continue
+        image.name = e.name
+        cam = rec.cameras[image.camera_id]
+        if image.camera_id not in rescaled and (cam.width, cam.height) != (e.width, e.height):
+            cam.rescale(e.width, e.height)
+            rec.cameras[image.camera_id] = cam
+        rescaled.add(image.camera_id)
+    missing = sorted({im.name for im in rec.images.values()} - {e.name for e in manifest.photos})
+    if missing:
+        ctx.warn(f"{len(missing)} image(s) of the imported model are not in images/: {', '.join(missing[:5])}")
+        for image_id in [i for i, im in rec.images.items() if im.name in missing]:
+            if rec.images[image_id].has_pose:
+                rec.deregister_frame(rec.images[image_id].frame_id)
+    return rec
+
+
+def scene_frame(cameras: list[Camera], points: np.ndarray) -> dict:
+    """A normalized frame: centre of interest, up vector and radius.
+
+    up: the mean of the cameras' up directions (-y in OpenCV axes). centre: the median
+    of the 3D points in front of the cameras (the camera centroid when there are none).
+    radius: the 90th percentile of camera distances from the centre.
+    normalized_from_world: (4, 4) similarity taking the centre to 0, up to +z, radius to 1.
+    """
+    centers = np.array([c.center for c in cameras])
+    up = -np.mean([c.R[1] for c in cameras], axis=0)
+    up /= max(np.linalg.norm(up), 1e-12)
+    center = np.median(points, axis=0) if len(points) >= 10 else centers.mean(axis=0)
+    radius = float(np.percentile(np.linalg.norm(centers - center, axis=1), 90))
+    if radius < 1e-9:
+        radius = float(np.percentile(np.linalg.norm(points - center, axis=1), 90)) if len(points) else 1.0
+    z = up
+    x = np.cross(np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0]), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    s = 1.0 / max(radius, 1e-12)
+    M = np.eye(4)
+    M[:3, :3] = s * R
+    M[:3, 3] = -s * R @ center
+    extent = float(np.max(np.linalg.norm(centers[:, None] - centers[None], axis=-1))) if len(centers) > 1 else 0.0
+    return {
+        "center": center.tolist(),
+        "up": up.tolist(),
+        "radius": radius,
+        "camera_extent": extent,
+        "normalized_from_world": M.tolist(),
+    }
+
+
+def transforms_json(cameras: list[Camera]) -> dict:
+    """nerfstudio-style transforms.json (OpenGL camera axes, per-frame intrinsics)."""
+    frames = []
+    for c in cameras:
+        frames.append(
+            {
+                "file_path": f"images/{c.name}",
+                "transform_matrix": opengl_c2w(c).tolist(),
+                "fl_x": c.K[0, 0],
+                "fl_y": c.K[1, 1],
+                "cx": c.K[0, 2],
+                "cy": c.K[1, 2],
+                "w": c.width,
+                "h": c.height,
+            }
+        )
+    c0 = cameras[0]
+    return {
+        "camera_model": "OPENCV",
+        "fl_x": c0.K[0, 0],
+        "fl_y": c0.K[1, 1],
+        "cx": c0.K[0, 2],
+        "cy": c0.K[1, 2],
+        "w": c0.width,
+        "h": c0.height,
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "frames": frames,
+    }
+
+
+def _check_registered(ctx: StageContext, names: list[str], rec) -> tuple[list[str], list[str]]:
+    """(registered, unregistered) photo names; too few registered is an input error."""
+    registered = sorted(im.name for im in rec.images.values() if im.has_pose)
+    unregistered = sorted(set(names) - set(registered))
+    if len(registered) < 3:
+        raise InputError(
+            f"sfm: only {len(registered)} of {len(names)} photos could be registered; they may not overlap enough"
+        )
+    if unregistered:
+        msg = f"{len(unregistered)} of {len(names)} photos not registered: {', '.join(unregistered[:10])}" + (
+            " ..." if len(unregistered) > 10 else ""
+        )
+        if len(registered) < 0.8 * len(names):
+            ctx.warn(msg + " (under 80 % registered: do the photos show one scene?)")
+        else:
+            ctx.info(msg)
+    return registered, unregistered
+
+
+def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work: Path):
+    """Write raw_sparse/0, then the undistorted PINHOLE model to sparse/0 and its images to
+    images/. Returns the undistorted reconstruction."""
+    import pycolmap
+
+    raw = ctx.out / "raw_sparse" / "0"
+    raw.mkdir(parents=True)
+    rec.write_binary(str(raw))
+    task = ctx.progress.task("undistorting", None)
+    und = work / "undistorted"
+    pycolmap.undistort_images(str(und), str(raw), str(images), image_names=registered)
+    task.done()
+    shutil.move(str(und / "images"), str(ctx.out / "images"))
+    sparse = ctx.out / "sparse" / "0"
+    sparse.mkdir(parents=True)
+    for f in (und / "sparse").iterdir():
+        shutil.move(str(f), str(sparse / f.name))
+    return read_model(sparse)
+
+
+def run(ctx: StageContext) -> dict:
+    _quiet_pycolmap()
+    manifest = read_manifest(ctx.inputs["ingest"])
+    work = ctx.out / ".work"
+    work.mkdir()
+    t0 = time.perf_counter()
+    if manifest.source_kind == "colmap":
+        rec, matcher = _import_model(ctx, manifest), "imported"
+    else:
+        rec, matcher = _reconstruct(ctx, manifest, work)
+    t_map = time.perf_counter() - t0
+    names = [e.name for e in manifest.photos]
+    registered, unregistered = _check_registered(ctx, names, rec)
+    und_rec = _undistort(ctx, rec, manifest.images_dir, registered, work)
+    shutil.rmtree(work)
+
+    cams = cameras_from_reconstruction(und_rec)
+    xyz, _, _ = model_points(und_rec)
+    (ctx.out / "scene.json").write_text(json.dumps(scene_frame(cams, xyz), indent=1))
+    (ctx.out / "transforms.json").write_text(json.dumps(transforms_json(cams), indent=1))
+    report = {
+        "registered": registered,
+        "unregistered": unregistered,
+        "num_points3D": int(len(xyz)),
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "matcher": matcher,
+        "mapping_seconds": round(t_map, 3),
+        "cameras": [
+            {"camera_id": int(cid), "model": c.model_name, "params": [float(v) for v in c.params], "width": c.width, "height": c.height}
+            for cid, c in rec.cameras.items()
+        ],
+    }
+    (ctx.out / "report.json").write_text(json.dumps(report, indent=1))
+    ctx.info(f"{len(registered)}/{len(names)} photos registered, {len(xyz)} points, reprojection error {report['mean_reprojection_error_px']:.3f} px")
+    return {"registered": len(registered), "total": len(names), "points": int(len(xyz))}
+
+
+STAGE = Stage(
+    name="sfm",
+    version="4",
+    params=SfmParams,
+    needs=("ingest",),
+    run=run,
+    summary="pycolmap features, matching and mapping; undistorted PINHOLE model and scene frame",
+    exports=(("sparse", "sparse"), ("transforms.json", "transforms.json")),
+)
+
+
+@dataclass(frozen=True)
+class SceneFrame:
+    """The scene's normalized frame (scene.json): centre of interest (3,), up (3,) unit,
+    radius (the 90th percentile of camera distances from the centre, scene units),
+    camera_extent (largest distance between two cameras) and normalized_from_world (4, 4),
+    the similarity taking the centre to 0, up to +z and the radius to 1."""
+
+    center: np.ndarray
+    up: np.ndarray
+    radius: float
+    camera_extent: float
+    normalized_from_world: np.ndarray
+
+    def to_json(self) -> dict:
+        return {
+            "center": self.center.tolist(),
+            "up": self.up.tolist(),
+            "radius": self.radius,
+            "camera_extent": self.camera_extent,
+            "normalized_from_world": self.normalized_from_world.tolist(),
+        }
+
+
+class SfmScene:
+    """The typed contents of an sfm artifact: the undistorted model, its photos and frame.
+
+    cameras: registered cameras (PINHOLE, at the undistorted photos' size), sorted by name.
+    """
+
+    def __init__(self, artifact: Artifact):
+        self.artifact = artifact
+
+    @cached_property
+    def reconstruction(self):
+        """The undistorted pycolmap Reconstruction (sparse/0)."""
+        return read_model(self.artifact.file("sparse/0"))
+
+    @cached_property
+    def cameras(self) -> list[Camera]:
+        return cameras_from_reconstruction(self.reconstruction)
+
+    def camera(self, name: str) -> Camera:
+        return self.cameras_by_name[name]
+
+    @cached_property
+    def cameras_by_name(self) -> dict[str, Camera]:
+        return {c.name: c for c in self.cameras}
+
+    @cached_property
+    def frame(self) -> SceneFrame:
+        d = json.loads(self.artifact.file("scene.json").read_text())
+        return SceneFrame(
+            np.asarray(d["center"], float), np.asarray(d["up"], float), float(d["radius"]),
+            float(d.get("camera_extent", 0.0)), np.asarray(d["normalized_from_world"], float),
+        )
+
+    @property
+    def radius(self) -> float:
+        return self.frame.radius
+
+    @cached_property
+    def report(self) -> dict:
+        """report.json: registered / unregistered names, points, reprojection error, matcher."""
+        return json.loads(self.artifact.file("report.json").read_text())
+
+    @property
+    def registered(self) -> list[str]:
+        return list(self.report["registered"])
+
+    @cached_property
+    def points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 3) xyz float64, (N, 3) uint8 rgb, (N,) track length of the 3D points."""
+        return model_points(self.reconstruction)
+
+    @cached_property
+    def visibility(self) -> dict[str, np.ndarray]:
+        """Image name -> indices into `points` of the 3D points it observes."""
+        return point_visibility(self.reconstruction)
+
+    def image_path(self, name: str) -> Path:
+        """The undistorted photo of a registered image."""
+        return self.artifact.file("images/" + name)
+
+    def image(self, name: str) -> np.ndarray:
+        """(H, W, 3) float32 RGB in [0, 1] of an undistorted photo."""
+        from ...io.images import read_rgb_float
+
+        return read_rgb_float(self.image_path(name))
+
+    def views(self, names) -> list[tuple[Camera, np.ndarray]]:
+        """[(camera, (H, W, 3) float32 photo)] of the registered images among `names`, by name."""
+        wanted = set(names)
+        return [(c, self.image(c.name)) for c in self.cameras if c.name in wanted]
+
+
+def read_sfm(artifact: Artifact) -> SfmScene:
+    return SfmScene(artifact)
