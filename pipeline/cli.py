@@ -87,11 +87,11 @@ def _human(n: int) -> str:
 @click.option("--wait-lock", type=float, default=0.0, show_default=True, help="seconds to wait for a workdir locked by another run")
 @click.option("--verbose", "-v", is_flag=True, help="show tracebacks of internal errors")
 def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camera_model, intrinsics, wait_lock, verbose):
-    """Run the pipeline on a folder of PHOTOS (or a COLMAP project with images/ and sparse/0/)."""
+    """Run the pipeline on PHOTOS: a folder of photos, a video, or a COLMAP project (images/ and sparse/0/)."""
     t0 = time.perf_counter()
     try:
-        if not photos.is_dir():
-            raise InputError(f"photo folder {photos} does not exist" if not photos.exists() else f"{photos} is not a folder")
+        if not photos.exists():
+            raise InputError(f"photo folder {photos} does not exist")
         workdir = workdir or default_workdir(photos)
         flags = {
             ("run", "method"): method,
@@ -145,7 +145,7 @@ def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
     from .stages.path import load_path
 
     try:
-        if not photos.is_dir():
+        if not photos.exists():
             raise InputError(f"photo folder {photos} does not exist")
         names = [m.strip() for m in methods.split(",") if m.strip()]
         if not names:
@@ -369,14 +369,15 @@ def eval_depth_cmd(workdir, gt_depth_dir, gt_cameras, as_json):
 def methods_cmd():
     """List the methods: name, the stages a run of it computes, and what it is."""
     from .core.dag import resolve_order
-    from .core.registry import FINAL_STAGE, methods, stages
+    from .core.registry import methods, stages
+    from .core.run import targets_for
 
     t = Table(title="methods (ibr run PHOTOS --method NAME)", title_justify="left", show_edge=False)
     for col in ("method", "stages", "what it is"):
         t.add_column(col)
     all_stages = stages()
     for m in methods().values():
-        order = resolve_order(all_stages, [FINAL_STAGE], m)
+        order = resolve_order(all_stages, targets_for(None, False), m)
         t.add_row(m.name, " -> ".join(order), m.help + (" [GPU]" if m.wants_gpu else ""))
     console.print(t)
 

@@ -17,11 +17,12 @@ DEFAULT_ROOT = "ibr-work"
 
 
 def default_workdir(photos: Path) -> Path:
+    """./ibr-work/<folder name> (or <video file stem>), never inside the photo folder."""
     photos = Path(photos).resolve()
     base = Path.cwd().resolve()
     if base == photos or photos in base.parents:
         base = photos.parent
-    return base / DEFAULT_ROOT / photos.name
+    return base / DEFAULT_ROOT / (photos.stem if photos.is_file() else photos.name)
 
 
 def check_workdir(workdir: Path, photos: Path) -> Path:

@@ -234,8 +234,21 @@ def _reader_options(p: SfmParams, manifest: Manifest):
     return reader, intr is not None
 
 
-def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, reader) -> None:
-    """SIFT features of every photo into the database, one camera per image size."""
+def camera_groups(manifest: Manifest) -> dict[tuple[int, int, float | None], list[str]]:
+    """Photos that share a camera: one size and one EXIF focal length (to 0.5 %; phones
+    switch lenses between photos of one size), or one size without EXIF."""
+    groups: dict[tuple[int, int, float | None], list[str]] = {}
+    for e in manifest.photos:
+        f = None if e.focal_px is None else float(f"{e.focal_px:.3g}")
+        groups.setdefault((e.width, e.height, f), []).append(e.name)
+    return groups
+
+
+def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, reader, fixed_camera: bool) -> None:
+    """SIFT features of every photo into the database, one camera per camera group. Each
+    camera then gets the EXIF focal length of its photos as a prior, or, without one, the
+    default focal length (1.2 x the longest side) and no prior, whatever EXIF COLMAP
+    itself read (our EXIF check decides which focal lengths to trust)."""
     import pycolmap
 
     p: SfmParams = ctx.params
@@ -244,10 +257,7 @@ def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, read
     # Affine-adapted, domain-size-pooled SIFT: more accurate keypoints (BENCHMARKS.md, SfM).
     extraction.sift.estimate_affine_shape = p.accurate_features
     extraction.sift.domain_size_pooling = p.accurate_features
-    # One camera per image size: COLMAP's AUTO mode would give each EXIF-less PNG its own.
-    groups: dict[tuple[int, int], list[str]] = {}
-    for e in manifest.photos:
-        groups.setdefault((e.width, e.height), []).append(e.name)
+    groups = camera_groups(manifest)
     task = ctx.progress.task("extracting features", len(manifest.photos))
     for group in groups.values():
         pycolmap.extract_features(
@@ -255,6 +265,26 @@ def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, read
         )
         task.advance(len(group))
     task.done()
+    if not fixed_camera:
+        _set_focal_priors(db, groups)
+
+
+def _set_focal_priors(db: Path, groups: dict) -> None:
+    import pycolmap
+
+    database = pycolmap.Database.open(str(db))
+    try:
+        camera_of = {im.name: im.camera_id for im in database.read_all_images()}
+        for (w, h, focal), names in groups.items():
+            cam = database.read_camera(camera_of[names[0]])
+            params = list(cam.params)
+            for i in cam.focal_length_idxs():
+                params[i] = focal if focal is not None else 1.2 * max(w, h)
+            cam.params = params
+            cam.has_prior_focal_length = focal is not None
+            database.update_camera(cam)
+    finally:
+        database.close()
 
 
 def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
@@ -268,7 +298,7 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     reader, fixed_camera = _reader_options(p, manifest)
     pycolmap.set_random_seed(p.seed)  # RANSAC in two-view verification
     db = work / "database.db"
-    _extract(ctx, db, images, manifest, reader)
+    _extract(ctx, db, images, manifest, reader, fixed_camera)
     matcher = p.matcher if p.matcher != "auto" else ("exhaustive" if num <= p.exhaustive_max_images else "sequential")
     _match(ctx, db, matcher, p.sequential_overlap)
     rec = _map(ctx, db, images, work / "mapping", fixed_camera, num)
@@ -454,7 +484,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="sfm",
-    version="4",
+    version="5",
     params=SfmParams,
     needs=("ingest",),
     run=run,

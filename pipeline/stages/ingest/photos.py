@@ -1,0 +1,145 @@
+"""Decoding photos and storing them for the later stages.
+
+A photo is stored as its original bytes when nothing needs converting: a JPEG or PNG of
+8-bit RGB or grey, no EXIF rotation to apply, no downscaling. Anything else (16-bit,
+palette or alpha images, EXIF-rotated photos, TIFF, HEIC, downscaled photos) is decoded
+to 8-bit RGB and written again: as PNG when the source was lossless (PNG, TIFF), as a
+high-quality JPEG when it was lossy (JPEG, HEIC), so the stored photos stay about the size
+of the input files.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image, ImageOps
+
+KEEPABLE = {".jpg": ".jpg", ".jpeg": ".jpeg", ".png": ".png"}
+LOSSLESS = {".png", ".tif", ".tiff"}
+ORIENTATION_TAG = 0x0112
+
+
+@dataclass(frozen=True)
+class StoredPhoto:
+    """A photo as stored: its file name, size (after downscaling) and original size in
+    pixels (after EXIF rotation), and whether the file holds the original bytes."""
+
+    name: str
+    width: int
+    height: int
+    source_width: int
+    source_height: int
+    original_bytes: bool
+
+
+def decode_rgb8(path: Path, apply_exif: bool = True) -> np.ndarray:
+    """Decode any supported photo to an (H, W, 3) uint8 RGB array.
+
+    EXIF orientation is applied; 16-bit data is scaled (x / 257), grayscale is
+    replicated, alpha is dropped, palettes are expanded. Raises ValueError/OSError
+    on unreadable files.
+    """
+    if path.suffix.lower() in (".png", ".tif", ".tiff"):
+        # Pillow truncates 16-bit RGB; OpenCV keeps it. (PNG/TIFF orientation tags are rare.)
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+        if raw is not None and raw.dtype == np.uint16 and raw.ndim == 3:
+            rgb = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2RGB)
+            return np.round(rgb.astype(np.float32) / 257.0).astype(np.uint8)
+    with Image.open(path) as im:
+        im.load()
+        if apply_exif:
+            im = ImageOps.exif_transpose(im)
+        if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+            a = np.asarray(im, dtype=np.float64)
+            peak = 65535.0 if im.mode.startswith("I;16") or a.max() > 255 else 255.0
+            g = np.clip(np.round(a * 255.0 / peak), 0, 255).astype(np.uint8)
+            return np.repeat(g[..., None], 3, axis=2)
+        if im.mode == "F":
+            a = np.asarray(im, dtype=np.float64)
+            g = np.clip(np.round(a * (255.0 if a.max() <= 1.0 else 1.0)), 0, 255).astype(np.uint8)
+            return np.repeat(g[..., None], 3, axis=2)
+        if im.mode == "P" and "transparency" in im.info:
+            im = im.convert("RGBA")
+        if im.mode != "RGB":
+            im = im.convert("RGB")
+        return np.asarray(im, dtype=np.uint8).copy()
+
+
+def resize_longest(img: np.ndarray, max_size: int) -> np.ndarray:
+    h, w = img.shape[:2]
+    if max_size <= 0 or max(h, w) <= max_size:
+        return img
+    s = max_size / max(h, w)
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def write_image(path: Path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
+    """(H, W, 3) uint8 RGB to a .png (fast compression) or .jpg (the given quality)."""
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1] if path.suffix == ".png" else [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+    if not cv2.imwrite(str(path), bgr, params):
+        raise OSError(f"could not write {path}")
+
+
+@dataclass(frozen=True)
+class StoragePlan:
+    """How a photo will be stored: as its bytes (`keep`) or converted, the file suffix,
+    and its size (W, H) after EXIF rotation."""
+
+    keep: bool
+    suffix: str
+    size: tuple[int, int]
+
+
+def _png_is_8bit_rgb_or_grey(path: Path) -> bool:
+    """From the PNG header (IHDR): bit depth 8 and colour type grey (0) or RGB (2).
+    Pillow reports a 16-bit RGB PNG as mode "RGB" (it truncates), so it cannot tell."""
+    with open(path, "rb") as f:
+        head = f.read(26)
+    return len(head) == 26 and head[12:16] == b"IHDR" and head[24] == 8 and head[25] in (0, 2)
+
+
+def plan_storage(path: Path, apply_exif: bool, max_size: int) -> StoragePlan:
+    """Whether the file can be stored as it is (see the module docstring). Reads the
+    header, and decodes the stream of a keepable file (a JPEG at 1/8 scale) so that a
+    truncated file is found here. Raises OSError/ValueError for unreadable files."""
+    with Image.open(path) as im:
+        size = im.size
+        orientation = im.getexif().get(ORIENTATION_TAG, 1) if apply_exif else 1
+        if orientation in (5, 6, 7, 8):
+            size = size[::-1]
+        keep = (
+            path.suffix.lower() in KEEPABLE
+            and im.format in ("JPEG", "PNG")
+            and im.mode in ("RGB", "L")
+            and "transparency" not in im.info
+            and orientation in (None, 1)
+            and (max_size <= 0 or max(size) <= max_size)
+            and (im.format != "PNG" or _png_is_8bit_rgb_or_grey(path))
+        )
+        if keep:
+            if im.format == "JPEG":
+                im.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))
+            im.load()
+    if keep:
+        return StoragePlan(True, KEEPABLE[path.suffix.lower()], size)
+    return StoragePlan(False, ".png" if path.suffix.lower() in LOSSLESS else ".jpg", size)
+
+
+def store_photo(path: Path, target: Path, plan: StoragePlan, max_size: int, jpeg_quality: int, apply_exif: bool = True) -> StoredPhoto:
+    """Store one photo at `target` (whose suffix is plan.suffix) as `plan` says. Raises
+    OSError/ValueError (from the decoders) for unreadable files."""
+    if plan.keep:
+        shutil.copyfile(path, target)
+        w, h = plan.size
+        return StoredPhoto(target.name, w, h, w, h, True)
+    rgb = decode_rgb8(path, apply_exif=apply_exif)
+    h0, w0 = rgb.shape[:2]
+    rgb = resize_longest(rgb, max_size)
+    write_image(target, rgb, jpeg_quality)
+    return StoredPhoto(target.name, int(rgb.shape[1]), int(rgb.shape[0]), int(w0), int(h0), False)
