@@ -202,8 +202,8 @@ def test_pixels_that_miss_the_mesh_show_the_photos_on_the_backdrop():
     photo[:, :20] = (1.0, 0.0, 0.0)
     photo[:, 20:] = (0.0, 0.0, 1.0)
     grey = np.full((4, 3), 0.5)
-    on = MeshRenderer(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=True).render(cam)
-    off = MeshRenderer(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, background=False).render(cam)
+    on = MeshRenderer(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, backdrop=True).render(cam)
+    off = MeshRenderer(square, faces, grey, "ulr", [(cam, photo)], radius=1.0, backdrop=False).render(cam)
     corner = (slice(0, 5), slice(0, 5))  # off the square, the top-left of the frame
     assert (off.alpha[corner] == 0).all() and np.allclose(off.rgb[corner], BACKGROUND)
     assert (on.alpha[corner] == 1).all() and np.allclose(on.rgb[corner], (1.0, 0.0, 0.0), atol=1e-3)
@@ -226,10 +226,10 @@ def test_a_photo_does_not_colour_backdrop_that_the_mesh_hides_from_it():
     square = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     proxy = MeshRenderer(square, faces, np.full((4, 3), 0.5), "ulr", [(source, np.zeros((30, 40, 3), np.float32))],
-                      radius=1.0, background=True)
+                      radius=1.0, backdrop=True)
     hits_source = np.isfinite(cast_rays(proxy.scene, source)[0]).reshape(30, 40)
     photo = np.where(hits_source[..., None], (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)).astype(np.float32)
-    proxy = MeshRenderer(square, faces, np.full((4, 3), 0.5), "ulr", [(source, photo)], radius=1.0, background=True)
+    proxy = MeshRenderer(square, faces, np.full((4, 3), 0.5), "ulr", [(source, photo)], radius=1.0, backdrop=True)
     out = proxy.render(target)
     backdrop = ~np.isfinite(cast_rays(proxy.scene, target)[0]).reshape(30, 40) & (out.alpha > 0)
     assert backdrop.sum() > 100

@@ -99,7 +99,7 @@ def test_a_method_declared_in_the_tests_runs_through_video_and_evaluate(points_m
     cfg = build_config(None, FAST, {("run", "method"): "points"})
     records, arts = run_pipeline(photos, wd, cfg, with_eval=True, show_progress=False)
     computed = {r.stage for r in records if r.computed}
-    assert computed == {"split", "points", "path", "video", "evaluate"}, "ingest and sfm come from the cache"
+    assert computed == {"split", "points", "fit", "path", "video", "evaluate"}, "ingest and sfm come from the cache"
     assert arts["video"].meta["inputs"].keys() == {"points", "path"}, "video reads what the renderer declares"
     assert (wd / "out" / "flythrough.mp4").stat().st_size > 1000
     metrics = json.loads((wd / "out" / "metrics.json").read_text())
@@ -113,7 +113,7 @@ def test_a_method_declared_in_the_tests_runs_through_video_and_evaluate(points_m
     registry.unregister("points")
     registry.register(Method(**{**POINTS.__dict__, "renderer_version": "2"}))
     records, _ = run_pipeline(photos, wd, cfg, with_eval=True, show_progress=False)
-    assert {r.stage for r in records if r.computed} == {"video", "evaluate"}
+    assert {r.stage for r in records if r.computed} == {"fit", "video", "evaluate"}
 
 
 def test_registering_a_taken_name_is_refused(points_method):

@@ -94,7 +94,7 @@ def test_unwritable_output_folder_is_a_clear_error(planar_run):
     out = wd / "out"
     out.chmod(stat.S_IRUSR | stat.S_IXUSR)
     try:
-        res = CliRunner().invoke(cli, ["run", str(photos), "--workdir", str(wd), *sum([["--set", s] for s in FAST], [])])
+        res = CliRunner().invoke(cli, ["run", str(photos), "--workdir", str(wd), "--method", "planar", *sum([["--set", s] for s in FAST], [])])
     finally:
         out.chmod(0o755)
     assert res.exit_code == 2 and "cannot write" in res.output and "cache is intact" in res.output
@@ -106,7 +106,7 @@ def test_output_path_that_is_a_file_is_a_clear_error(planar_run, tmp_path):
     shutil.copytree(wd, wd2)
     shutil.rmtree(wd2 / "out")
     (wd2 / "out").write_text("a file where the output folder should be")
-    res = CliRunner().invoke(cli, ["run", str(photos), "--workdir", str(wd2), *sum([["--set", s] for s in FAST], [])])
+    res = CliRunner().invoke(cli, ["run", str(photos), "--workdir", str(wd2), "--method", "planar", *sum([["--set", s] for s in FAST], [])])
     assert res.exit_code == 2 and "cannot write" in res.output and "cache is intact" in res.output
     res = CliRunner().invoke(cli, ["status", str(wd2), "--json"])
     assert res.exit_code == 0 or "not an ibr workdir" in res.output

@@ -3,7 +3,7 @@
 A batch file (TOML, see workflows/batch.toml)::
 
     [defaults]                 # applies to every job unless the job overrides it
-    methods = ["planar"]
+    methods = ["gs"]           # default: the default method (ibr params run)
     preset = "default"
     eval = true
     workdir_root = "ibr-batch" # job workdirs: <workdir_root>/<job name>
@@ -35,6 +35,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .errors import IbrError, InputError
+from .registry import methods as known_methods
+from .run import RunParams
 
 JOB_KEYS = {"name", "photos", "methods", "preset", "set", "eval", "workdir"}
 DEFAULT_KEYS = {"methods", "preset", "set", "eval", "workdir_root"}
@@ -102,11 +104,14 @@ def load_batch(path: Path) -> list[Job]:
         if name in names:
             raise InputError(f"{where}: job name {name!r} is used twice")
         names.add(name)
-        methods = entry.get("methods", defaults.get("methods", ["planar"]))
+        methods = entry.get("methods", defaults.get("methods", [RunParams().method]))
         if isinstance(methods, str):
             methods = [methods]
         if not isinstance(methods, list) or not methods or not all(isinstance(m, str) for m in methods):
             raise InputError(f"{where}: 'methods' must be a list of method names")
+        unknown_methods = [m for m in methods if m not in known_methods()]
+        if unknown_methods:
+            raise InputError(f"{where}: unknown method {unknown_methods[0]!r}; methods: {', '.join(known_methods())}")
         sets = {**defaults.get("set", {}), **entry.get("set", {})}
         for k in sets:
             if "." not in k:

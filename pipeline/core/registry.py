@@ -19,7 +19,9 @@ from .stage import Method, Stage
 _discovered: dict[str, Method] | None = None
 _registered: dict[str, Method] = {}
 
-# The stage a plain `ibr run` ends with, and the one `--eval` adds.
+# The stages a plain `ibr run` ends with (the check of the training views' fit first, so
+# that its warning comes before the video), and the one `--eval` adds.
+FIT_STAGE = "fit"
 FINAL_STAGE = "video"
 EVAL_STAGE = "evaluate"
 
@@ -93,7 +95,7 @@ def dependency_order(all_stages: dict[str, Stage]) -> list[str]:
             visit(dep)
         order.append(name)
 
-    tail = ("path", FINAL_STAGE, EVAL_STAGE)  # the stages after the proxy, listed last
+    tail = (FIT_STAGE, "path", FINAL_STAGE, EVAL_STAGE)  # the stages after the proxy, listed last
     for name in all_stages:
         if name not in tail:
             visit(name)

@@ -13,7 +13,7 @@ from .cache import Artifact, Cache, WorkdirLock
 from .dag import StageRecord, effective_config, execute, export_outputs, plan, validate_config, write_run_json
 from .errors import InputError
 from .params import Params, build_params, param
-from .registry import EVAL_STAGE, FINAL_STAGE, get_method, methods, stages
+from .registry import EVAL_STAGE, FINAL_STAGE, FIT_STAGE, get_method, methods, stages
 from .workdir import check_workdir
 
 
@@ -21,7 +21,7 @@ from .workdir import check_workdir
 class RunParams(Params):
     """The `[run]` table of a configuration."""
 
-    method: str = param("planar", "the image-based-rendering method (`ibr methods` lists them)")
+    method: str = param("gs", "the image-based-rendering method (`ibr methods` lists them)")
 
 
 def run_params(cfg: dict) -> RunParams:
@@ -30,14 +30,14 @@ def run_params(cfg: dict) -> RunParams:
 
 def targets_for(until: str | None, with_eval: bool) -> list[str]:
     """The stages a run ends with: `until` (a stage, or a method for its proxy stage), else
-    the video; plus evaluate with `with_eval`."""
+    the training views' fit and the video; plus evaluate with `with_eval`."""
     if until:
         all_stages, all_methods = stages(), methods()
         if until not in all_stages and until not in all_methods:
             raise InputError(f"--until {until!r}: no such stage; stages: {', '.join(all_stages)}")
         targets = [all_methods[until].proxy.name if until in all_methods else until]
     else:
-        targets = [FINAL_STAGE]
+        targets = [FIT_STAGE, FINAL_STAGE]
     if with_eval:
         targets.append(EVAL_STAGE)
     return targets

@@ -11,10 +11,26 @@ declaration (pipeline/methods/<name>/__init__.py) reads the artifacts for them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 BACKGROUND = np.array([0.5, 0.5, 0.5], np.float32)  # neutral grey where no proxy covers
+
+# What a proxy stage's `background` parameter may say: auto (the capture's plain
+# background, detected at ingest, else grey), a colour, or random (Gaussian training only:
+# a new colour each step; rendered as auto).
+BackgroundChoice = Literal["auto", "white", "black", "grey", "random"]
+BACKGROUND_HELP = "colour where the proxy covers nothing: auto (the plain background detected in the photos, else grey), white, black, grey"
+NAMED_BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.5, 0.5, 0.5)}
+
+
+def background_rgb(choice: str, detected) -> np.ndarray:
+    """(3,) float32 RGB in [0, 1] for a BackgroundChoice; `detected`: the capture's plain
+    background (ingest's Manifest.background) or None."""
+    if choice in NAMED_BACKGROUNDS:
+        return np.array(NAMED_BACKGROUNDS[choice], np.float32)
+    return np.array(detected, np.float32) if detected is not None else BACKGROUND.copy()
 
 
 @dataclass

@@ -13,10 +13,12 @@ def load(artifacts):
     from ...stages.sfm import read_sfm
     from .model import read_ply
     from .render import GaussianRenderer
+    from .stage import read_report
 
     gaussians, degree = read_ply(artifacts["gaussians"].file("point_cloud.ply"))
     backend = STAGE.params_of(artifacts["gaussians"]).backend
-    return GaussianRenderer(gaussians, degree, 0.02 * 1.1 * read_sfm(artifacts["sfm"]).radius, backend)
+    background = read_report(artifacts["gaussians"])["background"]
+    return GaussianRenderer(gaussians, degree, 0.02 * 1.1 * read_sfm(artifacts["sfm"]).radius, backend, background)
 
 
 METHOD = Method(

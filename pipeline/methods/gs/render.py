@@ -14,7 +14,7 @@ class GaussianRenderer:
     opacity_logits, sh0, shN) rendered by `rasterization`; splats nearer the camera than
     `near` (scene units) are culled."""
 
-    def __init__(self, gaussians: dict[str, torch.Tensor], sh_degree: int, near: float, backend: str = "auto"):
+    def __init__(self, gaussians: dict[str, torch.Tensor], sh_degree: int, near: float, backend: str = "auto", background=BACKGROUND):
         self.means = gaussians["means"].float().contiguous()
         self.quats = gaussians["quats"].float().contiguous()
         self.scales = torch.exp(gaussians["log_scales"].float()).contiguous()
@@ -23,7 +23,7 @@ class GaussianRenderer:
         self.sh_degree = sh_degree
         self.near = near
         self.backend = backend
-        self.background = torch.from_numpy(BACKGROUND)
+        self.background = torch.as_tensor(np.asarray(background, np.float32))
         from .rasterize import resolve_backend
 
         if resolve_backend(backend) == "gsplat":  # gsplat renders on the GPU

@@ -23,7 +23,8 @@ import numpy as np
 from ...core.errors import InputError
 from ...core.params import param
 from ...core.stage import Stage, StageContext
-from ...render import BACKGROUND
+from ...render import BACKGROUND_HELP, BackgroundChoice, background_rgb
+from ...stages.ingest import read_manifest
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
 from .config import TrainConfig
@@ -38,6 +39,7 @@ class GaussiansParams(TrainConfig):
     images' size."""
 
     resolution: float = param(1.0, "training image size as a fraction of the undistorted photos", gt=0, le=1)
+    background: BackgroundChoice = param("auto", BACKGROUND_HELP + "; random: a new colour each training step")
     max_size: int = param(1600, "and at most this many pixels on the longest side, as the Inria code (0 = no limit)", ge=0)
 
 
@@ -132,8 +134,11 @@ def run(ctx: StageContext) -> dict:
     except RuntimeError as e:
         raise InputError(f"gaussians.backend={p.backend}: {e}; use backend=cpu or auto") from None
 
+    detected = read_manifest(ctx.inputs["ingest"]).background
+    rendered_background = background_rgb(p.background, detected)
+    training_background = None if p.background == "random" else rendered_background
     trainer, resumed_from = _resume(
-        ctx, lambda: Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, BACKGROUND)
+        ctx, lambda: Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, training_background)
     )
     t0 = time.perf_counter()
     losses = _train(ctx, trainer, backend)
@@ -152,6 +157,8 @@ def run(ctx: StageContext) -> dict:
         "final_loss": float(np.mean(losses[-50:])) if losses else None,
         "training_views": len(cams),
         "training_size": [cams[0].width, cams[0].height],
+        "background": [float(v) for v in rendered_background],
+        "training_background": "random" if training_background is None else [float(v) for v in training_background],
     }
     (ctx.out / "gaussians.json").write_text(json.dumps(report, indent=1))
     ctx.info(f"{trainer.count:,} Gaussians after {p.iterations} iterations, {seconds:.0f} s ({report['seconds_per_iteration']:.3f} s/iteration)")
@@ -160,10 +167,15 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="gaussians",
-    version="1",
+    version="2",
     params=GaussiansParams,
-    needs=("sfm", "split"),
+    needs=("sfm", "split", "ingest"),
     run=run,
     summary="train 3D Gaussians on the training views (CPU kernels or gsplat); Inria .ply",
     exports=(("point_cloud.ply", "gaussians.ply"),),
 )
+
+
+def read_report(artifact) -> dict:
+    """gaussians.json: count, SH degree, timings, the background rendered (RGB) and trained."""
+    return json.loads(artifact.file("gaussians.json").read_text())

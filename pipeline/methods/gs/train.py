@@ -56,7 +56,9 @@ class Trainer:
 
     cameras: list of pipeline.geometry.camera.Camera; images: list of (H, W, 3) float32 arrays in
     [0, 1] of the same size as their cameras. extent: scene extent in scene units (scales
-    the position learning rate and the split/prune sizes). background: (3,) RGB.
+    the position learning rate and the split/prune sizes). background: (3,) RGB, or None
+    for a random colour each step (drawn from the trainer's generator, so a resumed run
+    draws the same ones): the Gaussians then cannot leave the background to it.
     """
 
     def __init__(self, config: TrainConfig, gaussians: dict[str, torch.Tensor], cameras, images, extent: float, background):
@@ -68,7 +70,8 @@ class Trainer:
         self.device = torch.device("cuda") if resolve_backend(config.backend) == "gsplat" else torch.device("cpu")
         dev = self.device
         self.extent = float(extent)
-        self.background = torch.as_tensor(np.asarray(background, np.float32)).to(dev)
+        self.random_background = background is None
+        self.background = torch.full((3,), 0.5, device=dev) if background is None else torch.as_tensor(np.asarray(background, np.float32)).to(dev)
         self.near = 0.02 * self.extent
         self.params = {k: gaussians[k].clone().float().to(dev).requires_grad_(True) for k in FIELDS}
         self.opt = Adam(self.params, self._lrs(0))
@@ -144,6 +147,8 @@ class Trainer:
         """One iteration; returns the loss."""
         c = self.cfg
         index = self._next_view()
+        if self.random_background:
+            self.background = torch.rand(3, generator=self.generator).to(self.device)
         level = self.level(self.step)
         target, _, w, h = self.pyramids[index][level]
         t0 = time.perf_counter()

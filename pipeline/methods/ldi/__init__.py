@@ -9,13 +9,16 @@ from .stage import STAGE
 
 
 def load(artifacts):
+    from ...render import background_rgb
+    from ...stages.ingest import read_manifest
     from ...stages.sfm import read_sfm
     from .render import LayeredDepthImage, LdiRenderer
     from .stage import read_ldis
 
     params, refs = read_ldis(artifacts["ldi"])
     ldis = [LayeredDepthImage(r.camera, r.offsets, r.depth, r.color, params.layers, r.support) for r in refs]
-    return LdiRenderer(ldis, read_sfm(artifacts["sfm"]).radius)
+    background = background_rgb(params.background, read_manifest(artifacts["ingest"]).background)
+    return LdiRenderer(ldis, read_sfm(artifacts["sfm"]).radius, background=background)
 
 
 METHOD = Method(
@@ -23,6 +26,6 @@ METHOD = Method(
     proxy=STAGE,
     load=load,
     renderer_version="2",
-    render_inputs=("sfm",),
+    render_inputs=("sfm", "ingest"),
     help="layered depth images: depth maps warped into a few references, surfaces behind the front kept as layers",
 )

@@ -145,20 +145,31 @@ class LdiRenderer:
     """Warps the reference LDIs nearest the target camera and composites them.
     radius: the scene radius (scene units) that scales camera distances in view_costs."""
 
-    def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = 2):
+    def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = 2, background=BACKGROUND):
         self.ldis = ldis
         self.radius = radius
         self.blend = blend
+        self.background = np.asarray(background, np.float32)
 
     def render(self, camera: Camera) -> RenderResult:
         return self.render_with_layers(camera)[0]
 
-    def render_with_layers(self, camera: Camera) -> tuple[RenderResult, np.ndarray]:
+    def render_without(self, camera: Camera, name: str | None) -> RenderResult:
+        """The render without the reference LDI of the view called `name` (a leave-one-out
+        check of how well the other references explain a training view)."""
+        return self.render_with_layers(camera, without=name)[0]
+
+    def render_with_layers(self, camera: Camera, without: str | None = None) -> tuple[RenderResult, np.ndarray]:
         """The render and the (H, W) int32 index of the layer each pixel shows (-1 where
         no layer reached it before hole filling; 0 is the front layer)."""
         costs = view_costs([l.camera for l in self.ldis], camera, self.radius)
-        ranked = np.argsort(costs)
+        costs = np.where([l.camera.name == without for l in self.ldis], np.inf, costs)
+        ranked = np.array([i for i in np.argsort(costs) if np.isfinite(costs[i])], np.int64)
         order = ranked[: self.blend]
+        if len(order) == 0:
+            empty = RenderResult(np.broadcast_to(self.background, (camera.height, camera.width, 3)).astype(np.float32),
+                                 np.zeros((camera.height, camera.width), np.float32), np.zeros((camera.height, camera.width), np.float32))
+            return empty, np.full((camera.height, camera.width), -1, np.int32)
         warps = [self.ldis[i].warp(camera) for i in order]
         w = 1.0 / np.maximum(costs[order], 1e-6)
         zbuf, rgb, lay, inf = warps[0]
@@ -187,6 +198,6 @@ class LdiRenderer:
         shown_layer = np.where(covered, lay, -1)
         zbuf, rgb = fill_holes(zbuf, rgb, FILL_PASSES)
         filled = np.isfinite(zbuf)
-        rgb[~filled] = BACKGROUND
+        rgb[~filled] = self.background
         depth = np.where(filled, zbuf, 0.0).astype(np.float32)
         return RenderResult(rgb.astype(np.float32), filled.astype(np.float32), depth), shown_layer

@@ -36,6 +36,7 @@ from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
 from ...io.images import read_rgb_float
+from ...render import BACKGROUND_HELP, BackgroundChoice
 from ...stages.depth import read_depth
 from ...stages.split import read_split
 
@@ -51,6 +52,7 @@ class LdiParams(Params):
     depth_tolerance: float = param(0.02, "relative depth gap that separates two surfaces", gt=0, lt=1)
     min_support: float = param(0.5, "cosine-weighted samples a layer needs to be kept", ge=0)
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
+    background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
 
 def choose_references(cams: list[Camera], k: int) -> list[int]:

@@ -11,6 +11,8 @@ from .stage import STAGE
 
 
 def load(artifacts):
+    from ...render import background_rgb
+    from ...stages.ingest import read_manifest
     from ...stages.sfm import read_sfm
     from ...stages.split import read_split
     from .render import MeshRenderer
@@ -19,11 +21,14 @@ def load(artifacts):
     params = STAGE.params_of(artifacts["mesh"])
     mesh = read_mesh(artifacts["mesh"], with_atlas=params.blend == "baked")
     sfm = read_sfm(artifacts["sfm"])
+    background = background_rgb(params.background, read_manifest(artifacts["ingest"]).background)
     if params.blend == "baked" and mesh.texture is not None:
         grey = np.full((len(mesh.atlas_vertices), 3), 0.5, np.float32)
-        return MeshRenderer(mesh.atlas_vertices, mesh.atlas_faces, grey, "baked", [], sfm.radius, uvs=mesh.uvs, texture=mesh.texture)
+        return MeshRenderer(mesh.atlas_vertices, mesh.atlas_faces, grey, "baked", [], sfm.radius, uvs=mesh.uvs,
+                            texture=mesh.texture, background=background)
     sources = sfm.views(read_split(artifacts["split"]).train) if params.blend == "ulr" else []
-    return MeshRenderer(mesh.vertices, mesh.faces, mesh.colors, params.blend, sources, sfm.radius, background=params.background)
+    return MeshRenderer(mesh.vertices, mesh.faces, mesh.colors, params.blend, sources, sfm.radius,
+                        backdrop=params.backdrop, background=background)
 
 
 METHOD = Method(
@@ -31,6 +36,6 @@ METHOD = Method(
     proxy=STAGE,
     load=load,
     renderer_version="7",
-    render_inputs=("sfm", "split"),
+    render_inputs=("sfm", "split", "ingest"),
     help="fused mesh (TSDF + Poisson) with view-dependent texture mapping from the photos",
 )

@@ -9,7 +9,7 @@ et al. 2001): penalty = angle between the novel and source rays + a resolution t
 smallest penalties, times a fade to zero near each photo's border, normalized. Because the
 threshold is the (k+1)-th penalty, a photo's weight reaches zero before it leaves the set:
 weights change continuously along a path. Pixels no photo sees get the vertex colours.
-With `background` (a mesh-stage parameter, on by default), pixels whose ray misses the mesh
+With `backdrop` (a mesh-stage parameter, on by default), pixels whose ray misses the mesh
 are blended the same way at the ray's exit from a sphere just beyond the mesh and the
 photos (about the mesh's centroid, BACKGROUND_MARGIN x the radius that holds 99 % of its
 vertices and every photo's centre), where the mesh does not hide that point from a photo:
@@ -43,8 +43,10 @@ class MeshRenderer:
     shown instead. radius: the scene radius (scene units) that scales camera distances."""
 
     def __init__(self, vertices, faces, colors, blend: str = "ulr", sources=None, radius: float = 1.0, k: int = 4,
-                 uvs=None, texture=None, background: bool = False):
-        self.background = background and blend == "ulr" and len(vertices) > 0 and bool(sources)
+                 uvs=None, texture=None, backdrop: bool = False, background=BACKGROUND):
+        self.backdrop = backdrop and blend == "ulr" and len(vertices) > 0 and bool(sources)
+        self._without: str | None = None  # a source left out of the blend (render_without)
+        self.background = np.asarray(background, np.float32)
         self.faces = faces.astype(np.int64)
         self.colors = colors.astype(np.float32)
         self.blend = blend
@@ -55,7 +57,7 @@ class MeshRenderer:
         self.scene = raycasting_scene(vertices, faces)
         self.source_cameras: list[Camera] = [cam for cam, _ in sources or []]
         self._stack_sources(sources or [])
-        if self.background:
+        if self.backdrop:
             self.backdrop_center = np.asarray(vertices, np.float64).mean(axis=0)
             r99 = np.percentile(np.linalg.norm(vertices - self.backdrop_center, axis=1), 99)
             r_cams = max(np.linalg.norm(c.center - self.backdrop_center) for c in self.source_cameras)
@@ -85,13 +87,24 @@ class MeshRenderer:
 
     def _candidates(self, camera: Camera) -> list[int]:
         costs = view_costs(self.source_cameras, camera, self.radius)
-        return list(np.argsort(costs)[:CANDIDATES])
+        if self._without is not None:
+            costs = np.where([c.name == self._without for c in self.source_cameras], np.inf, costs)
+        return [int(i) for i in np.argsort(costs)[:CANDIDATES] if np.isfinite(costs[i])]
+
+    def render_without(self, camera: Camera, name: str | None) -> RenderResult:
+        """The render with the source photo called `name` left out of the blend (a
+        leave-one-out check of how well the other photos explain a training view)."""
+        self._without = name
+        try:
+            return self.render(camera)
+        finally:
+            self._without = None
 
     def render(self, camera: Camera) -> RenderResult:
         H, W = camera.height, camera.width
         t, prim, uv, dirs = self._cast(camera)
         ok = np.isfinite(t)
-        rgb = np.broadcast_to(BACKGROUND, (H * W, 3)).copy()
+        rgb = np.broadcast_to(self.background, (H * W, 3)).copy()
         if ok.any():
             tri = self.faces[prim[ok]]
             w1, w2 = uv[ok, 0:1], uv[ok, 1:2]
@@ -108,7 +121,7 @@ class MeshRenderer:
                 rgb[idx[covered]] = blended[covered]
         depth = np.where(ok, t, 0.0)
         filled = ok.copy()
-        if self.background and not ok.all():
+        if self.backdrop and not ok.all():
             miss = np.flatnonzero(~ok)
             t_bg = self._backdrop_exit(camera.center, dirs[miss])
             hit = np.isfinite(t_bg)

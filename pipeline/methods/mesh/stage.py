@@ -33,6 +33,7 @@ from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
 from ...io.images import read_rgb
 from ...io.o3d import import_open3d
+from ...render import BACKGROUND_HELP, BackgroundChoice
 from ...stages.depth import read_depth
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
@@ -60,7 +61,8 @@ class MeshParams(Params):
     fill_holes: Literal["poisson", "off"] = param("poisson", "poisson: the fused surface re-fitted by screened Poisson reconstruction, holes closed; off: the TSDF surface")
     poisson_depth: int = param(9, "octree depth of the Poisson solve (9: cells of about 1/512 of the scene)", ge=5, le=12)
     fill_max_gap: float = param(0.3, "Poisson surface farther than this share of the scene radius from the fused surface is dropped", gt=0)
-    background: bool = param(True, "with blend ulr, pixels that miss the mesh are blended from the photos on a sphere beyond it")
+    backdrop: bool = param(True, "with blend ulr, pixels that miss the mesh are blended from the photos on a sphere beyond it")
+    background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
 
 def o3d_intrinsic(cam: Camera) -> np.ndarray:

@@ -8,13 +8,16 @@ from .stage import STAGE
 
 
 def load(artifacts):
+    from ...render import background_rgb
+    from ...stages.ingest import read_manifest
     from ...stages.sfm import read_sfm
     from .render import PlanarRenderer, PlanarView
     from .stage import read_planes
 
     sfm = read_sfm(artifacts["sfm"])
     views = [PlanarView.of(sfm.camera(v["name"]), v["normal"], v["offset"], sfm.image(v["name"])) for v in read_planes(artifacts["planar"])]
-    return PlanarRenderer(views, sfm.radius)
+    background = background_rgb(STAGE.params_of(artifacts["planar"]).background, read_manifest(artifacts["ingest"]).background)
+    return PlanarRenderer(views, sfm.radius, background=background)
 
 
 METHOD = Method(
@@ -22,6 +25,6 @@ METHOD = Method(
     proxy=STAGE,
     load=load,
     renderer_version="2",
-    render_inputs=("sfm",),
+    render_inputs=("sfm", "ingest"),
     help="Photo Tourism planes: a plane per photo, the nearest photos warped and blended (fast, flat)",
 )

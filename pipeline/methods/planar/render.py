@@ -40,9 +40,12 @@ class PlanarView:
 
 
 def blend_weights(costs: np.ndarray, k: int) -> dict[int, float]:
-    """Indices of the k cheapest views -> weight (1 - c / c_(k+1))^2, continuous in the costs."""
-    order = np.argsort(costs)
-    if len(costs) > k:
+    """Indices of the k cheapest views -> weight (1 - c / c_(k+1))^2, continuous in the costs.
+    Views of infinite cost are left out."""
+    order = np.array([i for i in np.argsort(costs) if np.isfinite(costs[i])], np.int64)
+    if len(order) == 0:
+        return {}
+    if len(order) > k:
         ref = costs[order[k]]
     else:
         ref = costs[order[-1]] * 1.5 + 1e-6
@@ -76,16 +79,24 @@ def plane_homography(src: Camera, dst: Camera, normal: np.ndarray, offset: float
 class PlanarRenderer:
     """Blends the k photos nearest the target camera, each warped through its plane."""
 
-    def __init__(self, views: list[PlanarView], radius: float, k: int = 3):
+    def __init__(self, views: list[PlanarView], radius: float, k: int = 3, background=BACKGROUND):
         if k < 2:
             raise ValueError("planar blending needs k >= 2: with one view, the choice pops when two views tie")
         self.views = views
         self.radius = radius
         self.k = k
+        self.background = np.asarray(background, np.float32)
 
     def render(self, camera: Camera) -> RenderResult:
+        return self.render_without(camera, None)
+
+    def render_without(self, camera: Camera, name: str | None) -> RenderResult:
+        """The render from every photo but the one called `name` (a leave-one-out check of
+        how well the other photos explain a training view)."""
         H, W = camera.height, camera.width
-        weights = blend_weights(view_costs([v.camera for v in self.views], camera, self.radius), self.k)
+        costs = view_costs([v.camera for v in self.views], camera, self.radius)
+        costs = np.where([v.camera.name == name for v in self.views], np.inf, costs)
+        weights = blend_weights(costs, self.k)
         acc = np.zeros((H, W, 3), np.float32)
         wsum = np.zeros((H, W), np.float32)
         dsum = np.zeros((H, W), np.float32)
@@ -126,6 +137,6 @@ class PlanarRenderer:
         safe = np.where(covered, wsum, 1.0)
         rgb = acc / safe[..., None]
         alpha = np.where(covered, cover, 0.0).astype(np.float32)
-        rgb = rgb * alpha[..., None] + BACKGROUND * (1.0 - alpha[..., None])
+        rgb = rgb * alpha[..., None] + self.background * (1.0 - alpha[..., None])
         depth = np.where(covered, dsum / safe, 0.0).astype(np.float32)
         return RenderResult(rgb.astype(np.float32), alpha, depth)

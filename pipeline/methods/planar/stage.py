@@ -22,6 +22,7 @@ from ...core.cache import Artifact
 from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
+from ...render import BACKGROUND_HELP, BackgroundChoice
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
 
@@ -34,6 +35,7 @@ class PlanarParams(Params):
     iterations: int = param(300, "RANSAC samples", ge=1)
     max_tilt_deg: float = param(75.0, "a plane tilted more than this from facing the camera is degenerate", gt=0, le=90)
     seed: int = param(0, "random seed of RANSAC")
+    background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
 
 def fit_plane_lsq(points: np.ndarray) -> tuple[np.ndarray, float]:
