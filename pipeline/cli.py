@@ -240,16 +240,19 @@ def clean(workdir, stage):
 @click.option("--novel", type=int, default=8, show_default=True, help="novel test views off the capture path")
 @click.option("--size", default="480x360", show_default=True, help="WxH")
 @click.option("--seed", type=int, default=0, show_default=True)
-def sample(out, views, novel, size, seed):
-    """Write the synthetic sample capture (photos, true cameras, depth, novel views) to OUT."""
-    from sample_data_gen.scene import generate, parse_size
+@click.option("--scene", type=click.Choice(["room", "object"]), default="room", show_default=True,
+              help="room: objects before three walls, views on an arc; object: a printed box on white, all round at two heights")
+def sample(out, views, novel, size, seed, scene):
+    """Write a synthetic capture (photos, true cameras, depth, novel views) to OUT."""
+    from sample_data_gen import generate, generate_object
+    from sample_data_gen.scene import parse_size
 
     try:
         w, h = parse_size(size)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--size")
     t0 = time.perf_counter()
-    generate(out, views=views, novel=novel, width=w, height=h, seed=seed)
+    (generate_object if scene == "object" else generate)(out, views=views, novel=novel, width=w, height=h, seed=seed)
     console.print(f"sample capture: {views} views + {novel} novel views at {w}x{h} in {out} ({time.perf_counter() - t0:.1f} s)")
 
 

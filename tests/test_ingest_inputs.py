@@ -244,3 +244,25 @@ def test_a_video_runs_through_sfm_with_sequential_matching(clip, tmp_path):
     _, arts = run_pipeline(clip, tmp_path / "w", build_config(None, sets, {}), until="sfm", show_progress=False)
     report = json.loads(arts["sfm"].file("report.json").read_text())
     assert len(report["registered"]) == 12 and report["matcher"].startswith("sequential")
+
+
+# -- a plain background -------------------------------------------------------------------
+
+
+def test_a_plain_background_is_detected_and_a_room_is_not(small_capture, tmp_path):
+    from pipeline.render import BACKGROUND, background_rgb
+    from pipeline.stages.ingest.background import detect_background
+    from sample_data_gen import generate_object
+
+    obj = generate_object(tmp_path / "object", views=6, novel=0, width=160, height=120)
+    bg = detect_background(sorted((obj / "images").iterdir()))
+    assert bg.plain and min(bg.rgb) > 0.9
+    room = detect_background(sorted((small_capture / "images").iterdir()))
+    assert not room.plain
+    manifest, art = _ingest(obj, tmp_path / "w")
+    assert manifest["background"]["plain"]
+    from pipeline.stages.ingest import read_manifest
+
+    detected = read_manifest(art).background
+    assert np.allclose(background_rgb("auto", detected), detected) and np.allclose(background_rgb("auto", None), BACKGROUND)
+    assert np.allclose(background_rgb("black", detected), 0) and np.allclose(background_rgb("white", None), 1)

@@ -100,7 +100,7 @@ def test_a_method_declared_in_the_tests_runs_through_video_and_evaluate(points_m
     records, arts = run_pipeline(photos, wd, cfg, with_eval=True, show_progress=False)
     computed = {r.stage for r in records if r.computed}
     assert computed == {"split", "points", "fit", "path", "video", "evaluate"}, "ingest and sfm come from the cache"
-    assert arts["video"].meta["inputs"].keys() == {"points", "path"}, "video reads what the renderer declares"
+    assert arts["video"].meta["inputs"].keys() == {"points", "path", "ingest"}, "video reads what the renderer declares"
     assert (wd / "out" / "flythrough.mp4").stat().st_size > 1000
     metrics = json.loads((wd / "out" / "metrics.json").read_text())
     assert metrics["method"] == "points" and metrics["heldout"]["count"] == 2

@@ -15,6 +15,7 @@ import numpy as np
 from ..core.params import Params, param
 from ..core.stage import RENDERER, Stage, StageContext, renderer_fingerprint
 from ..io.video import Mp4Writer
+from .ingest import read_manifest
 from .path import load_path
 
 X264Preset = Literal["ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow"]
@@ -37,7 +38,8 @@ def run(ctx: StageContext) -> dict:
             writer.write(result.to_uint8())
             empty.append(float(np.mean(result.alpha < 0.5)))
     mean_empty = float(np.mean(empty))
-    if mean_empty > 0.3:
+    # on a plain background (an object on a sheet) most of every frame is background
+    if mean_empty > 0.3 and read_manifest(ctx.inputs["ingest"]).background is None:
         ctx.warn(f"{mean_empty:.0%} of the video's pixels show no proxy (background); the path may leave the captured views")
     return {"frames": len(cams), "width": doc["width"], "height": doc["height"], "fps": doc["fps"], "empty_share": mean_empty}
 
@@ -47,7 +49,7 @@ STAGE = Stage(
     version="1",
     params=VideoParams,
     fingerprint=renderer_fingerprint,
-    needs=(RENDERER, "path"),
+    needs=(RENDERER, "path", "ingest"),
     run=run,
     summary="render the path with the method's renderer and encode an H.264 MP4",
     exports=(("flythrough.mp4", "flythrough.mp4"),),
