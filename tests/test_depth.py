@@ -5,6 +5,8 @@ import json
 
 import cv2
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.io.colmap_dense import read_colmap_array, write_colmap_array
@@ -130,3 +132,27 @@ def test_view_without_sources_is_skipped_with_a_warning(small_run, tmp_path, mon
     assert info["views"]["view_001.png"]["skipped"] is True
     assert info["kept_share"] > 0.2 and art.file("fused.ply").stat().st_size > 0
     assert len(list(art.file("preview").glob("*.png"))) == 9
+
+
+@given(st.integers(1, 7), st.integers(0, 6), st.integers(0, 10_000))
+@settings(max_examples=40, deadline=None)
+def test_mean_of_smallest_is_the_mean_of_the_n_smallest(s, drop, seed):
+    from pipeline.stages.depth.mvs import mean_of_smallest
+
+    n = max(1, s - drop)
+    rng = np.random.default_rng(seed)
+    costs = [rng.random((4, 5)).astype(np.float32) * 2 for _ in range(s)]
+    expect = np.sort(np.stack(costs), axis=0)[:n].mean(axis=0)
+    assert np.allclose(mean_of_smallest(costs, n), expect, atol=1e-6)
+
+
+def test_plane_homography_maps_a_plane_point_between_the_views():
+    from pipeline.stages.depth.mvs import plane_homography
+
+    ref, src = _cam(0.0), _cam(0.6)
+    X_ref = np.array([0.4, -0.3, 4.0])  # a point on the plane z = 4 in ref's camera frame
+    uv_ref = ref.K @ X_ref / X_ref[2] - np.array([0.5, 0.5, 0])  # OpenCV pixel convention
+    Xw = ref.R.T @ (X_ref - ref.t)
+    uv_src, _ = src.project(Xw[None])
+    m = plane_homography(ref, src, 4.0) @ np.array([uv_ref[0], uv_ref[1], 1.0])
+    assert np.allclose(m[:2] / m[2], uv_src[0] - 0.5, atol=1e-9)

@@ -1,6 +1,6 @@
 """depth: per-view depth maps by multi-view stereo, in COLMAP's dense workspace layout.
 
-Backends: ``cpu`` (pipeline.stages.depth.mvs: torch plane sweep + geometric consistency), ``colmap``
+Backends: ``cpu`` (mvs.py: an OpenCV plane sweep + geometric consistency), ``colmap``
 (pycolmap.patch_match_stereo, which needs CUDA), ``auto`` (colmap where pycolmap has CUDA).
 Only training views (the split stage) are reconstructed and used as sources.
 
@@ -39,7 +39,7 @@ from ..split import read_split
 
 @dataclass(frozen=True)
 class DepthParams(Params):
-    backend: Literal["auto", "cpu", "colmap"] = param("auto", "cpu: torch plane sweep; colmap: COLMAP patch match (needs CUDA); auto: colmap where pycolmap has CUDA")
+    backend: Literal["auto", "cpu", "colmap"] = param("auto", "cpu: plane sweep on the CPU; colmap: COLMAP patch match (needs CUDA); auto: colmap where pycolmap has CUDA")
     scale: float = param(1.0, "depth resolution as a fraction of the undistorted photos", gt=0, le=1)
     max_size: int = param(800, "and at most this many pixels on the longest side (0 = no limit)", ge=0)
     num_depths: int = param(160, "plane-sweep hypotheses, uniform in inverse depth", ge=8)
@@ -168,14 +168,11 @@ def _colmap_depth(ctx: StageContext, names: list[str], sources: dict[str, list[s
 
 
 def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: DepthParams):
-    """The torch plane sweep of every view with sources, then the geometric-consistency
+    """The plane sweep of every view with sources, then the geometric-consistency
     filter against the nearest views with a depth map. Returns photometric and filtered
     depth maps and the consistent-view counts; records each view's depth range in `info`."""
-    import torch
-
     from .mvs import SweepOptions, geometric_filter, plane_sweep
 
-    torch.set_num_threads(os.cpu_count() or 1)
     opt = SweepOptions(num_depths=p.num_depths, window=p.window, min_ncc=p.min_ncc, min_texture_std=p.min_texture_std)
     needed = set(names).union(*(sources[n] for n in names))
     grays = {n: _gray(ctx.out / "images" / n) for n in sorted(needed)}
