@@ -241,8 +241,10 @@ def clean(workdir, stage):
 @click.option("--size", default="480x360", show_default=True, help="WxH")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--scene", type=click.Choice(["room", "object"]), default="room", show_default=True,
-              help="room: objects before three walls, views on an arc; object: a printed box on white, all round at two heights")
-def sample(out, views, novel, size, seed, scene):
+              help="room: objects before three walls; object: a printed box on white, all round at two heights")
+@click.option("--path", "camera_path", type=click.Choice(["arc", "random", "forward"]), default="arc", show_default=True,
+              help="room cameras: an arc in capture order, random unordered viewpoints, or a forward-facing grid")
+def sample(out, views, novel, size, seed, scene, camera_path):
     """Write a synthetic capture (photos, true cameras, depth, novel views) to OUT."""
     from sample_data_gen import generate, generate_object
     from sample_data_gen.scene import parse_size
@@ -252,7 +254,10 @@ def sample(out, views, novel, size, seed, scene):
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--size")
     t0 = time.perf_counter()
-    (generate_object if scene == "object" else generate)(out, views=views, novel=novel, width=w, height=h, seed=seed)
+    if scene == "object":
+        generate_object(out, views=views, novel=novel, width=w, height=h, seed=seed)
+    else:
+        generate(out, views=views, novel=novel, width=w, height=h, seed=seed, path=camera_path)
     console.print(f"sample capture: {views} views + {novel} novel views at {w}x{h} in {out} ({time.perf_counter() - t0:.1f} s)")
 
 

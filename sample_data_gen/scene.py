@@ -2,7 +2,8 @@
 
 World frame: metres, z up, the floor at z = 0. Objects stand near the origin in front of
 three walls; the training cameras move along a smooth arc in front of them, and the novel
-test views sit off that arc (other heights and distances).
+test views sit off that arc (other heights and distances). Other camera paths: random
+viewpoints in front of the objects (unordered), or a forward-facing grid (LLFF style).
 
 Textures are fractal noise without repetition (periodic textures defeat SIFT matching),
 applied by triplanar projection so every surface gets detail at all scales; shading is
@@ -116,7 +117,14 @@ def _scene(rng: np.random.Generator) -> list[Surface]:
     return surfaces
 
 
-def _cameras(views: int, novel: int, width: int, height: int) -> tuple[list[Camera], list[Camera]]:
+PATHS = ("arc", "random", "forward")
+
+
+def _cameras(views: int, novel: int, width: int, height: int, path: str = "arc", seed: int = 0) -> tuple[list[Camera], list[Camera]]:
+    """Training and novel cameras. arc: a smooth arc in front of the objects (names in
+    capture order); random: unordered viewpoints in front of them (positions, heights and
+    aims drawn at random); forward: a forward-facing grid, LLFF style (every camera looks
+    the same way, from a small rectangle), with the novel views inside it."""
     K = intrinsics(0.9 * width, 0.9 * width, width / 2, height / 2)
     up = np.array([0.0, 0.0, 1.0])
 
@@ -126,6 +134,33 @@ def _cameras(views: int, novel: int, width: int, height: int) -> tuple[list[Came
         eye[2] = z
         R = look_at(eye, TARGET + np.asarray(target_shift), up)
         return Camera(K, R, -R @ eye, width, height, name)
+
+    if path == "random":
+        rng = np.random.default_rng(1_000 + seed)
+
+        def draw(name):
+            shift = (rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2))
+            return cam(rng.uniform(-60, 60), rng.uniform(3.2, 5.0), rng.uniform(0.9, 2.1), name, shift)
+
+        return [draw(f"view_{i:03d}.png") for i in range(views)], [draw(f"novel_{i:03d}.png") for i in range(novel)]
+    if path == "forward":
+        rng = np.random.default_rng(2_000 + seed)
+        cols = int(np.ceil(np.sqrt(views * 4 / 3)))
+        rows = int(np.ceil(views / cols))
+
+        def facing(x, z, name):
+            eye = np.array([x, -3.4, z])
+            R = look_at(eye, eye + np.array([0.0, 1.0, -0.12]), up)
+            return Camera(K, R, -R @ eye, width, height, name)
+
+        train = []
+        for i in range(views):
+            r, c = divmod(i, cols)
+            x = -0.6 + 1.2 * c / max(cols - 1, 1) + rng.uniform(-0.03, 0.03)
+            z = 1.15 + 0.7 * r / max(rows - 1, 1) + rng.uniform(-0.03, 0.03)
+            train.append(facing(x, z, f"view_{i:03d}.png"))
+        test = [facing(rng.uniform(-0.45, 0.45), rng.uniform(1.25, 1.75), f"novel_{i:03d}.png") for i in range(novel)]
+        return train, test
 
     train = []
     for i in range(views):
@@ -233,17 +268,20 @@ def _write_set(folder: Path, cams: list[Camera], renderer: Renderer, depth_dir: 
     (folder / "ground_truth_cameras.json").write_text(json.dumps(doc, indent=1))
 
 
-def generate(out, views: int = 32, novel: int = 8, width: int = 480, height: int = 360, seed: int = 0) -> Path:
-    """Write a synthetic capture to `out` (see the module docstring). Deterministic for a seed."""
+def generate(out, views: int = 32, novel: int = 8, width: int = 480, height: int = 360, seed: int = 0, path: str = "arc") -> Path:
+    """Write a synthetic capture to `out` (see the module docstring), the cameras on `path`
+    (PATHS, see _cameras). Deterministic for a seed."""
     if views < 3:
         raise ValueError("views must be >= 3")
+    if path not in PATHS:
+        raise ValueError(f"path {path!r}: expected one of {', '.join(PATHS)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     texture = _fractal_texture(rng, TEXTURE_SIZE)
     surfaces = _scene(rng)
     renderer = Renderer(surfaces, texture)
-    train, test = _cameras(views, novel, width, height)
+    train, test = _cameras(views, novel, width, height, path, seed)
     _write_set(out, train, renderer, out / "depth")
     if novel > 0:
         _write_set(out / "novel", test, renderer, None)

@@ -1,7 +1,8 @@
 """sfm: structure from motion with pycolmap, undistorted to PINHOLE, plus a scene frame.
 
-Feature extraction (SIFT), matching (exhaustive up to `exhaustive_max_images`,
-sequential beyond it or when asked), incremental (default) or global mapping, the
+Feature extraction (SIFT), matching (exhaustive up to `exhaustive_max_images`; beyond it
+sequential with loop closures for photos in capture order, image retrieval for the rest:
+retrieval.py), incremental (default) or global mapping, the
 largest model kept, then a final bundle adjustment under a robust loss; unless the
 intrinsics are given it also refines the principal point when that is well determined
 (pycolmap keeps it at the image centre; DESIGN-NOTES.md says why that matters). See
@@ -41,7 +42,7 @@ from ...io.colmap import model_points, point_visibility, read_model
 from ..ingest import Manifest, read_manifest
 from .refine import RefineOptions, refine
 
-Matcher = Literal["auto", "exhaustive", "sequential"]
+Matcher = Literal["auto", "exhaustive", "sequential", "retrieval"]
 Mapper = Literal["incremental", "global"]
 Loss = Literal["cauchy", "soft_l1", "huber", "trivial"]
 
@@ -50,14 +51,16 @@ Loss = Literal["cauchy", "soft_l1", "huber", "trivial"]
 class SfmParams(Params):
     camera_model: str = param("auto", "COLMAP camera model, or auto: PINHOLE when intrinsics are given, else SIMPLE_RADIAL")
     intrinsics: str = param("", "known intrinsics 'fx,fy,cx,cy' in pixels of the original photos, or a K.txt path; fixes the camera; empty: estimated")
-    matcher: Matcher = param("auto", "feature matching: auto is exhaustive up to exhaustive_max_images, else sequential")
+    matcher: Matcher = param("auto", "feature matching: auto is exhaustive up to exhaustive_max_images; above, sequential with loop closures for photos in capture order (a video, or names that follow the path), else retrieval")
     exhaustive_max_images: int = param(60, "captures up to this many photos are matched exhaustively", ge=2)
     sequential_overlap: int = param(10, "sequential matching: each photo is matched with this many next ones", ge=1)
+    retrieval_neighbors: int = param(25, "retrieval matching: each photo is matched with this many most similar ones (a vocabulary built from the capture)", ge=2)
     mapper: Mapper = param("incremental", "incremental (COLMAP) or global (GLOMAP) mapping")
     refine_principal_point: Literal["auto", "on", "off"] = param("auto", "refine the principal point in the final bundle adjustment: auto keeps it when well determined")
     refine_loss: Loss = param("cauchy", "robust loss of the final bundle adjustment; trivial is plain least squares")
     refine_loss_scale: float = param(1.0, "residual in pixels where the robust loss starts to discount", gt=0)
     max_features: int = param(8192, "SIFT features per photo", ge=100)
+    max_image_size: int = param(1600, "features are extracted from the photo downscaled to at most this many pixels on its longest side (keypoints in full-size pixels)", ge=256)
     accurate_features: bool = param(True, "affine-adapted, domain-size-pooled SIFT (DSP-SIFT): slower extraction, better poses")
     seed: int = param(0, "random seed of RANSAC and mapping")
 
@@ -110,6 +113,44 @@ def _match(ctx: StageContext, db: Path, matcher: str, overlap: int) -> None:
         pairing.overlap = overlap
         pycolmap.match_sequential(db, pairing_options=pairing)
     task.done()
+
+
+def _match_pairs(ctx: StageContext, db: Path, pairs_file: Path, what: str) -> None:
+    """Match the image pairs listed in `pairs_file` (pairs already matched are skipped)."""
+    import pycolmap
+
+    task = ctx.progress.task(f"matching {what}", None)
+    pycolmap.match_image_pairs(db, pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs_file))
+    task.done()
+
+
+def _choose_and_match(ctx: StageContext, db: Path, manifest: Manifest, work: Path) -> str:
+    """Match the photos as `sfm.matcher` says (see SfmParams); returns what was done.
+    Above the exhaustive limit, `auto` asks image retrieval whether the photos follow a
+    path (pipeline.stages.sfm.retrieval)."""
+    from . import retrieval
+
+    p: SfmParams = ctx.params
+    names = sorted(e.name for e in manifest.photos)
+    num = len(names)
+    matcher = "exhaustive" if p.matcher == "auto" and num <= p.exhaustive_max_images else p.matcher
+    if matcher in ("exhaustive", "sequential"):
+        _match(ctx, db, matcher, p.sequential_overlap)
+        return matcher
+    task = ctx.progress.task("image retrieval (a vocabulary of the capture's features)", None)
+    sim = retrieval.similarities(retrieval.database_descriptors(db, names), seed=p.seed)
+    task.done()
+    ordered = manifest.source_kind == "video" or retrieval.is_ordered(sim)
+    if matcher == "auto" and ordered:
+        _match(ctx, db, "sequential", p.sequential_overlap)
+        loops = retrieval.loop_pairs(sim, min_gap=2 * p.sequential_overlap)
+        if loops:
+            n = retrieval.write_pairs(work / "loop_pairs.txt", names, loops)
+            _match_pairs(ctx, db, work / "loop_pairs.txt", f"{n} loop-closure candidates")
+        return "sequential + loop closures"
+    n = retrieval.write_pairs(work / "retrieval_pairs.txt", names, retrieval.retrieval_pairs(sim, p.retrieval_neighbors))
+    _match_pairs(ctx, db, work / "retrieval_pairs.txt", f"{n} retrieved pairs")
+    return "retrieval"
 
 
 def _map(ctx: StageContext, db: Path, images: Path, out: Path, fixed_camera: bool, num_photos: int):
@@ -253,6 +294,7 @@ def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, read
 
     p: SfmParams = ctx.params
     extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = p.max_image_size
     extraction.sift.max_num_features = p.max_features
     # Affine-adapted, domain-size-pooled SIFT: more accurate keypoints (BENCHMARKS.md, SfM).
     extraction.sift.estimate_affine_shape = p.accurate_features
@@ -299,10 +341,9 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     pycolmap.set_random_seed(p.seed)  # RANSAC in two-view verification
     db = work / "database.db"
     _extract(ctx, db, images, manifest, reader, fixed_camera)
-    matcher = p.matcher if p.matcher != "auto" else ("exhaustive" if num <= p.exhaustive_max_images else "sequential")
-    _match(ctx, db, matcher, p.sequential_overlap)
+    matcher = _choose_and_match(ctx, db, manifest, work)
     rec = _map(ctx, db, images, work / "mapping", fixed_camera, num)
-    if matcher == "sequential":
+    if matcher.startswith("sequential"):
         rec, mended = _mend_path_jumps(ctx, db, images, work, rec, fixed_camera, num)
         if mended:
             matcher = f"sequential, then {MEND_OVERLAP} neighbours (the path jumped)"
