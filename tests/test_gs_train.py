@@ -187,9 +187,9 @@ def test_ply_round_trip_in_the_inria_layout(tmp_path):
 
 
 def test_training_images_are_capped_at_max_size():
-    from pipeline.methods.gs.stage import training_scale
+    from pipeline.io.images import working_scale
 
-    assert training_scale(4000, 3000, 1.0, 1600) == pytest.approx(0.4)
-    assert training_scale(479, 359, 1.0, 1600) == 1.0
-    assert training_scale(4000, 3000, 0.25, 1600) == 0.25
-    assert training_scale(4000, 3000, 1.0, 0) == 1.0
+    assert working_scale(4000, 3000, 1.0, 1600) == pytest.approx(0.4)
+    assert working_scale(479, 359, 1.0, 1600) == 1.0
+    assert working_scale(4000, 3000, 0.25, 1600) == 0.25
+    assert working_scale(4000, 3000, 1.0, 0) == 1.0

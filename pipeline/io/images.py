@@ -20,6 +20,12 @@ def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray, border=cv2.
     return out.reshape(rows * cols, -1)[:n]
 
 
+def working_scale(width: int, height: int, scale: float = 1.0, max_size: int = 0) -> float:
+    """The factor a photo is resized by for a working copy: `scale`, lowered so that the
+    longest side is at most `max_size` pixels (0 = no limit)."""
+    return scale if max_size <= 0 else min(scale, max_size / max(width, height))
+
+
 def read_rgb(path) -> np.ndarray:
     """(H, W, 3) uint8 RGB of an image file; FileNotFoundError if it cannot be read."""
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)

@@ -23,7 +23,7 @@ from ..eval.metrics import score
 from ..eval.poses import load_gt_cameras, match_names
 from ..geometry.camera import Camera
 from ..geometry.transforms import umeyama
-from ..io.images import read_rgb_float
+from ..io.images import read_rgb_float, working_scale
 from .ingest import Manifest, read_manifest
 from .sfm import read_sfm
 from .split import read_split
@@ -32,6 +32,7 @@ from .split import read_split
 @dataclass(frozen=True)
 class EvaluateParams(Params):
     save_images: bool = param(True, "write rendered | true pairs to eval/")
+    max_size: int = param(1600, "views are scored at most this many pixels on their longest side (the photo downscaled, the camera with it), as the 3DGS papers train and score at up to 1600 px", ge=64)
 
 
 def _summary(rows: list[dict]) -> dict | None:
@@ -77,6 +78,9 @@ def run(ctx: StageContext) -> dict:
         (ctx.out / "eval").mkdir()
     for kind, cam, img_path in ctx.progress.track(jobs, "rendering evaluation views"):
         truth = read_rgb_float(img_path)
+        s = working_scale(truth.shape[1], truth.shape[0], 1.0, ctx.params.max_size)
+        if s < 1:
+            truth = cv2.resize(truth, (max(1, round(truth.shape[1] * s)), max(1, round(truth.shape[0] * s))), interpolation=cv2.INTER_AREA)
         if truth.shape[:2] != (cam.height, cam.width):
             cam = cam.scaled(truth.shape[1], truth.shape[0])
         result = renderer.render(cam)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ..core.params import Params, param
@@ -49,12 +48,10 @@ def run(ctx: StageContext) -> dict:
     renderer = ctx.renderer()
     without = getattr(renderer, "render_without", None)
     rows = []
-    for cam, photo in ctx.progress.track(sfm.views(read_split(ctx.inputs["split"]).train), "rendering the training views"):
-        s = min(1.0, p.max_size / max(cam.width, cam.height))
-        if s < 1:
-            w, h = max(1, round(cam.width * s)), max(1, round(cam.height * s))
-            photo = cv2.resize(photo, (w, h), interpolation=cv2.INTER_AREA)
-            cam = cam.scaled(w, h)
+    train = read_split(ctx.inputs["split"]).train
+    task = ctx.progress.task("rendering the training views", len(train))
+    for cam, photo in sfm.iter_views(train, max_size=p.max_size):
+        task.advance()
         result = without(cam, cam.name) if without else renderer.render(cam)
         psnr, ssim = score(result.rgb, photo)
         rows.append({"name": cam.name, "psnr": psnr, "ssim": ssim, "left_out": without is not None})

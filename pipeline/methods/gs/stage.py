@@ -48,30 +48,11 @@ def train_config(p: GaussiansParams) -> TrainConfig:
     return TrainConfig(**{k: v for k, v in asdict(p).items() if k in names})
 
 
-def training_scale(width: int, height: int, resolution: float, max_size: int) -> float:
-    """Scale factor of the training images: `resolution`, lowered so that the longest
-    side is at most `max_size` (0 = no limit)."""
-    s = resolution
-    if max_size > 0:
-        s = min(s, max_size / max(width, height))
-    return s
-
-
 def training_images(sfm_artifact, split_artifact, resolution: float, max_size: int = 0):
-    """The training views' cameras and (H, W, 3) float32 photos, downscaled by
-    `training_scale`."""
-    import cv2
-
-    cams, images = [], []
-    for cam, img in read_sfm(sfm_artifact).views(read_split(split_artifact).train):
-        scale = training_scale(cam.width, cam.height, resolution, max_size)
-        if scale < 1:
-            w, h = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-            cam = cam.scaled(w, h)
-        cams.append(cam)
-        images.append(img)
-    return cams, images
+    """The training views' cameras and (H, W, 3) float32 photos, each downscaled as it is
+    read by `resolution` and to at most `max_size` pixels (pipeline.io.images.working_scale)."""
+    views = read_sfm(sfm_artifact).views(read_split(split_artifact).train, max_size=max_size, scale=resolution)
+    return [c for c, _ in views], [img for _, img in views]
 
 
 def save_checkpoint(path: Path, state: dict[str, np.ndarray]) -> None:

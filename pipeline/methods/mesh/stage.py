@@ -63,6 +63,7 @@ class MeshParams(Params):
     fill_max_gap: float = param(0.3, "Poisson surface farther than this share of the scene radius from the fused surface is dropped", gt=0)
     backdrop: bool = param(True, "with blend ulr, pixels that miss the mesh are blended from the photos on a sphere beyond it")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
+    photo_max_size: int = param(1600, "the photos the renderer blends and the texture is baked from are downscaled to at most this many pixels on their longest side", ge=64)
 
 
 def o3d_intrinsic(cam: Camera) -> np.ndarray:
@@ -242,7 +243,7 @@ def texture_mesh(ctx: StageContext, mesh, p: MeshParams) -> dict:
     def cast_depth(cam):
         return cast_rays(scene, cam)[0].reshape(cam.height, cam.width)
 
-    views = read_sfm(ctx.inputs["sfm"]).views(read_split(ctx.inputs["split"]).train)
+    views = read_sfm(ctx.inputs["sfm"]).views(read_split(ctx.inputs["split"]).train, max_size=p.photo_max_size)
     task = ctx.progress.task("baking the texture", None)
     tex, seen = bake_texture(verts, faces, uvs, vcol, views, p.texture_size, cast_depth)
     task.done()

@@ -15,8 +15,11 @@ def load(artifacts):
     from .stage import read_planes
 
     sfm = read_sfm(artifacts["sfm"])
-    views = [PlanarView.of(sfm.camera(v["name"]), v["normal"], v["offset"], sfm.image(v["name"])) for v in read_planes(artifacts["planar"])]
-    background = background_rgb(STAGE.params_of(artifacts["planar"]).background, read_manifest(artifacts["ingest"]).background)
+    params = STAGE.params_of(artifacts["planar"])
+    planes = {v["name"]: v for v in read_planes(artifacts["planar"])}
+    views = [PlanarView.of(cam, planes[cam.name]["normal"], planes[cam.name]["offset"], img)
+             for cam, img in sfm.iter_views(list(planes), max_size=params.photo_max_size)]
+    background = background_rgb(params.background, read_manifest(artifacts["ingest"]).background)
     return PlanarRenderer(views, sfm.radius, background=background)
 
 

@@ -36,6 +36,7 @@ class PlanarParams(Params):
     max_tilt_deg: float = param(75.0, "a plane tilted more than this from facing the camera is degenerate", gt=0, le=90)
     seed: int = param(0, "random seed of RANSAC")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
+    photo_max_size: int = param(1600, "the photos the renderer blends are downscaled to at most this many pixels on their longest side", ge=64)
 
 
 def fit_plane_lsq(points: np.ndarray) -> tuple[np.ndarray, float]:

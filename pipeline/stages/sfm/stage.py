@@ -623,10 +623,30 @@ class SfmScene:
 
         return read_rgb_float(self.image_path(name))
 
-    def views(self, names) -> list[tuple[Camera, np.ndarray]]:
-        """[(camera, (H, W, 3) float32 photo)] of the registered images among `names`, by name."""
+    def iter_views(self, names, max_size: int = 0, scale: float = 1.0):
+        """(camera, (H, W, 3) float32 photo) of the registered images among `names`, by
+        name, one at a time: each photo downscaled by `scale` and to at most `max_size`
+        pixels on its longest side (0: no limit), its camera scaled with it."""
+        import cv2
+
+        from ...io.images import working_scale
+
         wanted = set(names)
-        return [(c, self.image(c.name)) for c in self.cameras if c.name in wanted]
+        for c in self.cameras:
+            if c.name not in wanted:
+                continue
+            img = self.image(c.name)
+            s = working_scale(c.width, c.height, scale, max_size)
+            if s < 1:
+                w, h = max(1, round(c.width * s)), max(1, round(c.height * s))
+                img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+                c = c.scaled(w, h)
+            yield c, img
+
+    def views(self, names, max_size: int = 0, scale: float = 1.0) -> list[tuple[Camera, np.ndarray]]:
+        """list(iter_views(...)): every photo is downscaled as it is read, so only the
+        working copies are ever held."""
+        return list(self.iter_views(names, max_size, scale))
 
 
 def read_sfm(artifact: Artifact) -> SfmScene:
