@@ -101,6 +101,10 @@ def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camer
         }
         cfg = build_config(preset, sets, flags)
         records, artifacts = run_pipeline(photos, workdir, cfg, until, with_eval, wait_lock)
+        if "video" in artifacts or "evaluate" in artifacts:
+            from .report import write_report
+
+            write_report(workdir)
     except Exception as e:  # noqa: BLE001 - turned into an exit code
         sys.exit(_fail(e, verbose))
     console.print(_summary_table(records))
@@ -124,8 +128,8 @@ def _print_outputs(workdir: Path, artifacts: dict) -> None:
     if "evaluate" in artifacts:
         console.print(_metrics_table(json.loads(artifacts["evaluate"].file("metrics.json").read_text())))
     out = workdir / "out"
-    for name in ("flythrough.mp4", "metrics.json"):
-        if (out / name).is_file():
+    for name in ("flythrough.mp4", "metrics.json", "report.html"):
+        if (out / name).is_file() and (name == "report.html" or "video" in artifacts or "evaluate" in artifacts):
             console.print(f"[green]{name}:[/] {out / name}")
     if "sfm" in artifacts:
         console.print(f"[green]sfm model:[/] {artifacts['sfm'].file('sparse/0')} (copy in {out / 'sparse' / '0'})")
@@ -141,7 +145,8 @@ def _print_outputs(workdir: Path, artifacts: dict) -> None:
 @click.option("--verbose", "-v", is_flag=True)
 def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
     """Run several methods on one capture (shared stages once): a metrics table and a side-by-side MP4."""
-    from .core.compare import side_by_side, write_report
+    from .core.compare import side_by_side, write_table
+    from .report import write_compare, write_report
     from .stages.path import load_path
 
     try:
@@ -162,13 +167,15 @@ def compare(photos, methods, workdir, preset, sets, wait_lock, verbose):
             videos.append((m, arts["video"].file("flythrough.mp4")))
             fps = load_path(arts["path"])[1]["fps"]
         out = workdir / "out"
-        md, js = write_report(out, rows)
+        md, js = write_table(out, rows)
         mp4 = out / "compare.mp4"
         side_by_side(videos, mp4, fps)
+        write_report(workdir)
+        page = write_compare(workdir, names, mp4)
     except Exception as e:  # noqa: BLE001
         sys.exit(_fail(e, verbose))
     console.print(md.read_text(), markup=False)
-    console.print(f"[green]table:[/] {md} and {js}\n[green]side by side:[/] {mp4}")
+    console.print(f"[green]table:[/] {md} and {js}\n[green]side by side:[/] {mp4}\n[green]page:[/] {page}")
 
 
 @cli.command()
@@ -371,6 +378,22 @@ def eval_depth_cmd(workdir, gt_depth_dir, gt_cameras, as_json):
         return
     for k in ("accuracy_1pct", "completeness", "median_rel_error", "views"):
         click.echo(f"{k:18s} {res[k]:.4g}" if isinstance(res[k], float) else f"{k:18s} {res[k]}")
+
+
+@cli.command()
+@click.argument("workdir", type=click.Path(path_type=Path))
+def report(workdir):
+    """(Re)write WORKDIR/out/report.html from the artifacts of its runs; computes nothing."""
+    from .report import write_report
+
+    try:
+        wd = resolve_existing(workdir)
+        page = write_report(wd)
+        if page is None:
+            raise InputError(f"{wd}: no method has run here (out/<method>/run.json); run `ibr run` first")
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, False))
+    console.print(f"[green]report:[/] {page}")
 
 
 @cli.command("methods")

@@ -44,7 +44,7 @@ def test_gs_trains_exports_renders_and_evaluates(gs_workdir):
     assert "gaussians" in stages and "depth" not in stages, "gs needs no depth maps"
     info = json.loads(arts["gaussians"].file("gaussians.json").read_text())
     assert info["iterations"] == 300 and info["count"] > 1000
-    ply = PlyData.read(str(wd / "out" / "gaussians.ply"))["vertex"]
+    ply = PlyData.read(str(wd / "out" / "gs" / "gaussians.ply"))["vertex"]
     assert len(ply.data) == info["count"] and "f_rest_44" in ply.data.dtype.names
     assert (wd / "out" / "flythrough.mp4").stat().st_size > 10_000
     metrics = json.loads((wd / "out" / "metrics.json").read_text())

@@ -71,7 +71,7 @@ def test_planar_video_and_metrics(planar_run):
     assert [r["name"] for r in m["heldout"]["per_image"]] == names[::8]
     assert m["novel"]["count"] == 3
     assert m["heldout"]["psnr"] > 15 and 0 < m["heldout"]["ssim"] <= 1
-    assert len(list((wd / "out" / "eval").glob("*.png"))) == 2 + 3
+    assert len(list((wd / "out" / "planar" / "eval").glob("*.png"))) == 2 + 3
 
 
 def test_no_change_rerun_with_eval_computes_nothing(planar_run):
@@ -123,3 +123,5 @@ def test_compare_writes_table_and_side_by_side(planar_run, tmp_path):
     assert rows[0]["method"] == "planar" and rows[0]["computed"] == []
     meta, frames = _read_video(wd / "out" / "compare.mp4")
     assert len(frames) == 15
+    page = (wd / "out" / "compare.html").read_text()
+    assert 'src="compare.mp4"' in page and "planar/report_files/view_000_render.jpg" in page and "view_000_photo.jpg" in page

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 import tomllib
 import traceback
@@ -136,14 +135,16 @@ def run_job(job: dict) -> dict:
             cfg = build_config(j.preset, j.set_args(), {("run", "method"): m})
             records, arts = run_pipeline(Path(j.photos), Path(j.workdir), cfg, with_eval=j.eval, wait_lock=600.0, show_progress=False)
             entry = {"computed": [r.stage for r in records if r.computed], "keys": {r.stage: r.key for r in records}}
-            # out/flythrough.mp4 holds the last method's video: keep each method's beside it
-            if "video" in arts:
-                dst = Path(j.workdir) / "out" / f"flythrough_{m}.mp4"
-                shutil.copyfile(arts["video"].file("flythrough.mp4"), dst)
-                entry["video"] = str(dst)
+            video = Path(j.workdir) / "out" / m / "flythrough.mp4"  # each method's outputs are kept in out/<method>/
+            if "video" in arts and video.is_file():
+                entry["video"] = str(video)
             if "evaluate" in arts:
                 entry["metrics"] = arts["evaluate"].data  # {heldout, novel: {psnr, ssim, count} | None}
             result["methods"][m] = entry
+        from ..report import write_report
+
+        report = write_report(Path(j.workdir))
+        result["report"] = str(report) if report else None
     except IbrError as e:
         result.update(status="failed", error=str(e))
     except Exception as e:  # noqa: BLE001 - reported in the summary

@@ -61,7 +61,7 @@ def side_by_side(videos: list[tuple[str, Path]], out_path: Path, fps: float) -> 
             n += 1
 
 
-def write_report(out_dir: Path, rows: list[dict]) -> tuple[Path, Path]:
+def write_table(out_dir: Path, rows: list[dict]) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     md = out_dir / "compare.md"
     md.write_text(metrics_markdown(rows))

@@ -215,15 +215,23 @@ def run_stage(
     return art, StageRecord(name, step.key, True, seconds, folder_size(art.path), progress.warnings)
 
 
-def export_outputs(steps: list[PlannedStage], artifacts: dict[str, Artifact], out_dir: Path) -> list[Path]:
-    """Copy each stage's declared exports into <workdir>/out/. Returns the paths written."""
+def method_scoped(stage: Stage, method: Method | None) -> bool:
+    """Whether a stage's output belongs to the run's method (its proxy, and what renders
+    it), so that its exports go to out/<method>/ and two methods do not overwrite them."""
+    return method is not None and (stage is method.proxy or any(n in (PROXY, RENDERER) for n in stage.needs))
+
+
+def export_outputs(steps: list[PlannedStage], artifacts: dict[str, Artifact], out_dir: Path, method: Method | None = None) -> list[Path]:
+    """Copy each stage's declared exports into <workdir>/out/, those of the method's stages
+    into out/<method>/. Returns the paths written."""
     written = []
     for step in steps:
+        base = out_dir / method.name if method_scoped(step.stage, method) else out_dir
         for rel, dest in step.stage.exports:
             src = artifacts[step.stage.name].file(rel)
             if not src.exists():
                 continue
-            target = out_dir / dest
+            target = base / dest
             try:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 if src.is_dir():
@@ -241,8 +249,9 @@ def export_outputs(steps: list[PlannedStage], artifacts: dict[str, Artifact], ou
 
 
 def write_run_json(out_dir: Path, config: dict, records: list[StageRecord]) -> Path:
-    """<workdir>/out/run.json: the effective configuration and every stage key used."""
+    """<out_dir>/run.json: the effective configuration and every stage key used."""
     doc = {
+        "finished": time.time(),
         "config": config,
         "stages": [
             {"stage": r.stage, "key": r.key, "computed": r.computed, "seconds": round(r.seconds, 3)} for r in records

@@ -62,6 +62,27 @@ def run_pipeline(
     with WorkdirLock(workdir, wait_lock):
         records, artifacts = execute(steps, cache, photos, method, show_progress)
         out = workdir / "out"
-        write_run_json(out, {"photos": str(photos), "method": method.name, **effective_config(steps, method)}, records)
-        export_outputs(steps, artifacts, out)
+        config = {"photos": str(photos), "method": method.name, "proxy_stage": method.proxy.name, **effective_config(steps, method)}
+        write_run_json(out / method.name, config, records)
+        write_run_json(out, config, records)
+        export_outputs(steps, artifacts, out, method)
+        latest_outputs(out, method.name)
     return records, artifacts
+
+
+LATEST = ("flythrough.mp4", "metrics.json")
+
+
+def latest_outputs(out: Path, method: str) -> None:
+    """out/flythrough.mp4 and out/metrics.json: copies of the last run's method's."""
+    import shutil
+
+    for name in LATEST:
+        src = out / method / name
+        if src.is_file():
+            tmp = out / f".{name}.part"
+            try:
+                shutil.copyfile(src, tmp)
+                tmp.replace(out / name)
+            except OSError as e:
+                raise InputError(f"cannot write {out / name}: {e.strerror or e}; the cache is intact") from None

@@ -2,7 +2,8 @@
 
 Initialised from the SfM points, trained with train.py (CPU kernels, or gsplat
 where CUDA is present), written as the standard Inria `point_cloud.ply` (exported to
-`out/gaussians.ply`) with `gaussians.json` (count, SH degree, training statistics).
+`out/gaussians.ply`) with `gaussians.json` (count, SH degree, training statistics) and
+`history.json` (the loss and the Gaussian count over the iterations).
 
 Checkpoints: every CHECKPOINT_SECONDS of training the full trainer state (parameters,
 Adam moments, densification statistics, random state) is saved as `.npz` in the stage's
@@ -61,39 +62,51 @@ def save_checkpoint(path: Path, state: dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
+HISTORY_EVERY = 10  # iterations per entry of the training history
+
+
 def _resume(ctx: StageContext, new_trainer):
     """A trainer, resumed from the stage's checkpoint where there is a readable one.
-    Returns (trainer, the iteration it resumed from)."""
+    Returns (trainer, the iteration it resumed from, the history so far: (K, 3) rows of
+    iteration, mean loss, Gaussian count)."""
     trainer = new_trainer()
     ckpt = ctx.scratch / CHECKPOINT if ctx.scratch else None
+    empty = np.zeros((0, 3))
     if ckpt is None or not ckpt.is_file():
-        return trainer, 0
+        return trainer, 0, empty
     try:
         with np.load(ckpt) as z:
-            trainer.load_state({k: z[k] for k in z.files})
+            state = {k: z[k] for k in z.files}
+        history = state.pop("history", empty)
+        trainer.load_state(state)
     except (OSError, ValueError, KeyError) as e:
         ctx.warn(f"ignoring an unreadable checkpoint ({e}); training from the start")
-        return new_trainer(), 0
+        return new_trainer(), 0, empty
     ctx.info(f"resumed training from the checkpoint at iteration {trainer.step}")
-    return trainer, trainer.step
+    return trainer, trainer.step, history
 
 
-def _train(ctx: StageContext, trainer, backend: str) -> list[float]:
-    """Train to the last iteration, checkpointing every CHECKPOINT_SECONDS; the losses."""
+def _train(ctx: StageContext, trainer, backend: str, history: np.ndarray) -> tuple[list[float], np.ndarray]:
+    """Train to the last iteration, checkpointing every CHECKPOINT_SECONDS. Returns the
+    losses of this run and the history (iteration, mean loss, count) every HISTORY_EVERY
+    iterations, continued from `history`."""
     p: GaussiansParams = ctx.params
     ckpt = ctx.scratch / CHECKPOINT if ctx.scratch else None
     task = ctx.progress.task(f"training ({backend})", p.iterations)
     task.advance(trainer.step)
     last_ckpt = time.perf_counter()
     losses = []
+    rows = [tuple(r) for r in history]
     while trainer.step < p.iterations:
         losses.append(trainer.train_step())
         task.advance(1, f"training ({backend}) {trainer.count:,} Gaussians, loss {np.mean(losses[-50:]):.4f}")
+        if trainer.step % HISTORY_EVERY == 0 or trainer.step == p.iterations:
+            rows.append((trainer.step, float(np.mean(losses[-HISTORY_EVERY:])), trainer.count))
         if ckpt is not None and time.perf_counter() - last_ckpt > CHECKPOINT_SECONDS and trainer.step < p.iterations:
-            save_checkpoint(ckpt, trainer.state())
+            save_checkpoint(ckpt, {**trainer.state(), "history": np.array(rows, np.float64).reshape(-1, 3)})
             last_ckpt = time.perf_counter()
     task.done()
-    return losses
+    return losses, np.array(rows, np.float64).reshape(-1, 3)
 
 
 def run(ctx: StageContext) -> dict:
@@ -118,12 +131,15 @@ def run(ctx: StageContext) -> dict:
     detected = read_manifest(ctx.inputs["ingest"]).background
     rendered_background = background_rgb(p.background, detected)
     training_background = None if p.background == "random" else rendered_background
-    trainer, resumed_from = _resume(
+    trainer, resumed_from, history = _resume(
         ctx, lambda: Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, training_background)
     )
     t0 = time.perf_counter()
-    losses = _train(ctx, trainer, backend)
+    losses, history = _train(ctx, trainer, backend, history)
     seconds = time.perf_counter() - t0
+    (ctx.out / "history.json").write_text(json.dumps(
+        {"iteration": history[:, 0].astype(int).tolist(), "loss": history[:, 1].tolist(), "count": history[:, 2].astype(int).tolist()}
+    ))
     write_ply(ctx.out / "point_cloud.ply", trainer.gaussians())
     steps = max(1, trainer.step - resumed_from)
     report = {
@@ -160,3 +176,9 @@ STAGE = Stage(
 def read_report(artifact) -> dict:
     """gaussians.json: count, SH degree, timings, the background rendered (RGB) and trained."""
     return json.loads(artifact.file("gaussians.json").read_text())
+
+
+def read_history(artifact) -> dict:
+    """history.json: {"iteration", "loss" (mean over the last HISTORY_EVERY steps), "count"}
+    lists, one entry every HISTORY_EVERY iterations."""
+    return json.loads(artifact.file("history.json").read_text())
