@@ -396,6 +396,27 @@ def report(workdir):
     console.print(f"[green]report:[/] {page}")
 
 
+@cli.command()
+@click.argument("workdir", type=click.Path(path_type=Path))
+@click.option("--port", type=int, default=8080, show_default=True, help="0: any free port")
+@click.option("--host", default="127.0.0.1", show_default=True)
+def view(workdir, port, host):
+    """Serve a 3D viewer of WORKDIR's last run (cameras, points, proxy, path) with a camera-path editor."""
+    try:
+        wd = resolve_existing(workdir)
+        from .viewer.server import Viewer
+
+        viewer = Viewer(wd, port=port, host=host)
+    except Exception as e:  # noqa: BLE001
+        sys.exit(_fail(e, False))
+    console.print(f"[green]viewer:[/] {viewer.url} ({viewer.shown['cameras']} cameras, proxy: {viewer.shown['proxy'] or 'none'}); Ctrl-C stops it")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        viewer.stop()
+
+
 @cli.command("methods")
 def methods_cmd():
     """List the methods: name, the stages a run of it computes, and what it is."""

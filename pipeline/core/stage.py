@@ -73,7 +73,8 @@ class Method:
     stages that render (video, evaluate), which then re-render without re-fitting.
     help: one line for `ibr methods`. wants_gpu: batch jobs of this method ask a Dask
     cluster for a GPU worker. stages: further stages only this method uses (they are
-    registered with it).
+    registered with it). preview(artifacts) -> Preview: the proxy as primitives the 3D
+    viewer draws (`ibr view`); None: the viewer shows the cameras and points only.
     """
 
     name: str
@@ -84,6 +85,7 @@ class Method:
     help: str
     wants_gpu: bool = False
     stages: tuple[Stage, ...] = ()
+    preview: Callable[[dict[str, Artifact]], "Preview"] | None = None
 
     @property
     def renderer_stages(self) -> tuple[str, ...]:
@@ -92,6 +94,20 @@ class Method:
 
     def load_renderer(self, artifacts: dict[str, Artifact]) -> Renderer:
         return self.load({name: artifacts[name] for name in self.renderer_stages})
+
+
+@dataclass
+class Preview:
+    """A proxy as primitives for the 3D viewer, in world coordinates (any may be empty).
+    points (N, 3) with colors (N, 3) uint8; mesh: vertices (V, 3), faces (F, 3), vertex
+    colors (V, 3) uint8; gaussians: centers (G, 3), covariances (G, 3, 3), rgbs (G, 3) in
+    [0, 1], opacities (G, 1); images: [(image (H, W, 3) uint8, camera_to_world (4, 4) of
+    the image plane (OpenCV axes: x right, y down), width, height in scene units)]."""
+
+    points: tuple | None = None
+    mesh: tuple | None = None
+    gaussians: tuple | None = None
+    images: list | None = None
 
 
 def renderer_fingerprint(source, params, method: Method | None) -> dict:

@@ -21,6 +21,23 @@ def load(artifacts):
     return GaussianRenderer(gaussians, degree, 0.02 * 1.1 * read_sfm(artifacts["sfm"]).radius, backend, background)
 
 
+def preview(artifacts):
+    import numpy as np
+
+    from ...core.stage import Preview
+    from .model import read_ply
+    from .projection import quat_to_rotmat
+    from .sh import C0
+
+    g, _ = read_ply(artifacts["gaussians"].file("point_cloud.ply"))
+    R = quat_to_rotmat(g["quats"]).numpy()
+    s = np.exp(g["log_scales"].numpy())
+    cov = np.einsum("nij,nj,nkj->nik", R, s * s, R)
+    rgb = np.clip(g["sh0"][:, 0].numpy() * C0 + 0.5, 0, 1)
+    opacity = 1.0 / (1.0 + np.exp(-g["opacity_logits"].numpy()))
+    return Preview(gaussians=(g["means"].numpy(), cov, rgb, opacity[:, None]))
+
+
 METHOD = Method(
     name="gs",
     proxy=STAGE,
@@ -29,4 +46,5 @@ METHOD = Method(
     render_inputs=("sfm",),
     help="3D Gaussian Splatting: Gaussians trained on the photos (best quality; minutes on a CPU)",
     wants_gpu=True,
+    preview=preview,
 )

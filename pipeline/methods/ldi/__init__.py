@@ -21,6 +21,29 @@ def load(artifacts):
     return LdiRenderer(ldis, read_sfm(artifacts["sfm"]).radius, background=background)
 
 
+MAX_PREVIEW_POINTS = 200_000
+
+
+def preview(artifacts):
+    """Every layer sample of the reference LDIs as a coloured point (subsampled)."""
+    import numpy as np
+
+    from ...core.stage import Preview
+    from .stage import read_ldis
+
+    _, refs = read_ldis(artifacts["ldi"])
+    rng = np.random.default_rng(0)
+    per = max(1, MAX_PREVIEW_POINTS // max(1, len(refs)))
+    pts, cols = [], []
+    for r in refs:
+        pixel = np.repeat(np.arange(len(r.offsets) - 1), np.diff(r.offsets))
+        keep = rng.choice(len(pixel), min(per, len(pixel)), replace=False)
+        y, x = np.divmod(pixel[keep], r.camera.width)
+        pts.append(r.camera.unproject(np.stack([x + 0.5, y + 0.5], 1), r.depth[keep].astype(np.float64)))
+        cols.append(r.color[keep])
+    return Preview(points=(np.concatenate(pts), np.concatenate(cols)))
+
+
 METHOD = Method(
     name="ldi",
     proxy=STAGE,
@@ -28,4 +51,5 @@ METHOD = Method(
     renderer_version="2",
     render_inputs=("sfm", "ingest"),
     help="layered depth images: depth maps warped into a few references, surfaces behind the front kept as layers",
+    preview=preview,
 )

@@ -31,6 +31,15 @@ def load(artifacts):
                         backdrop=params.backdrop, background=background)
 
 
+def preview(artifacts):
+    from ...core.stage import Preview
+    from .stage import read_mesh
+
+    mesh = read_mesh(artifacts["mesh"], with_atlas=False)
+    colors = np.clip(mesh.colors * 255, 0, 255).astype(np.uint8) if len(mesh.colors) else np.full((len(mesh.vertices), 3), 160, np.uint8)
+    return Preview(mesh=(mesh.vertices, mesh.faces, colors))
+
+
 METHOD = Method(
     name="mesh",
     proxy=STAGE,
@@ -38,4 +47,5 @@ METHOD = Method(
     renderer_version="7",
     render_inputs=("sfm", "split", "ingest"),
     help="fused mesh (TSDF + Poisson) with view-dependent texture mapping from the photos",
+    preview=preview,
 )

@@ -23,6 +23,32 @@ def load(artifacts):
     return PlanarRenderer(views, sfm.radius, background=background)
 
 
+def preview(artifacts):
+    """Each photo on its plane: fronto-parallel at the depth where its optical axis meets
+    the plane (a picture of the planar proxy, not its exact quadrilateral)."""
+    import numpy as np
+
+    from ...core.stage import Preview
+    from ...stages.sfm import read_sfm
+    from .stage import read_planes
+
+    sfm = read_sfm(artifacts["sfm"])
+    planes = {v["name"]: v for v in read_planes(artifacts["planar"])}
+    images = []
+    for cam, img in sfm.iter_views(list(planes), max_size=256):
+        n, d = np.asarray(planes[cam.name]["normal"]), float(planes[cam.name]["offset"])
+        denom = n @ cam.forward
+        if abs(denom) < 1e-9:
+            continue
+        depth = -(n @ cam.center + d) / denom
+        if depth <= 0:
+            continue
+        c2w = cam.camera_to_world.copy()
+        c2w[:3, 3] = cam.center + depth * cam.forward
+        images.append((np.clip(img * 255, 0, 255).astype(np.uint8), c2w, cam.width * depth / cam.K[0, 0], cam.height * depth / cam.K[1, 1]))
+    return Preview(images=images)
+
+
 METHOD = Method(
     name="planar",
     proxy=STAGE,
@@ -30,4 +56,5 @@ METHOD = Method(
     renderer_version="2",
     render_inputs=("sfm", "ingest"),
     help="Photo Tourism planes: a plane per photo, the nearest photos warped and blended (fast, flat)",
+    preview=preview,
 )
