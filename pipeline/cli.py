@@ -13,6 +13,7 @@ import traceback
 from pathlib import Path
 
 import click
+from rich.markup import escape
 from rich.table import Table
 
 from . import __version__
@@ -29,9 +30,9 @@ def _fail(e: BaseException, verbose: bool) -> int:
     if isinstance(e, StageFailed):
         cause = e.cause
         if isinstance(cause, IbrError):
-            console.print(f"[red]ibr: {e.stage}:[/] {cause}")
+            console.print(f"[red]ibr: {e.stage}:[/] {escape(str(cause))}")
         else:
-            console.print(f"[red]ibr: internal error in stage {e.stage}:[/] {type(cause).__name__}: {cause}")
+            console.print(f"[red]ibr: internal error in stage {e.stage}:[/] {type(cause).__name__}: {escape(str(cause))}")
             tb = getattr(cause, "ibr_traceback", None)
             if verbose and tb:
                 console.print(tb, markup=False)
@@ -39,9 +40,9 @@ def _fail(e: BaseException, verbose: bool) -> int:
                 console.print("[dim](run with --verbose for the traceback)[/]")
         return e.exit_code
     if isinstance(e, IbrError):
-        console.print(f"[red]ibr:[/] {e}")
+        console.print(f"[red]ibr:[/] {escape(str(e))}")
         return e.exit_code
-    console.print(f"[red]ibr: internal error:[/] {type(e).__name__}: {e}")
+    console.print(f"[red]ibr: internal error:[/] {type(e).__name__}: {escape(str(e))}")
     if verbose:
         console.print(traceback.format_exc(), markup=False)
     return 1
@@ -85,8 +86,9 @@ def _human(n: int) -> str:
 @click.option("--camera-model", help="COLMAP camera model (e.g. PINHOLE, SIMPLE_RADIAL, OPENCV)")
 @click.option("--intrinsics", help="known intrinsics fx,fy,cx,cy in pixels, or a K.txt file")
 @click.option("--wait-lock", type=float, default=0.0, show_default=True, help="seconds to wait for a workdir locked by another run")
+@click.option("--verify", is_flag=True, help="re-hash every cached file before using it (sizes are always checked)")
 @click.option("--verbose", "-v", is_flag=True, help="show tracebacks of internal errors")
-def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camera_model, intrinsics, wait_lock, verbose):
+def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camera_model, intrinsics, wait_lock, verify, verbose):
     """Run the pipeline on PHOTOS: a folder of photos, a video, or a COLMAP project (images/ and sparse/0/)."""
     t0 = time.perf_counter()
     try:
@@ -100,7 +102,7 @@ def run(photos, workdir, method, preset, sets, until, with_eval, max_size, camer
             ("sfm", "intrinsics"): str(Path(intrinsics).resolve()) if intrinsics and Path(intrinsics).is_file() else intrinsics,
         }
         cfg = build_config(preset, sets, flags)
-        records, artifacts = run_pipeline(photos, workdir, cfg, until, with_eval, wait_lock)
+        records, artifacts = run_pipeline(photos, workdir, cfg, until, with_eval, wait_lock, verify=verify)
         if "video" in artifacts or "evaluate" in artifacts:
             from .report import write_report
 
@@ -462,12 +464,37 @@ def params_cmd(stage, as_toml):
         click.echo()
 
 
+def _interrupted(e: BaseException | None) -> int:
+    """The one line for an interrupted run; returns the exit status (128 + the signal)."""
+    signum = getattr(e, "signum", 2)
+    stage = getattr(e, "stage", None)
+    name = "SIGTERM" if signum == 15 else "Ctrl-C"
+    where = f" during stage {stage}; nothing of it was published" if stage else ""
+    console.print(
+        f"[red]ibr: interrupted by {name}{where}.[/] The workdir is unlocked; run the same command again to resume "
+        "(finished stages are reused, Gaussian training goes on from its last checkpoint)."
+    )
+    return 128 + signum
+
+
 def main() -> None:
+    import pycolmap  # noqa: F401 - imported first: it installs a SIGTERM handler that signals.install() replaces
+
+    from .core import signals
+
+    signals.install()
     try:
-        cli.main(standalone_mode=True)
-    except KeyboardInterrupt:
-        console.print("[red]ibr: interrupted[/]")
-        sys.exit(130)
+        rv = cli.main(standalone_mode=False)
+    except click.exceptions.Abort as e:  # click turns KeyboardInterrupt into Abort
+        sys.exit(_interrupted(e.__cause__))
+    except KeyboardInterrupt as e:
+        sys.exit(_interrupted(e))
+    except click.ClickException as e:
+        e.show()
+        sys.exit(e.exit_code)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    sys.exit(rv if isinstance(rv, int) else 0)
 
 
 if __name__ == "__main__":

@@ -121,6 +121,7 @@ def test_view_without_sources_is_skipped_with_a_warning(small_run, tmp_path, mon
         return out
 
     monkeypatch.setattr(depth_stage, "select_sources", lonely)
+    monkeypatch.setenv("IBR_ISOLATE", "0")  # the patch lives in this process
     cfg = build_config(None, ("depth.scale=0.5", "depth.num_depths=48"), {})
     records, arts = run_pipeline(photos, wd2, cfg, until="depth", show_progress=False)
     art = arts["depth"]

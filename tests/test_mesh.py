@@ -51,6 +51,7 @@ def test_depth_that_covers_almost_nothing_is_a_clear_error(depth_run, monkeypatc
         return maps
 
     monkeypatch.setattr(mesh_stage, "read_depth", nearly_empty)
+    monkeypatch.setenv("IBR_ISOLATE", "0")  # the patch lives in this process
     with pytest.raises(StageFailed) as e:
         run_pipeline(photos, wd, build_config(None, DEPTH + ("mesh.max_faces=2500",), {}), until="mesh", show_progress=False)
     assert e.value.stage == "mesh" and e.value.exit_code == 2

@@ -84,7 +84,7 @@ def load_batch(path: Path) -> list[Job]:
     if not isinstance(jobs_doc, list) or not jobs_doc:
         raise InputError(f"batch file {path}: no [[jobs]] entries")
     root = (base / defaults.get("workdir_root", "ibr-batch")).resolve()
-    jobs, names = [], set()
+    jobs, names, used_workdirs = [], set(), {}
     for i, entry in enumerate(jobs_doc):
         where = f"batch file {path}: jobs[{i}]"
         if not isinstance(entry, dict):
@@ -116,6 +116,11 @@ def load_batch(path: Path) -> list[Job]:
             if "." not in k:
                 raise InputError(f"{where}: set key {k!r} must be stage.param")
         workdir = (base / entry["workdir"]).resolve() if "workdir" in entry else root / name
+        if root != workdir and root not in workdir.parents:
+            raise InputError(f"{where}: workdir {workdir} is outside workdir_root {root}")
+        if str(workdir) in used_workdirs:
+            raise InputError(f"{where}: workdir {workdir} is also the workdir of job {used_workdirs[str(workdir)]!r}; give each job its own")
+        used_workdirs[str(workdir)] = name
         jobs.append(
             Job(name, str(photos), methods, str(workdir), entry.get("preset", defaults.get("preset")), sets, bool(entry.get("eval", defaults.get("eval", True))))
         )

@@ -161,6 +161,18 @@ class Cache:
         tmp.mkdir()
         return tmp
 
+    def sweep(self) -> list[Path]:
+        """Remove every unpublished temporary folder (`.tmp-*`) a killed run left behind;
+        hold the lock. Checkpoints (`.resume-*`) stay: a later run of their key resumes."""
+        removed = []
+        if self.root.is_dir():
+            for stage_dir in self.root.iterdir():
+                if stage_dir.is_dir():
+                    for old in stage_dir.glob(".tmp-*"):
+                        shutil.rmtree(old, ignore_errors=True)
+                        removed.append(old)
+        return removed
+
     def resume_dir(self, stage: str, key: str) -> Path:
         """A folder that outlives an interrupted run of (stage, key), for its checkpoints."""
         d = self.root / stage / f".resume-{key}"

@@ -11,7 +11,9 @@ fingerprint (pipeline.core.cache.stage_key): it changes exactly when one of them
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import platform
 import shutil
 import time
@@ -20,8 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .cache import Artifact, Cache, folder_size, stage_key
-from .errors import IbrError, InputError, StageFailed
+from .errors import IbrError, InputError, StageFailed, StageInterrupted
 from .params import build_params, params_dict
+from . import signals
 from .progress import StageProgress
 from .stage import PROXY, RENDERER, Method, Stage, StageContext
 
@@ -143,14 +146,17 @@ def execute(
     source: Path | None,
     method: Method | None = None,
     show_progress: bool = True,
+    verify: bool = False,
 ) -> tuple[list[StageRecord], dict[str, Artifact]]:
-    """Run each planned stage unless its artifact is cached and intact. Hold the lock."""
+    """Run each planned stage unless its artifact is cached and intact (sizes and times
+    checked, every file re-hashed with `verify`). Hold the lock."""
+    cache.sweep()  # what a killed run left unpublished
     records: list[StageRecord] = []
     artifacts: dict[str, Artifact] = {}
     for step in steps:
         name = step.stage.name
         t0 = time.perf_counter()
-        art, reason = cache.lookup(name, step.key)
+        art, reason = cache.lookup(name, step.key, deep=verify)
         if art is not None:
             rec = StageRecord(name, step.key, False, time.perf_counter() - t0, 0, art.meta.get("warnings", []))
         else:
@@ -171,14 +177,18 @@ def run_stage(
     method: Method | None,
     show_progress: bool,
 ) -> tuple[Artifact, StageRecord]:
-    """Run one stage into a temporary folder and publish it under its key."""
+    """Run one stage into a temporary folder and publish it under its key. Nothing is
+    published when it fails or is interrupted; a full disk is an input error."""
     name = step.stage.name
+    signals.install()  # a native library imported by an earlier stage may have taken SIGTERM
+    inputs = {dep: artifacts[dep] for dep in step.input_keys}
+    check_space(step, cache, inputs, source)
     progress = StageProgress(name, enabled=show_progress)
     tmp = cache.begin(name)
     ctx = StageContext(
         stage=name,
         params=step.params,
-        inputs={dep: artifacts[dep] for dep in step.input_keys},
+        inputs=inputs,
         out=tmp,
         progress=progress,
         source=source,
@@ -188,12 +198,22 @@ def run_stage(
     )
     t0 = time.perf_counter()
     try:
-        data = step.stage.run(ctx) or {}
+        if step.stage.isolated and os.environ.get("IBR_ISOLATE", "1") != "0":  # IBR_ISOLATE=0: in process (debugging)
+            from .isolate import run_in_child
+
+            data = run_in_child(step.stage, ctx)
+        else:
+            data = step.stage.run(ctx) or {}
+        _pause_for_fault_tests(name)
     except BaseException as e:
         progress.close()
         cache.discard(tmp)
-        if isinstance(e, (KeyboardInterrupt, SystemExit)):
+        if isinstance(e, KeyboardInterrupt):
+            raise StageInterrupted(name, getattr(e, "signum", 2)) from e
+        if isinstance(e, SystemExit):
             raise
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            e = InputError(f"no space left on the device of {cache.root} while {name} wrote {e.filename or tmp}; free some space and run again")
         if not isinstance(e, IbrError):
             e.ibr_traceback = traceback.format_exc()  # type: ignore[attr-defined]
         raise StageFailed(name, e) from e
@@ -210,9 +230,40 @@ def run_stage(
         "libraries": library_versions(),
         "data": data,
     }
-    art = cache.publish(name, step.key, tmp, meta)
+    try:
+        art = cache.publish(name, step.key, tmp, meta)
+    except OSError as e:
+        cache.discard(tmp)
+        if e.errno == errno.ENOSPC:
+            raise StageFailed(name, InputError(f"no space left on the device of {cache.root} while {name} was published; free some space and run again")) from None
+        raise
     shutil.rmtree(ctx.scratch, ignore_errors=True)
     return art, StageRecord(name, step.key, True, seconds, folder_size(art.path), progress.warnings)
+
+
+SPACE_MARGIN = 2 * 2**20  # bytes kept free beyond a stage's estimate
+DEFAULT_SPACE = 4 * 2**20  # what a stage without its own estimate is taken to write, beyond a quarter of its inputs
+
+
+def check_space(step: PlannedStage, cache: Cache, inputs: dict[str, Artifact], source: Path | None) -> None:
+    """Refuse to start a stage whose estimated output does not fit on the workdir's disk."""
+    est = step.stage.space
+    need = est(inputs, step.params, source) if est else DEFAULT_SPACE + sum(folder_size(a.path) for a in inputs.values()) // 4
+    cache.root.mkdir(parents=True, exist_ok=True)
+    free = shutil.disk_usage(cache.root).free
+    if free < need + SPACE_MARGIN:
+        raise StageFailed(step.stage.name, InputError(
+            f"no space left for {step.stage.name} in {cache.root}: it needs about {need / 2**20:.0f} MB, "
+            f"{free / 2**20:.0f} MB are free; free some space and run again (finished stages are kept)"
+        ))
+
+
+def _pause_for_fault_tests(stage: str) -> None:
+    """IBR_FAULT_PAUSE=<stage>:<seconds> sleeps after that stage has written its files and
+    before they are published: the window the kill tests aim at (tests/test_faults.py)."""
+    spec = os.environ.get("IBR_FAULT_PAUSE", "")
+    if spec.partition(":")[0] == stage:
+        time.sleep(float(spec.partition(":")[2] or 0))
 
 
 def method_scoped(stage: Stage, method: Method | None) -> bool:

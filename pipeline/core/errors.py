@@ -30,3 +30,18 @@ class StageFailed(IbrError):
         self.cause = cause
         self.exit_code = cause.exit_code if isinstance(cause, IbrError) else 1
         super().__init__(f"stage {stage}: {cause}")
+
+
+class StageInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) or SIGTERM arrived while `stage` ran; nothing of it was published."""
+
+    def __init__(self, stage: str | None, signum: int):
+        self.stage = stage
+        self.signum = signum
+        super().__init__(stage, signum)
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised by the SIGTERM handler (pipeline.cli), handled like Ctrl-C."""
+
+    signum = 15

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 console = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -55,11 +56,11 @@ class StageProgress:
         t.done()
 
     def info(self, message: str) -> None:
-        console.print(f"[dim]{self.stage}:[/] {message}")
+        console.print(f"[dim]{self.stage}:[/] {escape(message)}")
 
     def warn(self, message: str) -> None:
         self.warnings.append(message)
-        console.print(f"[yellow]{self.stage}: warning:[/] {message}")
+        console.print(f"[yellow]{self.stage}: warning:[/] {escape(message)}")
 
     def close(self) -> None:
         if self._progress is not None:

@@ -51,8 +51,10 @@ def run_pipeline(
     with_eval: bool = False,
     wait_lock: float = 0.0,
     show_progress: bool = True,
+    verify: bool = False,
 ) -> tuple[list[StageRecord], dict[str, Artifact]]:
-    """Plan and run one capture. Returns the stage records and the artifacts by stage."""
+    """Plan and run one capture. Returns the stage records and the artifacts by stage.
+    verify: re-hash every cached file before it is used (sizes are always checked)."""
     method = get_method(run_params(cfg).method)
     all_stages = stages()
     validate_config(all_stages, cfg)
@@ -60,7 +62,7 @@ def run_pipeline(
     steps = plan(all_stages, targets_for(until, with_eval), cfg, photos, method)
     cache = Cache(workdir)
     with WorkdirLock(workdir, wait_lock):
-        records, artifacts = execute(steps, cache, photos, method, show_progress)
+        records, artifacts = execute(steps, cache, photos, method, show_progress, verify)
         out = workdir / "out"
         config = {"photos": str(photos), "method": method.name, "proxy_stage": method.proxy.name, **effective_config(steps, method)}
         write_run_json(out / method.name, config, records)

@@ -41,6 +41,9 @@ class Stage:
     `ibr params`. fingerprint(source, params, method) -> JSON value: what outside the cache
     decides the output (ingest: the photos' hashes; video/evaluate: the renderer's version).
     exports: (file in the artifact, path under <workdir>/out/) copied after each run.
+    isolated: run in a child process (pipeline.core.isolate), for stages whose native code
+    can abort the process. space(inputs, params, source) -> bytes: about how much disk the
+    stage writes, checked before it starts (default: 4 MB and a quarter of its inputs).
     """
 
     name: str
@@ -51,6 +54,8 @@ class Stage:
     summary: str
     fingerprint: Callable[[Path | None, object, "Method | None"], object] | None = None
     exports: tuple[tuple[str, str], ...] = ()
+    isolated: bool = False
+    space: Callable[[dict[str, Artifact], object, Path | None], int] | None = None
 
     def params_of(self, artifact: Artifact):
         """The parameter dataclass an artifact of this stage was computed with."""

@@ -27,7 +27,7 @@ from .split import read_split
 @dataclass(frozen=True)
 class FitParams(Params):
     max_size: int = param(480, "training views are rendered at most this many pixels long for the check", ge=32)
-    outlier_db: float = param(6.0, "a view whose PSNR is this many dB below the median is named as suspect", gt=0)
+    outlier_db: float = param(10.0, "a view whose PSNR is this many dB below the median is named as suspect", gt=0)
 
 
 def suspects(psnrs: dict[str, float], outlier_db: float) -> list[str]:

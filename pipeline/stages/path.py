@@ -58,6 +58,9 @@ class PathParams(Params):
             raise ParamError("file", self.file, "path.kind = 'file' needs path.file = 'keyframes.json'")
 
 
+MAX_FILE_DISTANCE = 1000.0  # keyframes farther from the scene centre than this many radii are refused
+
+
 def fingerprint(source, params: PathParams, method=None):
     """The keyframe file's content decides the path."""
     if params.kind != "file":
@@ -290,6 +293,12 @@ def run(ctx: StageContext) -> dict:
         positions, rots = interp_path(cams, frames, p)
     elif p.kind == "file":
         positions, rots, fovs = file_path(p, frames)
+        far = float(np.max(np.linalg.norm(positions - scene.center, axis=1)))
+        if far > MAX_FILE_DISTANCE * scene.radius:
+            raise InputError(
+                f"path file {p.file}: a keyframe lies {far:.3g} scene units from the scene, {far / scene.radius:.0f} x its radius "
+                f"(at most {MAX_FILE_DISTANCE:.0f} x); the keyframes must be in the SfM model's frame"
+            )
     else:
         positions, rots = loop_path(cams, scene, frames, p)
     c2w = np.tile(np.eye(4), (frames, 1, 1))

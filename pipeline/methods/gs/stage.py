@@ -162,6 +162,12 @@ def run(ctx: StageContext) -> dict:
     return {"count": trainer.count, "train_seconds": report["train_seconds"], "resumed_from": resumed_from}
 
 
+def space_needed(inputs, params: GaussiansParams, source) -> int:
+    """The .ply of at most max_gaussians (59 floats each) and a checkpoint of about three
+    times that (parameters and Adam moments)."""
+    return int(params.max_gaussians * 59 * 4 * 4)
+
+
 STAGE = Stage(
     name="gaussians",
     version="2",
@@ -170,6 +176,7 @@ STAGE = Stage(
     run=run,
     summary="train 3D Gaussians on the training views (CPU kernels or gsplat); Inria .ply",
     exports=(("point_cloud.ply", "gaussians.ply"),),
+    space=space_needed,
 )
 
 

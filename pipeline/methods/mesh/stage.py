@@ -266,6 +266,11 @@ def export_glb(vertices, faces, uvs, texture, path) -> None:
     tm.export(str(path), file_type="glb")
 
 
+def space_needed(inputs, params: MeshParams, source) -> int:
+    """The mesh (about 100 bytes a face), its textured copy and GLB, and the texture."""
+    return int(params.max_faces * 100 + params.atlas_faces * 200 + params.texture_size**2 * 6)
+
+
 STAGE = Stage(
     name="mesh",
     version="3",
@@ -274,6 +279,8 @@ STAGE = Stage(
     run=run,
     summary="TSDF fusion of the depth maps, Poisson hole filling, cleaning, decimation, UV atlas, baked texture, textured GLB",
     exports=(("mesh.glb", "mesh.glb"),),
+    isolated=True,
+    space=space_needed,
 )
 
 

@@ -287,6 +287,20 @@ def read_depth(artifact: Artifact) -> DepthMaps:
     return DepthMaps(artifact, {n: cams[n] for n in depths}, depths)
 
 
+def space_needed(inputs, params: DepthParams, source) -> int:
+    """Per training view: its photo, the photometric and filtered depth and the normals
+    (20 bytes a pixel) at the depth resolution, and the fused cloud."""
+    names = read_split(inputs["split"]).train
+    sfm = read_sfm(inputs["sfm"])
+    total = 0
+    for n in names:
+        c = sfm.cameras_by_name.get(n)
+        if c is not None:
+            s = min(params.scale, params.max_size / max(c.width, c.height)) if params.max_size > 0 else params.scale
+            total += int(c.width * c.height * min(1.0, s) ** 2 * 24)
+    return int(1.3 * total)
+
+
 STAGE = Stage(
     name="depth",
     version="2",
@@ -295,4 +309,6 @@ STAGE = Stage(
     run=run,
     summary="multi-view stereo depth maps (CPU plane sweep or COLMAP patch match on CUDA)",
     exports=(("fused.ply", "fused.ply"),),
+    isolated=True,
+    space=space_needed,
 )

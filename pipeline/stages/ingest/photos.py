@@ -18,7 +18,12 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
+from ...core.errors import InputError
+
+Image.MAX_IMAGE_PIXELS = None  # plan_storage applies its own limit, with a message that names the file
+
 KEEPABLE = {".jpg": ".jpg", ".jpeg": ".jpeg", ".png": ".png"}
+MAX_PIXELS = 250_000_000  # a photo larger than this is refused (a decompression bomb, not a photo)
 LOSSLESS = {".png", ".tif", ".tiff"}
 ORIENTATION_TAG = 0x0112
 
@@ -107,9 +112,15 @@ def _png_is_8bit_rgb_or_grey(path: Path) -> bool:
 def plan_storage(path: Path, apply_exif: bool, max_size: int) -> StoragePlan:
     """Whether the file can be stored as it is (see the module docstring). Reads the
     header, and decodes the stream of a keepable file (a JPEG at 1/8 scale) so that a
-    truncated file is found here. Raises OSError/ValueError for unreadable files."""
+    truncated file is found here. Raises OSError/ValueError for unreadable files and
+    InputError for images over MAX_PIXELS."""
     with Image.open(path) as im:
         size = im.size
+        if size[0] * size[1] > MAX_PIXELS:
+            raise InputError(
+                f"photo {path}: {size[0]}x{size[1]} is {size[0] * size[1] / 1e6:.0f} megapixels, over the limit of "
+                f"{MAX_PIXELS / 1e6:.0f} (a decompression bomb?); remove it"
+            )
         orientation = im.getexif().get(ORIENTATION_TAG, 1) if apply_exif else 1
         if orientation in (5, 6, 7, 8):
             size = size[::-1]

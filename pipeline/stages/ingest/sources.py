@@ -40,9 +40,22 @@ class Source:
 
 
 def photo_files(folder: Path) -> list[Path]:
-    """The photo files directly in `folder`, sorted by name."""
+    """The photo files directly in `folder`, sorted by name. A photo whose name holds
+    control characters, or a symbolic link that leads nowhere (or in a loop), is an input
+    error naming it: later stages write names into lists one per line, and a link that
+    cannot be read is not a photo anyone meant to skip."""
     suffixes = IMAGE_SUFFIXES | HEIC_SUFFIXES
-    return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes), key=lambda p: p.name)
+    out = []
+    for p in folder.iterdir():
+        if p.suffix.lower() not in suffixes:
+            continue
+        if any(ord(ch) < 32 or ord(ch) == 127 for ch in p.name):
+            raise InputError(f"photo {p.name!r} in {folder}: its name holds control characters; rename it")
+        if p.is_symlink() and not p.exists():
+            raise InputError(f"photo {p}: a symbolic link that leads nowhere or in a loop; remove or fix it")
+        if p.is_file():
+            out.append(p)
+    return sorted(out, key=lambda p: p.name)
 
 
 def video_files(folder: Path) -> list[Path]:

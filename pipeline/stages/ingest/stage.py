@@ -120,6 +120,8 @@ def _ingest_photos(ctx: StageContext, src: Source, candidates: list[Path], out_i
             plan = plan_storage(path, apply_exif, p.max_size)
             name = _unique(path.stem, plan.suffix, used)
             stored = store_photo(path, out_images / name, plan, p.max_size, p.jpeg_quality, apply_exif)
+        except InputError:
+            raise
         except Exception as e:  # noqa: BLE001 - any decoder failure means "unreadable"
             unreadable.append([path.name, str(e)])
             ctx.warn(f"skipping unreadable image {path.name}: {e}")
@@ -232,6 +234,13 @@ def run(ctx: StageContext) -> dict:
     return {"num_images": len(entries), "source_kind": kind}
 
 
+def space_needed(inputs, params: IngestParams, source: Path | None) -> int:
+    """About 1.2 x the input files (photos are kept or re-encoded at about their size)."""
+    src = find_source(source)
+    files = [src.video] if src.video is not None else photo_files(src.images)
+    return int(1.2 * sum(f.stat().st_size for f in files))
+
+
 STAGE = Stage(
     name="ingest",
     version="2",
@@ -240,6 +249,7 @@ STAGE = Stage(
     run=run,
     summary="find the photos or a video's sharpest frames, store them (original bytes where possible), read EXIF focal lengths, hash",
     fingerprint=fingerprint,
+    space=space_needed,
 )
 
 

@@ -356,9 +356,37 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     return rec, matcher
 
 
+def check_imported_model(rec, where: Path) -> None:
+    """Refuse a COLMAP model that no reconstruction could have produced: image names that
+    leave the images folder, poses or points that are not finite, tracks that name images
+    or keypoints the model does not have."""
+    for image in rec.images.values():
+        name = image.name
+        if name.startswith("/") or ".." in Path(name).parts or any(ord(ch) < 32 for ch in name):
+            raise InputError(f"COLMAP model {where}: image name {name!r} is not a path inside images/")
+        if image.has_pose:
+            pose = image.cam_from_world()
+            if not (np.all(np.isfinite(pose.rotation.quat)) and np.all(np.isfinite(pose.translation))):
+                raise InputError(f"COLMAP model {where}: image {name!r} has a pose that is not finite")
+    for cam in rec.cameras.values():
+        if not np.all(np.isfinite(cam.params)) or cam.width <= 0 or cam.height <= 0:
+            raise InputError(f"COLMAP model {where}: camera {cam.camera_id} has parameters that are not finite or a size of zero")
+    for pid, point in rec.points3D.items():
+        if not np.all(np.isfinite(point.xyz)):
+            raise InputError(f"COLMAP model {where}: 3D point {pid} is not finite")
+        for el in point.track.elements:
+            image = rec.images[el.image_id] if el.image_id in rec.images else None
+            if image is None or el.point2D_idx >= len(image.points2D):
+                raise InputError(f"COLMAP model {where}: 3D point {pid} is seen in image {el.image_id}, keypoint {el.point2D_idx}, which the model does not have; the points file does not match the images")
+
+
 def _import_model(ctx: StageContext, manifest: Manifest):
     """Read an ingested COLMAP project's model and rename/rescale it to the ingested images."""
-    rec = read_model(manifest.colmap_model)
+    try:
+        rec = read_model(manifest.colmap_model)
+    except Exception as e:  # noqa: BLE001 - pycolmap reports a bad file as a RuntimeError or ValueError
+        raise InputError(f"COLMAP model in {manifest.colmap_model}: cannot be read ({e})") from None
+    check_imported_model(rec, manifest.colmap_model)
     by_source = {e.source: e for e in manifest.photos}
     rescaled: set[int] = set()
     for image in list(rec.images.values()):
@@ -523,6 +551,15 @@ def run(ctx: StageContext) -> dict:
     return {"registered": len(registered), "total": len(names), "points": int(len(xyz))}
 
 
+def space_needed(inputs, params: SfmParams, source) -> int:
+    """The matching database (about 6 MB a photo at 8192 features) while it works, and
+    the undistorted photos (about 1.5 x the ingested ones) with the models."""
+    from ...core.cache import folder_size
+
+    photos = read_manifest(inputs["ingest"]).photos
+    return int(2.5 * folder_size(inputs["ingest"].path) + len(photos) * 6 * 2**20 * params.max_features / 8192)
+
+
 STAGE = Stage(
     name="sfm",
     version="5",
@@ -531,6 +568,8 @@ STAGE = Stage(
     run=run,
     summary="pycolmap features, matching and mapping; undistorted PINHOLE model and scene frame",
     exports=(("sparse", "sparse"), ("transforms.json", "transforms.json")),
+    isolated=True,
+    space=space_needed,
 )
 
 
