@@ -42,8 +42,6 @@ def _box(x: np.ndarray, k: int) -> np.ndarray:
     return cv2.boxFilter(x, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REPLICATE)
 
 
-OUTSIDE = 4.0  # what a warp reads beyond a source image (its pixels lie in [0, 1])
-
 # COLMAP's pixel centres are at +0.5, OpenCV's at integers: a map between them
 _TO_CV = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1.0]])
 _FROM_CV = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
@@ -63,17 +61,19 @@ class _Source:
 
     def __init__(self, cam: Camera, img: np.ndarray):
         self.cam, self.img = cam, np.ascontiguousarray(img, np.float32)
+        self.ones = np.ones(img.shape, np.uint8)
 
     def cost(self, ref: Camera, r: np.ndarray, mu_r, std_r, depth: float, k: int) -> np.ndarray:
         """(H, W) float32 cost 1 - NCC in [0, 2]; 2 where the plane point falls outside the
         source image or behind the source."""
         H, W = r.shape
         M = plane_homography(ref, self.cam, depth)
-        # outside the source the warp reads OUTSIDE, which marks those pixels, then zeros
-        warped = cv2.warpPerspective(self.img, M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=OUTSIDE)
-        outside = warped > 1.0 + 1e-4
-        np.copyto(warped, 0.0, where=outside)
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        # the border replicated, as far as the window reaches; which pixels fall outside
+        # the source, from a nearest-neighbour warp of ones (cheap in uint8)
+        warped = cv2.warpPerspective(self.img, M, (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        outside = cv2.warpPerspective(self.ones, M, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=0) == 0
         mu_w = _box(warped, k)
         var_w = cv2.sqrBoxFilter(warped, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REPLICATE)
         var_w -= mu_w * mu_w
