@@ -253,7 +253,7 @@ def test_eval_sh_gradient_matches_finite_differences():
 
 
 def test_ssim_backward_matches_autograd():
-    from pipeline.methods.gs.losses import ssim, ssim_autograd
+    from pipeline.render.losses import ssim, ssim_autograd
 
     g = torch.Generator().manual_seed(3)
     ref = torch.rand(23, 31, 3, dtype=F64, generator=g)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .config import TrainConfig
-from .losses import training_loss
+from ...render.losses import training_loss
 from .model import FIELDS
 from .projection import quat_to_rotmat
 from .rasterize import rasterization, resolve_backend
