@@ -3,7 +3,8 @@
 World frame: metres, z up, the floor at z = 0. Objects stand near the origin in front of
 three walls; the training cameras move along a smooth arc in front of them, and the novel
 test views sit off that arc (other heights and distances). Other camera paths: random
-viewpoints in front of the objects (unordered), or a forward-facing grid (LLFF style).
+viewpoints in front of the objects (unordered), or a forward-facing grid (LLFF style,
+its photos with the EXIF focal length a phone writes).
 
 Textures are fractal noise without repetition (periodic textures defeat SIFT matching),
 applied by triplanar projection so every surface gets detail at all scales; shading is
@@ -251,7 +252,23 @@ class Renderer:
         return rgb, depth
 
 
-def _write_set(folder: Path, cams: list[Camera], renderer: Renderer, depth_dir: Path | None) -> None:
+def _exif_focal(cam: Camera) -> bytes:
+    """EXIF as a phone writes it: the focal length in mm on a sensor 6.4 mm wide with its
+    focal-plane resolution, and the 35 mm equivalent (whole mm)."""
+    from PIL import Image
+
+    sensor_mm = 6.4
+    px_per_mm = cam.width / sensor_mm
+    exif = Image.Exif()
+    ifd = exif.get_ifd(0x8769)
+    ifd[0x920A] = float(cam.K[0, 0] / px_per_mm)  # FocalLength, mm
+    ifd[0xA20E] = float(px_per_mm * 10)  # FocalPlaneXResolution, pixels per cm
+    ifd[0xA210] = 3  # FocalPlaneResolutionUnit: cm
+    ifd[0xA405] = int(round(cam.K[0, 0] * 43.2666 / np.hypot(cam.width, cam.height)))  # FocalLengthIn35mmFilm
+    return exif.tobytes()
+
+
+def _write_set(folder: Path, cams: list[Camera], renderer: Renderer, depth_dir: Path | None, exif: bool = False) -> None:
     (folder / "images").mkdir(parents=True, exist_ok=True)
     if depth_dir is not None:
         depth_dir.mkdir(parents=True, exist_ok=True)
@@ -259,7 +276,12 @@ def _write_set(folder: Path, cams: list[Camera], renderer: Renderer, depth_dir: 
     with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
         rendered = list(pool.map(renderer.render, cams))
     for cam, (rgb, depth) in zip(cams, rendered):
-        cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        if exif:
+            from PIL import Image
+
+            Image.fromarray(rgb).save(folder / "images" / cam.name, exif=_exif_focal(cam))
+        else:
+            cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         if depth_dir is not None:
             np.save(depth_dir / (Path(cam.name).stem + ".npy"), depth)
         d = cam.to_json()
@@ -282,9 +304,12 @@ def generate(out, views: int = 32, novel: int = 8, width: int = 480, height: int
     surfaces = _scene(rng)
     renderer = Renderer(surfaces, texture)
     train, test = _cameras(views, novel, width, height, path, seed)
-    _write_set(out, train, renderer, out / "depth")
+    # a forward-facing capture barely constrains the focal length (a small baseline, one
+    # direction), so its photos carry the EXIF focal length a phone would write
+    exif = path == "forward"
+    _write_set(out, train, renderer, out / "depth", exif)
     if novel > 0:
-        _write_set(out / "novel", test, renderer, None)
+        _write_set(out / "novel", test, renderer, None, exif)
     o3d = import_open3d()
     legacy = o3d.geometry.TriangleMesh()
     for s in surfaces:
