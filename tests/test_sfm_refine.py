@@ -116,3 +116,50 @@ def test_relative_rotation_error_needs_no_alignment():
     e = pose_errors(tilted, cams)
     assert e["median_relative_rotation_deg"] < 1e-6
     assert e["max_rotation_deg"] == pytest.approx(0.5, abs=0.05)
+
+
+def _forward_truth(n_points=600, seed=0):
+    """A forward-facing capture: a 3 x 3 grid of cameras 0.4 m wide, all looking along +y
+    at points 3-5 m away. {name: Camera}, points (N, 3)."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics(F, F, W / 2, H / 2)
+    points = np.c_[rng.uniform(-1.5, 1.5, n_points), rng.uniform(3.0, 5.0, n_points), rng.uniform(-1.1, 1.1, n_points)]
+    cams = {}
+    for i, (x, z) in enumerate([(x, z) for x in (-0.2, 0.0, 0.2) for z in (-0.15, 0.0, 0.15)]):
+        eye = np.array([x, 0.0, z])
+        R = look_at(eye, eye + np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+        cams[f"{i:02d}.png"] = Camera(K, R, -R @ eye, W, H, f"{i:02d}.png")
+    return cams, points
+
+
+def _set_focal(rec, f):
+    cam = rec.cameras[1]
+    params = list(cam.params)
+    params[0] = f
+    cam.params = params
+
+
+def test_focal_length_the_photos_do_not_determine_is_held_at_exif():
+    """Forward-facing cameras trade focal length against depth: the BA's focal length is
+    uncertain by more than 1 %, so the EXIF value (0.5 % off the truth) replaces the
+    mapper's (10 % off). (Its effect on the poses of the forward-facing sample capture
+    is in BENCHMARKS.md, SfM.)"""
+    cams, points = _forward_truth()
+    messages = []
+    rec = _reconstruction(cams, points, 0.2, 0.0)
+    _set_focal(rec, 0.9 * F)
+    rec = refine(rec, RefineOptions(principal_point="off", focal_priors={1: 1.005 * F}), info=messages.append)
+    assert rec.cameras[1].params[0] == pytest.approx(1.005 * F)
+    assert any("do not determine the focal length" in m and "EXIF" in m for m in messages)
+    assert _errors(rec, cams)["median_rotation_deg"] < 0.2
+
+
+def test_focal_length_the_photos_determine_is_refined_over_a_wrong_exif():
+    """On the arc the focal length is well determined: a wrong EXIF prior (10 % off) is
+    not held, the BA finds the true focal length."""
+    cams, points = _truth()
+    messages = []
+    rec = refine(_reconstruction(cams, points, 0.2, 0.0), RefineOptions(principal_point="off", focal_priors={1: 1.1 * F}),
+                 info=messages.append)
+    assert rec.cameras[1].params[0] == pytest.approx(F, rel=0.002)
+    assert not any("do not determine" in m for m in messages)

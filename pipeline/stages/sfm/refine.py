@@ -1,4 +1,5 @@
-"""The final bundle adjustment of the sfm stage: a robust loss, then the principal point.
+"""The final bundle adjustment of the sfm stage: a robust loss, the focal length held at
+its EXIF value where the photos do not determine it, then the principal point.
 
 COLMAP's global bundle adjustment minimizes plain squared reprojection error. Its
 residuals are heavy-tailed (on the sample capture the median is 0.1 px while 2 % exceed
@@ -21,6 +22,11 @@ LOSSES = ("cauchy", "soft_l1", "huber", "trivial")
 # point is the centre and a real offset (DESIGN-NOTES.md, "SfM principal point").
 PP_MIN_MAHALANOBIS2 = 25.0
 
+# A focal length whose standard deviation after bundle adjustment exceeds this share of
+# it is not determined by the photos (a forward-facing capture: a small baseline and one
+# direction trade focal length against depth). Where EXIF gave one, it is used instead.
+FOCAL_MAX_REL_SIGMA = 0.01
+
 
 @dataclass(frozen=True)
 class RefineOptions:
@@ -29,21 +35,24 @@ class RefineOptions:
     loss_scale: residual in pixels where the loss starts to discount.
     refine_intrinsics: focal length and distortion free (False when the user gave the camera).
     principal_point: "auto" (refine, keep only when well determined), "on", "off".
+    focal_priors: {camera_id: focal length in pixels} from EXIF; a camera whose refined focal
+        length the photos do not determine (FOCAL_MAX_REL_SIGMA) is held at its prior.
     """
 
     loss: str = "cauchy"
     loss_scale: float = 1.0
     refine_intrinsics: bool = True
     principal_point: str = "auto"
+    focal_priors: dict | None = None
 
 
-def ba_options(opts: RefineOptions, refine_pp: bool):
+def ba_options(opts: RefineOptions, refine_pp: bool, refine_focal: bool = True):
     """pycolmap.BundleAdjustmentOptions of the final adjustment under `opts`."""
     import pycolmap
 
     ba = pycolmap.BundleAdjustmentOptions()
     ba.print_summary = False
-    ba.refine_focal_length = opts.refine_intrinsics
+    ba.refine_focal_length = opts.refine_intrinsics and refine_focal
     ba.refine_extra_params = opts.refine_intrinsics
     ba.refine_principal_point = refine_pp
     ba.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, opts.loss.upper())
@@ -54,23 +63,29 @@ def ba_options(opts: RefineOptions, refine_pp: bool):
     return ba
 
 
-def principal_point_covariance(rec, ba) -> dict | None:
-    """{camera_id: (2, 2) covariance of the principal point in px^2}, scaled by the mean
-    reprojection error squared; None where pycolmap cannot estimate it."""
+def _intrinsics_covariance(rec, ba):
+    """pycolmap's BA covariance estimate of `rec` under `ba` with the gauge fixed, and the
+    scale (mean reprojection error squared) it takes; (None, 0) where it fails."""
     import pycolmap
 
     config = pycolmap.BundleAdjustmentConfig()
     for image_id, image in rec.images.items():
         if image.has_pose:
             config.add_image(image_id)
-    # the principal point's covariance does not depend on the gauge, but the estimate needs
-    # one fixed: without it a reconstruction can come out rank-deficient by one
+    # the intrinsics' covariance does not depend on the gauge, but the estimate needs one
+    # fixed: without it a reconstruction can come out rank-deficient by one
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)
     cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
+    return cov, rec.compute_mean_reprojection_error() ** 2
+
+
+def principal_point_covariance(rec, ba) -> dict | None:
+    """{camera_id: (2, 2) covariance of the principal point in px^2}, scaled by the mean
+    reprojection error squared; None where pycolmap cannot estimate it."""
+    cov, sigma2 = _intrinsics_covariance(rec, ba)
     if cov is None:
         return None
-    sigma2 = rec.compute_mean_reprojection_error() ** 2
     out = {}
     for cid, cam in rec.cameras.items():
         c = cov.get_other_params_cov(cam.params)
@@ -81,6 +96,45 @@ def principal_point_covariance(rec, ba) -> dict | None:
     return out
 
 
+def focal_sigmas(rec, ba) -> dict:
+    """{camera_id: standard deviation of the focal length in px} where pycolmap can
+    estimate it (the first focal parameter)."""
+    cov, sigma2 = _intrinsics_covariance(rec, ba)
+    if cov is None:
+        return {}
+    out = {}
+    for cid, cam in rec.cameras.items():
+        c = cov.get_other_params_cov(cam.params)
+        i = list(cam.focal_length_idxs())[0]
+        if c is not None and c.shape[0] > i:
+            out[cid] = float(np.sqrt(max(c[i, i], 0.0) * sigma2))
+    return out
+
+
+def hold_undetermined_focals(rec, opts: RefineOptions, info) -> bool:
+    """Where a camera with an EXIF focal length came out of bundle adjustment with a focal
+    length the photos do not determine, put the EXIF value back. Returns whether any was."""
+    if not opts.focal_priors:
+        return False
+    sigmas = focal_sigmas(rec, ba_options(opts, refine_pp=False))
+    held = []
+    for cid, prior in opts.focal_priors.items():
+        if cid not in rec.cameras or cid not in sigmas:
+            continue
+        cam = rec.cameras[cid]
+        f = float(cam.params[list(cam.focal_length_idxs())[0]])
+        if sigmas[cid] > FOCAL_MAX_REL_SIGMA * f:
+            held.append((cid, f, sigmas[cid], prior))
+            params = list(cam.params)
+            for i in cam.focal_length_idxs():
+                params[i] = prior
+            cam.params = params
+    for cid, f, sigma, prior in held:
+        info(f"camera {cid}: the photos do not determine the focal length ({f:.0f} +- {sigma:.0f} px, a forward-facing "
+             f"capture?); held at the EXIF value {prior:.0f} px")
+    return bool(held)
+
+
 def refine(rec, opts: RefineOptions, info=lambda msg: None):
     """Bundle-adjust `rec` (pycolmap.Reconstruction) under `opts.loss`; then, unless the
     intrinsics are fixed or `principal_point` is "off", once more with the principal point
@@ -88,10 +142,14 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None):
     import pycolmap
 
     pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False))
+    refine_focal = True
+    if opts.refine_intrinsics and hold_undetermined_focals(rec, opts, info):
+        refine_focal = False
+        pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False, refine_focal=False))
     if not opts.refine_intrinsics or opts.principal_point == "off":
         return rec
     with_pp = pycolmap.Reconstruction(rec)
-    ba = ba_options(opts, refine_pp=True)
+    ba = ba_options(opts, refine_pp=True, refine_focal=refine_focal)
     pycolmap.bundle_adjustment(with_pp, ba)
     if opts.principal_point == "on":
         info("principal point refined")

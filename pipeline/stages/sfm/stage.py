@@ -285,11 +285,12 @@ def camera_groups(manifest: Manifest) -> dict[tuple[int, int, float | None], lis
     return groups
 
 
-def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, reader, fixed_camera: bool) -> None:
+def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, reader, fixed_camera: bool) -> dict:
     """SIFT features of every photo into the database, one camera per camera group. Each
     camera then gets the EXIF focal length of its photos as a prior, or, without one, the
     default focal length (1.2 x the longest side) and no prior, whatever EXIF COLMAP
-    itself read (our EXIF check decides which focal lengths to trust)."""
+    itself read (our EXIF check decides which focal lengths to trust). Returns {camera_id:
+    EXIF focal length in px}."""
     import pycolmap
 
     p: SfmParams = ctx.params
@@ -307,14 +308,16 @@ def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, read
         )
         task.advance(len(group))
     task.done()
-    if not fixed_camera:
-        _set_focal_priors(db, groups)
+    return {} if fixed_camera else _set_focal_priors(db, groups)
 
 
-def _set_focal_priors(db: Path, groups: dict) -> None:
+def _set_focal_priors(db: Path, groups: dict) -> dict:
+    """Write each group's focal length into its database camera; returns {camera_id:
+    EXIF focal length in px} of the cameras that have one."""
     import pycolmap
 
     database = pycolmap.Database.open(str(db))
+    priors = {}
     try:
         camera_of = {im.name: im.camera_id for im in database.read_all_images()}
         for (w, h, focal), names in groups.items():
@@ -325,8 +328,11 @@ def _set_focal_priors(db: Path, groups: dict) -> None:
             cam.params = params
             cam.has_prior_focal_length = focal is not None
             database.update_camera(cam)
+            if focal is not None:
+                priors[cam.camera_id] = float(focal)
     finally:
         database.close()
+    return priors
 
 
 def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
@@ -340,7 +346,7 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     reader, fixed_camera = _reader_options(p, manifest)
     pycolmap.set_random_seed(p.seed)  # RANSAC in two-view verification
     db = work / "database.db"
-    _extract(ctx, db, images, manifest, reader, fixed_camera)
+    focal_priors = _extract(ctx, db, images, manifest, reader, fixed_camera)
     matcher = _choose_and_match(ctx, db, manifest, work)
     rec = _map(ctx, db, images, work / "mapping", fixed_camera, num)
     if matcher.startswith("sequential"):
@@ -349,7 +355,8 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
             matcher = f"sequential, then {MEND_OVERLAP} neighbours (the path jumped)"
     task = ctx.progress.task(f"final bundle adjustment ({p.refine_loss} loss)", None)
     opts = RefineOptions(
-        loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not fixed_camera, principal_point=p.refine_principal_point
+        loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not fixed_camera, principal_point=p.refine_principal_point,
+        focal_priors=focal_priors,
     )
     rec = refine(rec, opts, info=ctx.info)
     task.done()
@@ -562,7 +569,7 @@ def space_needed(inputs, params: SfmParams, source) -> int:
 
 STAGE = Stage(
     name="sfm",
-    version="5",
+    version="6",
     params=SfmParams,
     needs=("ingest",),
     run=run,
