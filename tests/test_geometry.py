@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry.camera import Camera, camera_from_opengl_c2w, intrinsics, look_at, opengl_c2w
+from pipeline.geometry.camera import Camera, camera_from_opengl_c2w, depth_percentiles, intrinsics, look_at, opengl_c2w
 from pipeline.geometry.transforms import is_rotation, matrix_from_quat, quat_from_matrix, rotation_angle_deg, umeyama
 
 
@@ -24,6 +24,17 @@ def test_project_unproject_roundtrip():
     uv2, z = cam.project(pts)
     assert np.allclose(uv, uv2, atol=1e-8)
     assert np.allclose(z, depth)
+
+
+def test_depth_percentiles_of_points_in_front():
+    cam = _camera()
+    rng = np.random.default_rng(2)
+    depth = np.linspace(1, 100, 1000)
+    pts = cam.unproject(rng.uniform([0, 0], [640, 480], size=(1000, 2)), depth)
+    behind = cam.center - 5 * cam.forward + rng.normal(scale=0.1, size=(50, 3))  # behind the camera
+    lo, hi = depth_percentiles(cam, np.concatenate([pts, behind]))
+    assert lo == pytest.approx(np.percentile(depth, 1)) and hi == pytest.approx(np.percentile(depth, 99))
+    assert depth_percentiles(cam, pts[:9]) is None and depth_percentiles(cam, behind) is None
 
 
 def test_pixel_centre_convention():

@@ -139,6 +139,18 @@ class Camera:
         )
 
 
+def depth_percentiles(cam: Camera, points: np.ndarray, lo: float = 1, hi: float = 99) -> tuple[float, float] | None:
+    """The lo-th and hi-th percentiles of the z-depths (scene units) of the (N, 3) world
+    points in front of `cam`; None with fewer than 10 of them."""
+    if len(points) < 10:
+        return None
+    _, z = cam.project(points)
+    z = z[z > 0]
+    if len(z) < 10:
+        return None
+    return float(np.percentile(z, lo)), float(np.percentile(z, hi))
+
+
 def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """(3, 3) intrinsics matrix."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])

@@ -35,6 +35,7 @@ from ...core.errors import InputError
 from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
+from ...geometry.view_selection import spread_cameras
 from ...io.images import read_rgb_float
 from ...render import BACKGROUND_HELP, BackgroundChoice
 from ...stages.depth import read_depth
@@ -56,17 +57,8 @@ class LdiParams(Params):
 
 
 def choose_references(cams: list[Camera], k: int) -> list[int]:
-    """Indices of k cameras spread over the capture: farthest-point sampling of the
-    centres, starting from the camera nearest their centroid."""
-    c = np.array([cam.center for cam in cams])
-    k = min(k, len(cams))
-    chosen = [int(np.argmin(np.linalg.norm(c - c.mean(axis=0), axis=1)))]
-    d = np.linalg.norm(c - c[chosen[0]], axis=1)
-    while len(chosen) < k:
-        i = int(np.argmax(d))
-        chosen.append(i)
-        d = np.minimum(d, np.linalg.norm(c - c[i], axis=1))
-    return sorted(chosen)
+    """Indices of k cameras spread over the capture (spread_cameras), sorted."""
+    return sorted(spread_cameras(cams, k))
 
 
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):

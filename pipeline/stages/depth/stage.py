@@ -31,7 +31,7 @@ import numpy as np
 from ...core.cache import Artifact
 from ...core.params import ParamError, Params, param
 from ...core.stage import Stage, StageContext
-from ...geometry.camera import Camera, cameras_from_reconstruction
+from ...geometry.camera import Camera, cameras_from_reconstruction, depth_percentiles
 from ...io.colmap import model_points, point_visibility, read_model
 from ...io.colmap_dense import read_colmap_array, write_colmap_array
 from ..sfm import read_sfm
@@ -86,14 +86,10 @@ def select_sources(rec, names: list[str], cams: dict[str, Camera], p: DepthParam
 
 
 def depth_range(cam: Camera, pts: np.ndarray) -> tuple[float, float] | None:
-    if len(pts) < 10:
-        return None
-    _, z = cam.project(pts)
-    z = z[z > 0]
-    if len(z) < 10:
-        return None
-    lo, hi = np.percentile(z, 1), np.percentile(z, 99)
-    return float(lo * 0.8), float(hi * 1.25)
+    """The plane sweep's depth range: the SfM points' 1st and 99th percentile depths,
+    widened by a fifth and a quarter."""
+    bounds = depth_percentiles(cam, pts)
+    return None if bounds is None else (bounds[0] * 0.8, bounds[1] * 1.25)
 
 
 def colorize(depth: np.ndarray) -> np.ndarray:
