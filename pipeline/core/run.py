@@ -12,6 +12,7 @@ from pathlib import Path
 from .cache import Artifact, Cache, WorkdirLock
 from .dag import StageRecord, effective_config, execute, export_outputs, plan, validate_config, write_run_json
 from .errors import InputError
+from .memory import keep_freed_memory
 from .params import Params, build_params, param
 from .registry import EVAL_STAGE, FINAL_STAGE, FIT_STAGE, get_method, methods, stages
 from .workdir import check_workdir
@@ -55,6 +56,7 @@ def run_pipeline(
 ) -> tuple[list[StageRecord], dict[str, Artifact]]:
     """Plan and run one capture. Returns the stage records and the artifacts by stage.
     verify: re-hash every cached file before it is used (sizes are always checked)."""
+    keep_freed_memory()
     method = get_method(run_params(cfg).method)
     all_stages = stages()
     validate_config(all_stages, cfg)
