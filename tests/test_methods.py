@@ -137,6 +137,7 @@ def test_registering_a_taken_name_is_refused(points_method):
 SMALL = {
     "mesh": ("mesh.max_faces=20000",),
     "gs": ("gaussians.iterations=60", "gaussians.densify_from=20", "gaussians.densify_until=50", "gaussians.densify_every=10"),
+    "mpi": ("mpi.references=2", "mpi.iterations=30", "mpi.planes=16", "mpi.max_size=160"),
 }
 
 

@@ -1,0 +1,100 @@
+"""Multiplane images: ablations side by side on one capture's held-out views.
+
+    .venv/bin/python benchmarks/mpi_ablation.py WORKDIR [NAME:param=value,param=value ...]
+
+WORKDIR is a workdir where `ibr run` has computed sfm and split (any method). Each
+configuration is the stage's parameters (MpiParams defaults) with its overrides; the MPIs
+are fitted as the stage fits them (pipeline.methods.mpi.stage.fit_mpi), rendered into the
+held-out views with the method's renderer and scored (PSNR, SSIM). Without configurations:
+the default, one MPI, no alpha priors, 64 planes, and the plane sweep alone. Appends to
+benchmarks/results/mpi_ablation.json with the fit time of each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+CONFIGS = [
+    "default:",
+    "one MPI:references=1",
+    "no alpha priors:lambda_tv=0,lambda_sparsity=0",
+    "64 planes:planes=64",
+    "plane sweep only:iterations=0",
+]
+
+
+def parse(config: str):
+    from pipeline.methods.mpi.stage import MpiParams
+
+    name, _, sets = config.partition(":")
+    fields = {f.name: f.type for f in dataclasses.fields(MpiParams)}
+    overrides = {}
+    for item in filter(None, sets.split(",")):
+        key, value = item.split("=")
+        default = getattr(MpiParams(), key)
+        overrides[key] = type(default)(value)
+    assert set(overrides) <= set(fields)
+    return name, dataclasses.replace(MpiParams(), **overrides)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("workdir", type=Path)
+    ap.add_argument("configs", nargs="*", default=CONFIGS)
+    a = ap.parse_args()
+
+    import torch
+
+    from pipeline.core.cache import Cache
+    from pipeline.core.memory import keep_freed_memory
+    from pipeline.eval.metrics import score
+    from pipeline.methods.mpi.render import MpiRenderer
+    from pipeline.methods.mpi.stage import choose_references, fit_mpi
+    from pipeline.stages.sfm import read_sfm
+    from pipeline.stages.split import read_split
+
+    torch.set_num_threads(2)
+    keep_freed_memory()  # as run_pipeline does
+    keys = {s["stage"]: s["key"] for s in json.loads((a.workdir / "out" / "run.json").read_text())["stages"]}
+    cache = Cache(a.workdir)
+    sfm = read_sfm(cache.load("sfm", keys["sfm"]))
+    split = read_split(cache.load("split", keys["split"]))
+    cams = [c for c in sfm.cameras if c.name in set(split.train)]
+    heldout = list(sfm.iter_views(split.test))
+    background = np.full(3, 0.5, np.float32)
+    rows = []
+    for config in a.configs:
+        name, p = parse(config)
+        t0 = time.perf_counter()
+        mpis = []
+        for k, r in enumerate(choose_references(cams, p.references)):
+            fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k)
+            if fitted is not None:
+                mpis.append(fitted[0])
+        fit_s = time.perf_counter() - t0
+        renderer = MpiRenderer(mpis, sfm.radius, background=background)
+        scores = [score(np.clip(renderer.render(cam).rgb, 0, 1).astype(np.float64), img.astype(np.float64)) for cam, img in heldout]
+        row = {"config": name, "overrides": config.partition(":")[2], "mpis": len(mpis), "fit_s": round(fit_s, 1),
+               "heldout_psnr": float(np.mean([s[0] for s in scores])), "heldout_ssim": float(np.mean([s[1] for s in scores])),
+               "per_view_psnr": [round(s[0], 2) for s in scores], "workdir": str(a.workdir)}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    out = ROOT / "benchmarks" / "results" / "mpi_ablation.json"
+    doc = json.loads(out.read_text()) if out.exists() else {"rows": []}
+    stamp = time.strftime("%Y-%m-%d %H:%M")
+    doc["rows"] += [{**r, "when": stamp, "command": "benchmarks/mpi_ablation.py " + " ".join(sys.argv[1:])} for r in rows]
+    out.write_text(json.dumps(doc, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,205 @@
+"""Fitting a multiplane image to photos by gradient descent (torch on the CPU).
+
+Parameters: per plane an RGB image and an alpha image as logits (D, 4, H, W) on the
+PlaneGrid. A view is rendered by warping every plane into it with its homography
+(grid_sample) and compositing front to back, C = sum_i c_i a_i prod_{j<i} (1 - a_j), the
+background showing through what is left. The loss is (1 - l) L1 + l (1 - SSIM) against the
+photo, plus priors on alpha: total variation (smooth layers, no speckle) and a sparsity
+term that prefers each pixel's opacity on few planes (no fog of floaters).
+
+Initialisation is the plane sweep of the photos (Stereo Magnification's input volume): each
+plane's colour is the mean of the photos warped onto it, and its alpha follows their
+agreement (the variance across photos, a softmax over the planes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ...geometry.camera import Camera
+from .planes import PlaneGrid
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """How one MPI is fitted (the stage's MpiParams set the first six)."""
+
+    iterations: int = 600
+    """Adam steps after the plane-sweep initialisation (0: the initialisation alone)."""
+    views_per_step: int = 1
+    """Training views rendered per step, drawn without replacement."""
+    lr: float = 0.05
+    """Learning rate of the colour and alpha logits; decays exponentially to a tenth."""
+    lambda_ssim: float = 0.2
+    """Photometric loss (1 - l) L1 + l (1 - SSIM)."""
+    lambda_tv: float = 0.01
+    """Weight of the total variation of alpha on each plane."""
+    lambda_sparsity: float = 0.002
+    """Weight of mean a (1 - a): alphas pushed to 0 or 1."""
+    init_temperature: float = 0.0003
+    """Softmax temperature over the planes of the photos' colour variance (RGB in [0, 1])."""
+    init_window: int = 5
+    """The variance is box-averaged over this many plane pixels square before the softmax."""
+    seed: int = 0
+    """Random seed of the view order."""
+
+
+def _grid(H: np.ndarray, grid: PlaneGrid, target: Camera) -> torch.Tensor:
+    """(D, h, w, 2) grid_sample coordinates in the planes' images of the target pixels."""
+    h, w = target.height, target.width
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    pix = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1).reshape(-1, 3)
+    p = pix @ H.astype(np.float32).transpose(0, 2, 1)  # (D, N, 3)
+    z = p[..., 2]
+    behind = z <= 0
+    z = np.where(np.abs(z) < 1e-12, np.float32(1e-12), z)
+    gw, gh = grid.camera.width, grid.camera.height
+    g = np.empty(p.shape[:2] + (2,), np.float32)
+    g[..., 0] = p[..., 0] / z * (2.0 / gw) - 1
+    g[..., 1] = p[..., 1] / z * (2.0 / gh) - 1
+    g[behind] = -2.0  # behind the target: outside the plane, transparent
+    return torch.from_numpy(g.reshape(len(H), h, w, 2))
+
+
+def composite(rgba: torch.Tensor, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Front-to-back over of (D, 4, h, w) planes (rgb, alpha in [0, 1], nearest first):
+    (3, h, w) colour over `background` (3,), (h, w) coverage, (D, h, w) plane weights."""
+    a = rgba[:, 3]
+    trans = torch.cumprod(torch.cat([torch.ones_like(a[:1]), 1 - a[:-1]], 0), 0)
+    w = a * trans
+    cover = w.sum(0)
+    rgb = (w[:, None] * rgba[:, :3]).sum(0) + (1 - cover)[None] * background[:, None, None]
+    return rgb, cover, w
+
+
+class MpiModel(torch.nn.Module):
+    """The logits of one MPI: colour (D, 3, H, W) and alpha (D, 1, H, W), apart so that
+    the priors on alpha do not route gradients through the whole stack."""
+
+    def __init__(self, grid: PlaneGrid, init_rgba: np.ndarray):
+        super().__init__()
+        self.grid = grid
+        eps = 1e-4
+        x = np.clip(init_rgba, eps, 1 - eps)
+        logits = np.log(x / (1 - x)).astype(np.float32)
+        self.colour = torch.nn.Parameter(torch.from_numpy(np.ascontiguousarray(logits[:, :3])))
+        self.alpha = torch.nn.Parameter(torch.from_numpy(np.ascontiguousarray(logits[:, 3:])))
+
+    def rgba(self) -> torch.Tensor:
+        """(D, 4, H, W) in [0, 1], straight alpha."""
+        return torch.cat([torch.sigmoid(self.colour), torch.sigmoid(self.alpha)], 1)
+
+    def render(self, target: Camera, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(3, h, w) colour and (h, w) coverage of the MPI seen from `target`."""
+        g = _grid(self.grid.homographies(target), self.grid, target)
+        rgb, cover, _ = composite(_warp(self.rgba(), g), background)
+        return rgb, cover
+
+
+def _warp(planes: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """(D, C, H, W) planes sampled at (D, h, w, 2) grid_sample coordinates: (D, C, h, w)."""
+    return F.grid_sample(planes, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], temperature: float, window: int = 5) -> np.ndarray:
+    """(D, 4, H, W) initial RGBA: the mean of the photos warped onto each plane, and
+    alphas whose front-to-back weights are a softmax over the planes of minus the photos'
+    disagreement (colour variance) there."""
+    import cv2
+
+    D = len(grid.depths)
+    W, H = grid.camera.width, grid.camera.height
+    total = np.zeros((D, H, W, 3), np.float32)
+    sq = np.zeros((D, H, W), np.float32)
+    count = np.zeros((D, H, W), np.float32)
+    to_cv, from_cv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]]), np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    for cam, img in views:
+        ones = np.ones(img.shape[:2], np.uint8)
+        # the homographies take photo pixels to plane pixels: warpPerspective's forward map
+        for i, Hm in enumerate(grid.homographies(cam)):
+            M = to_cv @ Hm @ from_cv
+            # the border replicated so that edge pixels keep their colour; outside, from
+            # a nearest-neighbour warp of ones
+            inside = cv2.warpPerspective(ones, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            warped = cv2.warpPerspective(img, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            warped *= inside[..., None]
+            total[i] += warped
+            sq[i] += (warped * warped).sum(-1)
+            count[i] += inside
+    mean = total
+    seen = count > 0
+    n = np.maximum(count, 1)
+    mu = mean / n[..., None]
+    var = np.where(seen, sq / n - (mu**2).sum(-1), 1.0)
+    var = np.where(count >= 2, var, 1.0)  # a plane pixel seen once says nothing about depth
+    if window > 1:  # agreement of a patch, not of one pixel (less noise in the winner)
+        var = np.stack([cv2.blur(v, (window, window)) for v in var.astype(np.float32)])
+    logit = -var / temperature
+    logit -= logit.max(0, keepdims=True)
+    wts = np.exp(logit)
+    wts /= wts.sum(0, keepdims=True)
+    # weights (front to back) -> over-compositing alphas
+    alpha = np.zeros_like(wts)
+    left = np.ones_like(wts[0])
+    for i in range(D):
+        alpha[i] = np.clip(wts[i] / np.maximum(left, 1e-6), 0, 1)
+        left = left - wts[i]
+    alpha[-1] = np.maximum(alpha[-1], 0.99)  # the farthest plane closes the stack
+    fill = np.where(seen[..., None], mu, 0.5)
+    return np.concatenate([fill.transpose(0, 3, 1, 2), alpha[:, None]], axis=1)
+
+
+def _adam(params, lr: float) -> torch.optim.Optimizer:
+    # the fused kernel is several times faster on the CPU for tensors of this size
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr)
+
+
+def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray, opt: FitOptions, progress=None) -> list[float]:
+    """Optimize the MPI on `views` [(camera, (h, w, 3) float32 photo)]; returns the losses."""
+    from ...render.losses import ssim
+
+    torch.manual_seed(opt.seed)
+    rng = np.random.default_rng(opt.seed)
+    bg = torch.from_numpy(np.asarray(background, np.float32))
+    optim = _adam(model.parameters(), opt.lr)
+    targets = [torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))) for _, img in views]
+    grids = [_grid(model.grid.homographies(cam), model.grid, cam) for cam, _ in views]
+    losses = []
+    for step in range(opt.iterations):
+        colour, alpha = torch.sigmoid(model.colour), torch.sigmoid(model.alpha)
+        loss = 0.0
+        for k in rng.choice(len(views), size=min(opt.views_per_step, len(views)), replace=False):
+            warped = torch.cat([_warp(colour, grids[k]), _warp(alpha, grids[k])], 1)
+            rgb, _, _ = composite(warped, bg)
+            target = targets[k]
+            l1 = (rgb - target).abs().mean()
+            photo = (1 - opt.lambda_ssim) * l1 + opt.lambda_ssim * (1 - ssim(rgb.permute(1, 2, 0), target.permute(1, 2, 0)))
+            loss = loss + photo / min(opt.views_per_step, len(views))
+        a = alpha[:, 0]
+        tv = (a[:, 1:] - a[:, :-1]).abs().mean() + (a[:, :, 1:] - a[:, :, :-1]).abs().mean()
+        # sparsity: alpha near 0 or 1 (a pixel's opacity on few planes)
+        sparsity = (a * (1 - a)).mean()
+        loss = loss + opt.lambda_tv * tv + opt.lambda_sparsity * sparsity
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        for g in optim.param_groups:
+            g["lr"] = opt.lr * (0.1 ** (step / max(1, opt.iterations)))  # exponential decay to a tenth
+        optim.step()
+        losses.append(float(loss.detach()))
+        if progress is not None:
+            progress(step, losses[-1])
+    return losses
+
+
+def working_camera(cam: Camera, max_size: int) -> Camera:
+    """`cam` scaled so that its longest side is at most `max_size` pixels."""
+    s = min(1.0, max_size / max(cam.width, cam.height))
+    return cam.scaled(max(1, round(cam.width * s)), max(1, round(cam.height * s))) if s < 1 else cam
+

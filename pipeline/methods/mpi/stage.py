@@ -1,0 +1,183 @@
+"""mpi: multiplane images (Zhou et al. 2018, "Stereo Magnification"; Mildenhall et al.
+2019, "Local Light Field Fusion") fitted to the training photos.
+
+`references` reference cameras are chosen among the training views (farthest-point
+sampling of their centres, from the one nearest their centroid); each gets an MPI of
+`planes` fronto-parallel planes, uniform in inverse depth between near and far bounds
+from the SfM points it sees (robust percentiles, widened by `depth_margin`), on its image
+grid at `max_size` pixels widened by `pad` on every side. Each MPI is initialised from the
+plane sweep of its `neighbors` nearest training views and optimised on them (fit.py: L1 +
+SSIM, total variation and sparsity priors on alpha). A capture whose views turn more
+than `max_spread_deg` from their mean direction is not forward-facing: the stage warns
+and names the methods made for it.
+
+Output: `mpi_<k>.npz` per MPI with planes (D, H, W, 4) uint8 premultiplied RGBA and depths
+(D,); `mpi.json` with the reference cameras (widened grid), the training views each used
+and the fit's losses; `planes/mpi_<k>/plane_<i>.png` (straight-alpha RGBA, exported to
+out/mpi/planes/) with `planes/mpi_<k>/planes.json` (each plane's depth).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...core.cache import Artifact
+from ...core.errors import InputError
+from ...core.params import Params, param
+from ...core.stage import Stage, StageContext
+from ...geometry.camera import Camera
+from ...geometry.view_selection import spread_cameras
+from ...render import BACKGROUND_HELP, BackgroundChoice, background_rgb
+from ...stages.ingest import read_manifest
+from ...stages.sfm import read_sfm
+from ...stages.split import read_split
+
+
+@dataclass(frozen=True)
+class MpiParams(Params):
+    references: int = param(5, "MPIs, each in a reference camera chosen among the training views and fitted to its nearest ones", ge=1)
+    planes: int = param(32, "planes per MPI, uniform in inverse depth", ge=2, le=256)
+    max_size: int = param(480, "MPI image size: the reference camera's at most this many pixels on its longest side", ge=32)
+    pad: float = param(0.15, "the planes reach this share of the image beyond the reference's frame on every side", ge=0, le=1)
+    depth_margin: float = param(0.15, "near and far bounds widened by this share of the inverse-depth range of the SfM points", ge=0)
+    neighbors: int = param(12, "training views each MPI is fitted to (its nearest)", ge=1)
+    iterations: int = param(60, "gradient steps per MPI after its plane-sweep initialisation, one training view each", ge=0)
+    lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
+    lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
+    lambda_tv: float = param(0.01, "weight of the total variation of alpha (smooth layers)", ge=0)
+    lambda_sparsity: float = param(0.002, "weight of a (1 - a): alpha near 0 or 1 (no fog)", ge=0)
+    max_spread_deg: float = param(35.0, "views turning more than this from their mean direction make the capture not forward-facing (a warning)", gt=0)
+    background: BackgroundChoice = param("auto", BACKGROUND_HELP)
+    seed: int = param(0, "random seed of the view order")
+
+
+def choose_references(cams: list[Camera], k: int) -> list[int]:
+    """Indices of k reference cameras spread over the capture, the most central first
+    (spread_cameras)."""
+    return spread_cameras(cams, k)
+
+
+def direction_spread_deg(cams: list[Camera]) -> float:
+    """The largest angle in degrees between a view direction and their mean."""
+    f = np.array([c.forward for c in cams])
+    mean = f.mean(0)
+    mean /= max(np.linalg.norm(mean), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(f @ mean, -1, 1))).max())
+
+
+def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarray, seed: int, progress=None):
+    """Fit the MPI of reference camera cams[r] to its p.neighbors nearest training views.
+    Returns (Mpi, (D, 4, H, W) straight RGBA in [0, 1], info dict), or None where the
+    reference sees too few SfM points to bound the planes. progress(step, loss) per step."""
+    import torch
+
+    from .fit import FitOptions, MpiModel, fit, plane_sweep_init, working_camera
+    from .planes import Mpi, PlaneGrid, plane_bounds
+
+    xyz = sfm.points[0]
+    ref = working_camera(cams[r], p.max_size)
+    bounds = plane_bounds(ref, xyz[sfm.visibility.get(ref.name, np.zeros(0, int))], p.depth_margin)
+    if bounds is None:
+        return None
+    grid = PlaneGrid.around(ref, bounds[0], bounds[1], p.planes, int(round(p.pad * max(ref.width, ref.height))))
+    centers = np.array([c.center for c in cams])
+    names = [cams[i].name for i in np.argsort(np.linalg.norm(centers - cams[r].center, axis=1))[: p.neighbors]]
+    views = list(sfm.iter_views(names, max_size=p.max_size))
+    opts = FitOptions(iterations=p.iterations, lr=p.lr, lambda_ssim=p.lambda_ssim, lambda_tv=p.lambda_tv,
+                      lambda_sparsity=p.lambda_sparsity, seed=seed)
+    model = MpiModel(grid, plane_sweep_init(grid, views, opts.init_temperature, opts.init_window))
+    losses = fit(model, views, background, opts, progress=progress)
+    with torch.no_grad():
+        rgba = model.rgba().numpy()
+    info = {"reference": ref.name, "camera": grid.camera.to_json(), "near": bounds[0], "far": bounds[1], "views": names,
+            "final_loss": float(np.mean(losses[-50:])) if losses else None, "losses": losses[:: max(1, len(losses) // 200)]}
+    return Mpi.from_rgba(grid, rgba), rgba, info
+
+
+def _export_planes(folder, mpi, rgba: np.ndarray) -> None:
+    """plane_<i>.png (straight-alpha RGBA) and planes.json of one MPI."""
+    import cv2
+
+    folder.mkdir(parents=True)
+    for i in range(len(rgba)):
+        straight = np.concatenate([rgba[i, :3], rgba[i, 3:4]], 0).transpose(1, 2, 0)
+        png = np.clip(np.round(straight * 255), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(folder / f"plane_{i:03d}.png"), cv2.cvtColor(png, cv2.COLOR_RGBA2BGRA))
+    (folder / "planes.json").write_text(json.dumps({
+        "camera": mpi.grid.camera.to_json(), "depths": mpi.grid.depths.tolist(),
+        "layout": "plane_<i>.png, i = 0 nearest; straight (not premultiplied) alpha; planes z = depth in the camera's frame (OpenCV axes)",
+    }, indent=1))
+
+
+def run(ctx: StageContext) -> dict:
+    import os
+
+    import torch
+
+    p: MpiParams = ctx.params
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    sfm = read_sfm(ctx.inputs["sfm"])
+    train = read_split(ctx.inputs["split"]).train
+    cams = [c for c in sfm.cameras if c.name in set(train)]
+    if not cams:
+        raise InputError("mpi: no training views (every view is held out)")
+    spread = direction_spread_deg(cams)
+    if spread > p.max_spread_deg:
+        ctx.warn(
+            f"the views turn up to {spread:.0f} deg from their mean direction: this capture is not forward-facing, and MPIs "
+            "cover forward-facing captures; the Gaussians (--method gs) or the mesh (--method mesh) suit it better"
+        )
+    background = background_rgb(p.background, read_manifest(ctx.inputs["ingest"]).background)
+    info = {"mpis": [], "direction_spread_deg": spread, "background": background.tolist()}
+    for k, r in enumerate(ctx.progress.track(choose_references(cams, p.references), "fitting multiplane images")):
+        task = ctx.progress.task(f"MPI {k + 1}: {p.iterations} steps", p.iterations)
+        fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k,
+                         progress=lambda step, loss: task.advance(1, f"MPI {k + 1}: loss {loss:.4f}"))
+        task.done()
+        if fitted is None:
+            ctx.warn(f"reference {cams[r].name}: too few SfM points to bound the planes; skipped")
+            continue
+        mpi, rgba, mpi_info = fitted
+        n = len(info["mpis"])
+        np.savez_compressed(ctx.out / f"mpi_{n}.npz", planes=mpi.planes, depths=mpi.grid.depths)
+        _export_planes(ctx.out / "planes" / f"mpi_{n}", mpi, rgba)
+        info["mpis"].append(mpi_info)
+    if not info["mpis"]:
+        raise InputError("mpi: no MPI could be fitted (no reference camera sees enough SfM points)")
+    (ctx.out / "mpi.json").write_text(json.dumps(info, indent=1))
+    ctx.info(f"{len(info['mpis'])} MPI(s) of {p.planes} planes; views spread {spread:.0f} deg")
+    return {"mpis": len(info["mpis"]), "direction_spread_deg": spread}
+
+
+def read_mpis(artifact: Artifact):
+    """The MPIs of an mpi artifact (pipeline.methods.mpi.planes.Mpi) and its background."""
+    from .planes import Mpi, PlaneGrid
+
+    info = json.loads(artifact.file("mpi.json").read_text())
+    out = []
+    for k, m in enumerate(info["mpis"]):
+        with np.load(artifact.file(f"mpi_{k}.npz")) as z:
+            out.append(Mpi(PlaneGrid(Camera.from_json(m["camera"]), z["depths"]), z["planes"]))
+    return out, np.asarray(info["background"], np.float32)
+
+
+def space_needed(inputs, params: MpiParams, source) -> int:
+    """Per MPI its planes twice over (the npz and the PNGs, each at most raw RGBA), on a
+    square grid of max_size widened by pad on every side."""
+    side = params.max_size * (1 + 2 * params.pad)
+    return int(params.references * params.planes * side * side * 4 * 2)
+
+
+STAGE = Stage(
+    name="mpi",
+    version="1",
+    params=MpiParams,
+    needs=("sfm", "split", "ingest"),
+    run=run,
+    summary="multiplane images in one or more reference cameras, fitted to the training photos",
+    exports=(("planes", "planes"),),
+    space=space_needed,
+)

@@ -1,0 +1,191 @@
+"""Multiplane images: plane geometry, the renderer against warps of the planes, the torch
+compositor of the fit against the numba renderer, the plane-sweep initialisation, and the
+stage's warning on a capture that is not forward-facing."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.methods.mpi.fit import MpiModel, composite, plane_sweep_init
+from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
+from pipeline.methods.mpi.render import MpiRenderer, render_mpi
+from pipeline.methods.mpi.stage import choose_references, direction_spread_deg
+
+W, H = 96, 72
+
+
+def _camera(eye, target=(0.0, 0.0, 10.0), name="c") -> Camera:
+    eye = np.asarray(eye, float)
+    R = look_at(eye, np.asarray(target, float), np.array([0.0, -1.0, 0.0]))
+    return Camera(intrinsics(80.0, 80.0, W / 2, H / 2), R, -R @ eye, W, H, name)
+
+
+REF = _camera((0.0, 0.0, 0.0), name="ref")
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.2, 0.2), st.integers(0, 7))
+def test_homography_takes_a_plane_point_to_its_reference_pixel(dx, dy, dz, i):
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 8, pad=10)
+    target = _camera((dx, dy, dz), (0.1, -0.1, 10.0))
+    rng = np.random.default_rng(i)
+    uv_ref = rng.uniform([5, 5], [grid.camera.width - 5, grid.camera.height - 5], (20, 2))
+    X = grid.camera.unproject(uv_ref, np.full(20, grid.depths[i]))  # points on plane i
+    uv_t, z_t = target.project(X)
+    Hm = grid.homographies(target)[i]
+    p = np.c_[uv_t, np.ones(20)] @ Hm.T
+    np.testing.assert_allclose(p[:, :2] / p[:, 2:], uv_ref, atol=1e-6)
+    num, c = grid.depth_in(target)
+    np.testing.assert_allclose(num[i] / (np.c_[uv_t, np.ones(20)] @ c), z_t, rtol=1e-9)
+
+
+def test_planes_uniform_in_inverse_depth_and_bounds_from_points():
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 5, pad=0)
+    inv = 1.0 / grid.depths
+    np.testing.assert_allclose(np.diff(inv), np.diff(inv)[0])
+    assert grid.depths[0] == pytest.approx(2.0) and grid.depths[-1] == pytest.approx(20.0)
+    rng = np.random.default_rng(0)
+    pts = REF.unproject(rng.uniform([0, 0], [W, H], (500, 2)), rng.uniform(4.0, 8.0, 500))
+    near, far = plane_bounds(REF, pts, margin=0.0)
+    assert 4.0 <= near < 4.2 and 7.8 < far <= 8.0
+    near_m, far_m = plane_bounds(REF, pts, margin=0.15)
+    assert near_m < near and far_m > far
+    assert plane_bounds(REF, pts[:5]) is None
+
+
+def _textured_plane(grid: PlaneGrid, i: int, seed: int = 0) -> np.ndarray:
+    """(D, H, W, 4) uint8 premultiplied planes: plane i opaque and textured, the rest clear."""
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (grid.camera.height, grid.camera.width, 3)).astype(np.float32), (0, 0), 2)
+    planes = np.zeros((len(grid.depths), grid.camera.height, grid.camera.width, 4), np.uint8)
+    planes[i, ..., :3] = np.clip(tex, 0, 255).astype(np.uint8)
+    planes[i, ..., 3] = 255
+    return planes
+
+
+def test_render_of_one_opaque_plane_is_its_homography_warp():
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 8, pad=16)
+    mpi = Mpi(grid, _textured_plane(grid, 3))
+    target = _camera((0.2, -0.1, 0.1), (0.0, 0.0, 10.0))
+    res = render_mpi(mpi, target, np.array([0.0, 0.0, 0.0]))
+    Hm = grid.homographies(target)[3]
+    to_cv, from_cv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]]), np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    want = cv2.warpPerspective(mpi.planes[3], to_cv @ Hm @ from_cv, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    inside = want[..., 3] == 255
+    assert inside.mean() > 0.9
+    np.testing.assert_allclose(res.rgb[inside] * 255, want[inside][:, :3], atol=1.0)
+    assert (res.alpha[inside] > 0.999).all()
+    # the depth is plane 3's z in the target
+    num, c = grid.depth_in(target)
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    np.testing.assert_allclose(res.depth[inside], (num[3] / (c[0] * u + c[1] * v + c[2]))[inside], rtol=1e-4)
+
+
+def test_front_plane_hides_the_back_one_and_background_shows_through_empty_pixels():
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
+    planes = np.zeros((4, grid.camera.height, grid.camera.width, 4), np.uint8)
+    planes[3] = (0, 0, 255, 255)  # far plane blue, everywhere
+    planes[0, :, : grid.camera.width // 2] = (255, 0, 0, 255)  # near plane red, left half
+    res = render_mpi(Mpi(grid, planes), REF, np.array([0.0, 1.0, 0.0]))
+    assert np.allclose(res.rgb[:, : W // 2 - 2], [1, 0, 0], atol=1e-3)
+    assert np.allclose(res.rgb[:, W // 2 + 2 :], [0, 0, 1], atol=1e-3)
+    assert res.depth[0, 0] == pytest.approx(2.0, rel=1e-4) and res.depth[0, -1] == pytest.approx(20.0, rel=1e-4)
+    empty = render_mpi(Mpi(grid, np.zeros_like(planes)), REF, np.array([0.0, 1.0, 0.0]))
+    assert np.allclose(empty.rgb, [0, 1, 0]) and (empty.alpha == 0).all() and (empty.depth == 0).all()
+
+
+def test_fit_compositor_agrees_with_the_renderer():
+    """The torch path the fit optimizes and the numba renderer draw the same image (to the
+    uint8 quantization of the stored planes)."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 6, pad=12)
+    rng = np.random.default_rng(1)
+    rgba = rng.uniform(0, 1, (6, 4, grid.camera.height, grid.camera.width)).astype(np.float32)
+    rgba[:, 3] = cv2.GaussianBlur(rgba[:, 3].transpose(1, 2, 0), (0, 0), 3).transpose(2, 0, 1) * 0.8
+    model = MpiModel(grid, rgba)
+    target = _camera((0.15, 0.1, -0.1), (0.2, 0.0, 10.0))
+    bg = np.array([0.2, 0.4, 0.6], np.float32)
+    with torch.no_grad():
+        rgb_t, cover_t = model.render(target, torch.from_numpy(bg))
+    res = render_mpi(Mpi.from_rgba(grid, model.rgba().detach().numpy()), target, bg)
+    np.testing.assert_allclose(res.rgb, rgb_t.permute(1, 2, 0).numpy(), atol=0.02)
+    np.testing.assert_allclose(res.alpha, cover_t.numpy(), atol=0.02)
+
+
+def test_composite_weights_sum_to_coverage():
+    rgba = torch.rand(5, 4, 7, 9)
+    rgb, cover, w = composite(rgba, torch.zeros(3))
+    torch.testing.assert_close(w.sum(0), cover)
+    assert float(cover.max()) <= 1 + 1e-6
+
+
+def test_plane_sweep_init_puts_a_textured_plane_on_its_depth():
+    """Photos of one textured plane at the depth of plane 5: the initial alpha puts the
+    weight of most pixels there."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 10, pad=0)
+    truth = Mpi(grid, _textured_plane(grid, 5, seed=3))
+    views = []
+    for k, eye in enumerate([(0, 0, 0), (0.3, 0, 0), (-0.3, 0.1, 0), (0, -0.3, 0.05), (0.2, 0.25, 0)]):
+        cam = _camera(eye, name=f"v{k}")
+        views.append((cam, render_mpi(truth, cam, np.zeros(3)).rgb))
+    init = plane_sweep_init(grid, views, temperature=0.0003, window=5)
+    a = init[:, 3]
+    trans = np.cumprod(np.concatenate([np.ones_like(a[:1]), 1 - a[:-1]]), axis=0)
+    winner = np.argmax(a * trans, axis=0)
+    centre = winner[10:-10, 10:-10]
+    assert (centre == 5).mean() > 0.8
+
+
+def test_mpi_renderer_blends_the_nearest_references():
+    grid_a = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
+    other = _camera((1.0, 0.0, 0.0), (1.0, 0.0, 10.0), name="other")
+    grid_b = PlaneGrid.around(other, 2.0, 20.0, 4, pad=8)
+    red = np.zeros((4, grid_a.camera.height, grid_a.camera.width, 4), np.uint8)
+    red[3] = (255, 0, 0, 255)
+    blue = red.copy()
+    blue[3] = (0, 0, 255, 255)
+    r = MpiRenderer([Mpi(grid_a, red), Mpi(grid_b, blue)], radius=5.0, blend=2)
+    near_a = r.render(_camera((0.05, 0.0, 0.0), (0.05, 0.0, 10.0)))
+    near_b = r.render(_camera((0.95, 0.0, 0.0), (0.95, 0.0, 10.0)))
+    centre = (slice(H // 2 - 5, H // 2 + 5), slice(W // 2 - 5, W // 2 + 5))
+    assert near_a.rgb[centre][..., 0].mean() > near_a.rgb[centre][..., 2].mean()
+    assert near_b.rgb[centre][..., 2].mean() > near_b.rgb[centre][..., 0].mean()
+    assert r.render(REF).rgb.dtype == np.float32
+
+
+def test_references_spread_and_direction_spread():
+    cams = [_camera((x, 0.0, 0.0), (x, 0.0, 10.0), name=f"c{i}") for i, x in enumerate(np.linspace(-1, 1, 9))]
+    refs = choose_references(cams, 3)
+    assert refs[0] == 4 and sorted(refs[1:]) == [0, 8]
+    assert direction_spread_deg(cams) < 1e-6
+    turned = cams + [_camera((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), name="side")]
+    assert direction_spread_deg(turned) > 60
+
+
+@pytest.mark.slow
+def test_mpi_stage_warns_on_a_capture_that_is_not_forward_facing(small_depth_run):
+    """The sample capture's arc turns about 90 degrees: the stage warns and names the
+    methods made for it; its planes are exported as PNGs with their depths."""
+    import json
+
+    from conftest import SMALL_DEPTH
+    from pipeline.core.config import build_config
+    from pipeline.core.run import run_pipeline
+    from test_methods import SMALL
+
+    photos, wd = small_depth_run
+    cfg = build_config(None, SMALL_DEPTH + SMALL["mpi"], {("run", "method"): "mpi"})
+    _, arts = run_pipeline(photos, wd, cfg, until="mpi", show_progress=False)
+    warnings = " ".join(arts["mpi"].meta["warnings"])
+    assert "not forward-facing" in warnings and "--method gs" in warnings
+    folder = arts["mpi"].path / "planes" / "mpi_0"
+    doc = json.loads((folder / "planes.json").read_text())
+    pngs = sorted(folder.glob("plane_*.png"))
+    assert len(pngs) == len(doc["depths"]) == 16
+    img = cv2.imread(str(pngs[-1]), cv2.IMREAD_UNCHANGED)
+    assert img.shape[2] == 4 and img[..., 3].max() > 200  # the far plane closes the stack
