@@ -28,11 +28,13 @@ from pipeline.core.run import run_pipeline
 SETS = SMALL_DEPTH + (
     "mesh.max_faces=20000", "path.duration=1", "path.fps=6",
     "gaussians.iterations=80", "gaussians.densify_from=20", "gaussians.densify_until=60", "gaussians.densify_every=20",
+    "mpi.references=2", "mpi.iterations=20", "mpi.planes=16", "mpi.max_size=160",
 )
 # the stage killed -> the method and the target of the run that computes it
 KILLS = {
     "ingest": ("planar", "ingest"), "sfm": ("planar", "sfm"), "split": ("planar", "split"), "depth": ("mesh", "depth"),
     "planar": ("planar", "planar"), "mesh": ("mesh", "mesh"), "ldi": ("ldi", "ldi"), "gaussians": ("gs", "gaussians"),
+    "mpi": ("mpi", "mpi"),
     "fit": ("planar", "fit"), "path": ("planar", "path"), "video": ("planar", "video"), "evaluate": ("planar", "evaluate"),
 }
 PAUSE_S = 2.0  # IBR_FAULT_PAUSE: the files are written, not yet published
@@ -50,7 +52,7 @@ def base(small_run, tmp_path_factory):
     wd = tmp_path_factory.mktemp("faults") / "base"
     shutil.copytree(wd0, wd)
     done = {}
-    for m in ("planar", "mesh", "ldi", "gs"):
+    for m in ("planar", "mesh", "ldi", "gs", "mpi"):
         records, _ = run_pipeline(photos, wd, build_config(None, SETS, {("run", "method"): m}), with_eval=True, show_progress=False)
         done[m] = {r.stage: (r.key, r.seconds) for r in records}
     return photos, wd, done
@@ -125,7 +127,10 @@ def test_sigterm_during_training_keeps_the_checkpoint_and_says_so(base, tmp_path
 @pytest.mark.slow
 def test_ctrl_c_during_sfm_stops_its_child_and_exits_130(small_capture, tmp_path):
     wd = tmp_path / "w"
-    proc = subprocess.Popen(ibr_cmd("run", small_capture, "--workdir", wd, "--until", "sfm"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the child stays alive after its work until the signal comes (a fast machine maps the
+    # small capture in a few seconds)
+    proc = subprocess.Popen(ibr_cmd("run", small_capture, "--workdir", wd, "--until", "sfm"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "IBR_CHILD_PAUSE": "sfm:120"})
     sfm_dir = wd / "cache" / "sfm"
     deadline = time.time() + 120
     while time.time() < deadline and not list(sfm_dir.glob(".tmp-*/.work/database.db")):

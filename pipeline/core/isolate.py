@@ -18,6 +18,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 import traceback
 from pathlib import Path
 
@@ -191,6 +192,15 @@ def _die_with_parent() -> None:
         sys.exit(1)
 
 
+def _pause_for_fault_tests(stage: str) -> None:
+    """IBR_CHILD_PAUSE=<stage>:<seconds> keeps the child of that stage alive after its work,
+    before it reports: the window in which the interrupt tests signal the parent
+    (tests/test_faults.py); a fast stage would otherwise be over before the signal."""
+    spec = os.environ.get("IBR_CHILD_PAUSE", "")
+    if spec.partition(":")[0] == stage:
+        time.sleep(float(spec.partition(":")[2] or 0))
+
+
 def child_main() -> int:
     _die_with_parent()
     from .errors import IbrError
@@ -214,6 +224,7 @@ def child_main() -> int:
             scratch=Path(spec["scratch"]) if spec["scratch"] else None,
         )
         data = stage.run(ctx) or {}
+        _pause_for_fault_tests(stage.name)
         wire.send(t="result", data=data)
     except IbrError as e:
         wire.send(t="error", kind="input", message=str(e))
