@@ -30,10 +30,18 @@ from pipeline.eval.poses import load_gt_cameras  # noqa: E402
 from pipeline.stages.depth import read_depth  # noqa: E402
 
 
+def depth_key(wd: Path) -> str:
+    """The depth stage's key in the workdir's last run that computed or used one (the
+    latest run, else a method's own run.json under out/<method>/)."""
+    for doc in [wd / "out" / "run.json", *sorted((wd / "out").glob("*/run.json"))]:
+        for s in json.loads(doc.read_text())["stages"]:
+            if s["stage"] == "depth":
+                return s["key"]
+    raise SystemExit(f"{wd}: no run used a depth stage (run --until depth first)")
+
+
 def ours(sample: Path, wd: Path) -> dict:
-    doc = json.loads((wd / "out" / "run.json").read_text())
-    step = next(s for s in doc["stages"] if s["stage"] == "depth")
-    art = Cache(wd).load("depth", step["key"])
+    art = Cache(wd).load("depth", depth_key(wd))
     maps = read_depth(art)
     cams, depths = maps.cameras, maps.depths
     res = depth_errors(cams, depths, load_gt_cameras(sample / "ground_truth_cameras.json"), sample / "depth")
@@ -88,9 +96,7 @@ def sgbm_pair(sample: Path, left: str = "view_010.png", right: str = "view_011.p
 
 
 def herzjesu(wd: Path) -> dict:
-    doc = json.loads((wd / "out" / "run.json").read_text())
-    step = next(s for s in doc["stages"] if s["stage"] == "depth")
-    art = Cache(wd).load("depth", step["key"])
+    art = Cache(wd).load("depth", depth_key(wd))
     info = json.loads(art.file("depth.json").read_text())
     conf = [np.load(p) for p in art.file("stereo/confidence").glob("*.npy")]
     kept = np.concatenate([c[c > 0].ravel() for c in conf]) if conf else np.zeros(0)
