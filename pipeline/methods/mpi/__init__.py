@@ -49,6 +49,6 @@ METHOD = Method(
     load=load,
     renderer_version="1",
     render_inputs=("sfm",),
-    help="multiplane images: RGBA planes in a few reference cameras (forward-facing captures, video-rate rendering)",
+    help="multiplane images: RGBA planes in a few reference cameras, fitted to the photos (forward-facing captures)",
     preview=preview,
 )
