@@ -1,16 +1,19 @@
-"""Fault soak (issue 19): many kill -9 at random moments of a full run, then one run to the
+"""Fault soak (issue 19): many kill -9 inside the stages of a full run, then one run to the
 end, compared with an uninterrupted run of the same capture.
 
     .venv/bin/python benchmarks/faults.py [--kills 50] [--method mesh] [--seed 0]
 
 A small synthetic capture (16 views, 320x240) goes through `ibr run --method M --eval`
-once uninterrupted (the reference, timed), then again in a fresh workdir that is killed
---kills times, each after a random share of the reference's wall time (the stage running
-at the kill is read off the cache's temporary folders). A final run completes it. Recorded
-in benchmarks/results/faults.json: the stages each kill landed in, the artifacts that fail
-a full re-hash (must be none), temporaries left behind (none), whether every stage key
-equals the reference's (sfm and what follows may differ: COLMAP's threaded matching is not
-bit-deterministic) and the held-out PSNR of both.
+once uninterrupted (the reference, with each stage's time). Then, in a fresh workdir
+completed once, each of --kills rounds removes the artifact of a stage drawn at random
+(weighted by its time, so the long stages get most kills), starts the run again and kills
+it after a random share of that stage's reference time plus the start-up (the stage
+running at the kill is read off the cache's temporary folders). After every kill no
+published artifact may fail a full re-hash. A final run completes it. Recorded in
+benchmarks/results/faults.json: the stages each kill landed in, artifacts failing a re-hash
+(must be none), temporaries left behind (none), whether every stage key equals the
+reference's, and the held-out PSNR of both (sfm and what follows may differ slightly:
+COLMAP's threaded matching is not bit-deterministic).
 """
 
 from __future__ import annotations
@@ -54,20 +57,26 @@ def main() -> None:
     t0 = time.perf_counter()
     subprocess.run(run(tmp / "reference"), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t_ref = time.perf_counter() - t0
+    ref_doc = json.loads((tmp / "reference" / "out" / "run.json").read_text())
+    seconds = {s["stage"]: float(s.get("seconds") or 0.0) for s in ref_doc["stages"]}
+    startup = 3.0  # the interpreter, imports and planning before the first stage
     wd = tmp / "killed"
+    subprocess.run(run(wd), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    names = sorted(seconds)
     hits = collections.Counter()
     for _ in range(a.kills):
+        stage = rng.choices(names, weights=[seconds[n] + 0.5 for n in names])[0]
+        Cache(wd).remove(stage)
         proc = subprocess.Popen(run(wd), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0.0, t_ref))
-        stage = running_stage(wd) if proc.poll() is None else "(finished first)"
+        time.sleep(rng.uniform(0.0, startup + seconds[stage]))
+        landed = running_stage(wd) if proc.poll() is None else "(finished first)"
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        hits[stage or "(between stages)"] += 1
+        hits[landed or "(before or between stages)"] += 1
         bad = [f"{e.stage}/{e.key[:12]}" for e in Cache(wd).entries() if Cache(wd).verify(e.stage, e.key, deep=True)[0] != "ok"]
         if bad:
             raise SystemExit(f"a published artifact fails its re-hash after a kill: {bad}")
     subprocess.run(run(wd), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ref_doc = json.loads((tmp / "reference" / "out" / "run.json").read_text())
     got_doc = json.loads((wd / "out" / "run.json").read_text())
     ref_keys = {s["stage"]: s["key"] for s in ref_doc["stages"]}
     got_keys = {s["stage"]: s["key"] for s in got_doc["stages"]}
@@ -77,6 +86,7 @@ def main() -> None:
         "method": a.method,
         "kills": a.kills,
         "reference_seconds": round(t_ref, 1),
+        "reference_stage_seconds": {k: round(v, 1) for k, v in seconds.items()},
         "kills_by_stage": dict(hits),
         "corrupt_after_final_run": [f"{e.stage}/{e.key[:12]}" for e in Cache(wd).entries() if Cache(wd).verify(e.stage, e.key, deep=True)[0] != "ok"],
         "temporaries_left": [str(p) for p in (wd / "cache").glob("*/.tmp-*")],
