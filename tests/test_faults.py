@@ -200,7 +200,8 @@ def test_native_code_that_dies_becomes_a_clear_error(small_run, tmp_path, monkey
     wd = tmp_path / "w"
     shutil.copytree(wd0, wd)
     Cache(wd).remove("sfm")
-    proc = subprocess.Popen(ibr_cmd("run", photos, "--workdir", wd, "--until", "sfm"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(ibr_cmd("run", photos, "--workdir", wd, "--until", "sfm"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "IBR_CHILD_PAUSE": "sfm:120"})  # alive until the signal, however fast the machine
     deadline = time.time() + 120
     child = []
     while time.time() < deadline and not child:
