@@ -129,8 +129,12 @@ def test_ctrl_c_during_sfm_stops_its_child_and_exits_130(small_capture, tmp_path
     wd = tmp_path / "w"
     # the child stays alive after its work until the signal comes (a fast machine maps the
     # small capture in a few seconds)
+    # SIGINT at its default, as in a terminal's foreground job: a shell starts background
+    # jobs (a CI runner may be one) with SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt
     proc = subprocess.Popen(ibr_cmd("run", small_capture, "--workdir", wd, "--until", "sfm"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "IBR_CHILD_PAUSE": "sfm:120"})
+                            text=True, env={**os.environ, "IBR_CHILD_PAUSE": "sfm:120"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     sfm_dir = wd / "cache" / "sfm"
     deadline = time.time() + 120
     while time.time() < deadline and not list(sfm_dir.glob(".tmp-*/.work/database.db")):

@@ -49,10 +49,13 @@ def test_the_viewer_serves_the_scene_and_stops_cleanly(planar_workdir, tmp_path)
         import subprocess
 
         shot = tmp_path / "viewer.png"
-        subprocess.run([chromium(), *FLAGS, "--use-gl=swiftshader", "--enable-unsafe-swiftshader", f"--user-data-dir={tmp_path / 'p'}",
-                        "--window-size=1000,700", "--virtual-time-budget=15000", f"--screenshot={shot}", viewer.url],
-                       capture_output=True, timeout=120)
-        img = cv2.imread(str(shot))
+        for attempt in range(3):  # the page draws once its websocket has delivered the scene: on a busy machine, late
+            subprocess.run([chromium(), *FLAGS, "--use-gl=swiftshader", "--enable-unsafe-swiftshader", f"--user-data-dir={tmp_path / f'p{attempt}'}",
+                            "--window-size=1000,700", f"--virtual-time-budget={15000 * (attempt + 1)}", f"--screenshot={shot}", viewer.url],
+                           capture_output=True, timeout=180)
+            img = cv2.imread(str(shot))
+            if img is not None and img.std() > 15:
+                break
         assert img is not None and img.std() > 15, "the viewer's page is not blank"
         # the scene itself, not only the panel: the left part of the canvas has colour
         canvas = img[150:, : img.shape[1] * 2 // 3]
