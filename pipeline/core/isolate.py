@@ -24,6 +24,7 @@ from pathlib import Path
 
 from .cache import Artifact
 from .errors import InputError
+from .progress import track
 
 LOW_SPACE = 32 * 2**20  # bytes: below this, a native abort is taken for a full disk
 
@@ -149,13 +150,7 @@ class _Wire:
         return _WireTask(self, self._next)
 
     def track(self, iterable, description: str, total=None):
-        if total is None and hasattr(iterable, "__len__"):
-            total = len(iterable)
-        t = self.task(description, total)
-        for item in iterable:
-            yield item
-            t.advance()
-        t.done()
+        return track(self, iterable, description, total)
 
     def info(self, message: str) -> None:
         self.send(t="info", m=message)
@@ -192,11 +187,12 @@ def _die_with_parent() -> None:
         sys.exit(1)
 
 
-def _pause_for_fault_tests(stage: str) -> None:
-    """IBR_CHILD_PAUSE=<stage>:<seconds> keeps the child of that stage alive after its work,
-    before it reports: the window in which the interrupt tests signal the parent
-    (tests/test_faults.py); a fast stage would otherwise be over before the signal."""
-    spec = os.environ.get("IBR_CHILD_PAUSE", "")
+def pause_for_fault_tests(variable: str, stage: str) -> None:
+    """Sleep where the environment variable `variable` is `<stage>:<seconds>` for this
+    stage (tests/test_faults.py): IBR_FAULT_PAUSE between a stage's writing and its
+    publishing, IBR_CHILD_PAUSE in a stage's child after its work, so that a fast stage is
+    not over before the test's signal."""
+    spec = os.environ.get(variable, "")
     if spec.partition(":")[0] == stage:
         time.sleep(float(spec.partition(":")[2] or 0))
 
@@ -224,7 +220,7 @@ def child_main() -> int:
             scratch=Path(spec["scratch"]) if spec["scratch"] else None,
         )
         data = stage.run(ctx) or {}
-        _pause_for_fault_tests(stage.name)
+        pause_for_fault_tests("IBR_CHILD_PAUSE", stage.name)
         wire.send(t="result", data=data)
     except IbrError as e:
         wire.send(t="error", kind="input", message=str(e))

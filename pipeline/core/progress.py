@@ -11,6 +11,18 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn
 console = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
+def track(progress, iterable, description: str, total: int | None = None):
+    """Yield the items of `iterable`, advancing a task of `progress` (anything with
+    `task(description, total)`) by one after each; total defaults to len(iterable)."""
+    if total is None and hasattr(iterable, "__len__"):
+        total = len(iterable)
+    t = progress.task(description, total)
+    for item in iterable:
+        yield item
+        t.advance()
+    t.done()
+
+
 class StageProgress:
     """What a running stage uses to report progress and warnings.
 
@@ -47,13 +59,7 @@ class StageProgress:
         return _Task(self, description, total)
 
     def track(self, iterable, description: str, total: int | None = None):
-        if total is None and hasattr(iterable, "__len__"):
-            total = len(iterable)
-        t = self.task(description, total)
-        for item in iterable:
-            yield item
-            t.advance()
-        t.done()
+        return track(self, iterable, description, total)
 
     def info(self, message: str) -> None:
         console.print(f"[dim]{self.stage}:[/] {escape(message)}")
