@@ -25,6 +25,7 @@ from .cache import Artifact, Cache, folder_size, stage_key
 from .errors import IbrError, InputError, StageFailed, StageInterrupted
 from .params import build_params, params_dict
 from . import signals
+from .isolate import pause_for_fault_tests
 from .progress import StageProgress
 from .stage import PROXY, RENDERER, Method, Stage, StageContext
 
@@ -204,7 +205,8 @@ def run_stage(
             data = run_in_child(step.stage, ctx)
         else:
             data = step.stage.run(ctx) or {}
-        _pause_for_fault_tests(name)
+        # the window the kill tests aim at: the files written, not yet published
+        pause_for_fault_tests("IBR_FAULT_PAUSE", name)
     except BaseException as e:
         progress.close()
         cache.discard(tmp)
@@ -256,14 +258,6 @@ def check_space(step: PlannedStage, cache: Cache, inputs: dict[str, Artifact], s
             f"no space left for {step.stage.name} in {cache.root}: it needs about {need / 2**20:.0f} MB, "
             f"{free / 2**20:.0f} MB are free; free some space and run again (finished stages are kept)"
         ))
-
-
-def _pause_for_fault_tests(stage: str) -> None:
-    """IBR_FAULT_PAUSE=<stage>:<seconds> sleeps after that stage has written its files and
-    before they are published: the window the kill tests aim at (tests/test_faults.py)."""
-    spec = os.environ.get("IBR_FAULT_PAUSE", "")
-    if spec.partition(":")[0] == stage:
-        time.sleep(float(spec.partition(":")[2] or 0))
 
 
 def method_scoped(stage: Stage, method: Method | None) -> bool:
