@@ -59,7 +59,8 @@ def main() -> None:
     from pipeline.core.memory import keep_freed_memory
     from pipeline.eval.metrics import score
     from pipeline.methods.mpi.render import MpiRenderer
-    from pipeline.methods.mpi.stage import choose_references, fit_mpi
+    from pipeline.geometry.view_selection import spread_cameras
+    from pipeline.methods.mpi.stage import fit_mpi
     from pipeline.stages.sfm import read_sfm
     from pipeline.stages.split import read_split
 
@@ -77,7 +78,7 @@ def main() -> None:
         name, p = parse(config)
         t0 = time.perf_counter()
         mpis = []
-        for k, r in enumerate(choose_references(cams, p.references)):
+        for k, r in enumerate(spread_cameras(cams, p.references)):
             fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k)
             if fitted is not None:
                 mpis.append(fitted[0])

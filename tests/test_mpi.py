@@ -15,7 +15,8 @@ from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.mpi.fit import MpiModel, composite, plane_sweep_init
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
 from pipeline.methods.mpi.render import MpiRenderer, render_mpi
-from pipeline.methods.mpi.stage import choose_references, direction_spread_deg
+from pipeline.geometry.view_selection import spread_cameras
+from pipeline.methods.mpi.stage import direction_spread_deg
 
 W, H = 96, 72
 
@@ -160,7 +161,7 @@ def test_mpi_renderer_blends_the_nearest_references():
 
 def test_references_spread_and_direction_spread():
     cams = [_camera((x, 0.0, 0.0), (x, 0.0, 10.0), name=f"c{i}") for i, x in enumerate(np.linspace(-1, 1, 9))]
-    refs = choose_references(cams, 3)
+    refs = spread_cameras(cams, 3)
     assert refs[0] == 4 and sorted(refs[1:]) == [0, 8]
     assert direction_spread_deg(cams) < 1e-6
     turned = cams + [_camera((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), name="side")]

@@ -134,6 +134,5 @@ class MpiRenderer:
         parts = [render_mpi(self.mpis[i], camera, self.background) for i in order]
         rgb = sum(wi * p.rgb for wi, p in zip(w, parts))
         cover = sum(wi * p.alpha for wi, p in zip(w, parts))
-        depth_w = sum(wi * p.alpha for wi, p in zip(w, parts))
-        depth = np.where(depth_w > 1e-6, sum(wi * p.alpha * p.depth for wi, p in zip(w, parts)) / np.maximum(depth_w, 1e-6), 0.0)
+        depth = np.where(cover > 1e-6, sum(wi * p.alpha * p.depth for wi, p in zip(w, parts)) / np.maximum(cover, 1e-6), 0.0)
         return RenderResult(rgb.astype(np.float32), cover.astype(np.float32), depth.astype(np.float32))

@@ -54,12 +54,6 @@ class MpiParams(Params):
     seed: int = param(0, "random seed of the view order")
 
 
-def choose_references(cams: list[Camera], k: int) -> list[int]:
-    """Indices of k reference cameras spread over the capture, the most central first
-    (spread_cameras)."""
-    return spread_cameras(cams, k)
-
-
 def direction_spread_deg(cams: list[Camera]) -> float:
     """The largest angle in degrees between a view direction and their mean."""
     f = np.array([c.forward for c in cams])
@@ -132,7 +126,7 @@ def run(ctx: StageContext) -> dict:
         )
     background = background_rgb(p.background, read_manifest(ctx.inputs["ingest"]).background)
     info = {"mpis": [], "direction_spread_deg": spread, "background": background.tolist()}
-    for k, r in enumerate(ctx.progress.track(choose_references(cams, p.references), "fitting multiplane images")):
+    for k, r in enumerate(ctx.progress.track(spread_cameras(cams, p.references), "fitting multiplane images")):
         task = ctx.progress.task(f"MPI {k + 1}: {p.iterations} steps", p.iterations)
         fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k,
                          progress=lambda step, loss: task.advance(1, f"MPI {k + 1}: loss {loss:.4f}"))
