@@ -81,16 +81,18 @@ def test_without_outliers_the_losses_agree():
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (10.0, -8.0)])
 def test_principal_point_is_kept_only_when_well_determined(offset):
     cams, points = _truth(pp_offset=offset)
-    messages = []
-    rec = refine(_reconstruction(cams, points, 0.2, 0.02), RefineOptions(), info=messages.append)
+    messages, outcome = [], {}
+    rec = refine(_reconstruction(cams, points, 0.2, 0.02), RefineOptions(), info=messages.append, outcome=outcome)
     cam = next(iter(rec.cameras.values()))
     if offset == (0.0, 0.0):
         assert (cam.principal_point_x, cam.principal_point_y) == (W / 2, H / 2)
         assert "kept at the image centre" in messages[-1]
+        assert outcome["principal_point"] == "centre" and outcome["principal_point_sigma"] < 7
     else:
         assert abs(cam.principal_point_x - (W / 2 + offset[0])) < 1.0
         assert abs(cam.principal_point_y - (H / 2 + offset[1])) < 1.0
         assert "principal point refined" in messages[-1]
+        assert outcome["principal_point"] == "refined" and outcome["principal_point_sigma"] >= 7
 
 
 def test_fixed_intrinsics_stay_fixed():

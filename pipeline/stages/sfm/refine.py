@@ -17,10 +17,10 @@ import numpy as np
 LOSSES = ("cauchy", "soft_l1", "huber", "trivial")
 
 # The refined principal point is kept when its shift from the image centre is this many
-# standard deviations squared (Mahalanobis, 2 dof) from zero. BA covariances are
-# optimistic, so the bar is high: it lies between the spurious shift of captures whose true
+# standard deviations squared (Mahalanobis, 2 dof) from zero: 7 sigma. BA covariances are
+# optimistic, so the bar is high: it lies between the spurious shifts of captures whose true
 # point is the centre and a real offset (DESIGN-NOTES.md, "SfM principal point").
-PP_MIN_MAHALANOBIS2 = 25.0
+PP_MIN_MAHALANOBIS2 = 49.0
 
 # A focal length whose standard deviation after bundle adjustment exceeds this share of
 # it is not determined by the photos (a forward-facing capture: a small baseline and one
@@ -111,11 +111,11 @@ def focal_sigmas(rec, ba) -> dict:
     return out
 
 
-def hold_undetermined_focals(rec, opts: RefineOptions, info) -> bool:
+def hold_undetermined_focals(rec, opts: RefineOptions, info) -> list[int]:
     """Where a camera with an EXIF focal length came out of bundle adjustment with a focal
-    length the photos do not determine, put the EXIF value back. Returns whether any was."""
+    length the photos do not determine, put the EXIF value back. Returns those cameras' ids."""
     if not opts.focal_priors:
-        return False
+        return []
     sigmas = focal_sigmas(rec, ba_options(opts, refine_pp=False))
     held = []
     for cid, prior in opts.focal_priors.items():
@@ -132,27 +132,34 @@ def hold_undetermined_focals(rec, opts: RefineOptions, info) -> bool:
     for cid, f, sigma, prior in held:
         info(f"camera {cid}: the photos do not determine the focal length ({f:.0f} +- {sigma:.0f} px, a forward-facing "
              f"capture?); held at the EXIF value {prior:.0f} px")
-    return bool(held)
+    return [int(cid) for cid, *_ in held]
 
 
-def refine(rec, opts: RefineOptions, info=lambda msg: None):
+def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None = None):
     """Bundle-adjust `rec` (pycolmap.Reconstruction) under `opts.loss`; then, unless the
     intrinsics are fixed or `principal_point` is "off", once more with the principal point
-    free, kept per `principal_point`. Returns the reconstruction to use (`rec` is changed)."""
+    free, kept per `principal_point`. Returns the reconstruction to use (`rec` is changed).
+    `outcome`, where given, receives what was decided: "focal_held" (camera ids held at their
+    EXIF focal length), "principal_point" ("centre" or "refined") and, where judged,
+    "principal_point_sigma" (the smallest offset from the centre over the cameras, in
+    standard deviations)."""
     import pycolmap
 
+    outcome = {} if outcome is None else outcome
     pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False))
-    refine_focal = True
-    if opts.refine_intrinsics and hold_undetermined_focals(rec, opts, info):
-        refine_focal = False
+    held = hold_undetermined_focals(rec, opts, info) if opts.refine_intrinsics else []
+    outcome["focal_held"] = held
+    if held:
         pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False, refine_focal=False))
+    outcome["principal_point"] = "centre"
     if not opts.refine_intrinsics or opts.principal_point == "off":
         return rec
     with_pp = pycolmap.Reconstruction(rec)
-    ba = ba_options(opts, refine_pp=True, refine_focal=refine_focal)
+    ba = ba_options(opts, refine_pp=True, refine_focal=not held)
     pycolmap.bundle_adjustment(with_pp, ba)
     if opts.principal_point == "on":
         info("principal point refined")
+        outcome["principal_point"] = "refined"
         return with_pp
     covs = principal_point_covariance(with_pp, ba)
     if covs is None:
@@ -162,8 +169,11 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None):
     for cid, cam in with_pp.cameras.items():
         d = np.array([cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2])
         scores.append(float(d @ np.linalg.solve(covs[cid], d)))
+    sigma = float(np.sqrt(min(scores)))
+    outcome["principal_point_sigma"] = round(sigma, 2)
     if min(scores) >= PP_MIN_MAHALANOBIS2:
-        info(f"principal point refined (offset from the centre at {np.sqrt(min(scores)):.1f} sigma)")
+        info(f"principal point refined (offset from the centre at {sigma:.1f} sigma)")
+        outcome["principal_point"] = "refined"
         return with_pp
-    info(f"principal point kept at the image centre (estimated offset only {np.sqrt(min(scores)):.1f} sigma)")
+    info(f"principal point kept at the image centre (estimated offset only {sigma:.1f} sigma)")
     return rec

@@ -18,7 +18,8 @@ Output::
     raw_sparse/0/      the model before undistortion
     scene.json         normalized scene frame: centre, up, radius, normalized_from_world (4x4)
     transforms.json    nerfstudio-style cameras (OpenGL camera axes)
-    report.json        registered / unregistered images, reprojection error, timings
+    report.json        registered / unregistered images, reprojection error, matcher, the final
+                       adjustment's decisions (focal lengths held, principal point), timings
 """
 
 from __future__ import annotations
@@ -337,7 +338,8 @@ def _set_focal_priors(db: Path, groups: dict) -> dict:
 
 def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     """Features, matching, mapping and the final robust bundle adjustment. Returns the
-    reconstruction and a description of the matching used."""
+    reconstruction, a description of the matching used and what the final adjustment
+    decided (refine's outcome)."""
     import pycolmap
 
     p: SfmParams = ctx.params
@@ -358,9 +360,10 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
         loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not fixed_camera, principal_point=p.refine_principal_point,
         focal_priors=focal_priors,
     )
-    rec = refine(rec, opts, info=ctx.info)
+    outcome = {}
+    rec = refine(rec, opts, info=ctx.info, outcome=outcome)
     task.done()
-    return rec, matcher
+    return rec, matcher, outcome
 
 
 def check_imported_model(rec, where: Path) -> None:
@@ -528,9 +531,9 @@ def run(ctx: StageContext) -> dict:
     work.mkdir()
     t0 = time.perf_counter()
     if manifest.source_kind == "colmap":
-        rec, matcher = _import_model(ctx, manifest), "imported"
+        rec, matcher, adjustment = _import_model(ctx, manifest), "imported", {}
     else:
-        rec, matcher = _reconstruct(ctx, manifest, work)
+        rec, matcher, adjustment = _reconstruct(ctx, manifest, work)
     t_map = time.perf_counter() - t0
     names = [e.name for e in manifest.photos]
     registered, unregistered = _check_registered(ctx, names, rec)
@@ -547,6 +550,7 @@ def run(ctx: StageContext) -> dict:
         "num_points3D": int(len(xyz)),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "matcher": matcher,
+        "final_adjustment": adjustment,
         "mapping_seconds": round(t_map, 3),
         "cameras": [
             {"camera_id": int(cid), "model": c.model_name, "params": [float(v) for v in c.params], "width": c.width, "height": c.height}
@@ -569,7 +573,7 @@ def space_needed(inputs, params: SfmParams, source) -> int:
 
 STAGE = Stage(
     name="sfm",
-    version="6",
+    version="7",
     params=SfmParams,
     needs=("ingest",),
     run=run,
