@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.mpi.fit import MpiModel, composite, plane_sweep_init
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
-from pipeline.methods.mpi.render import MpiRenderer, render_mpi
+from pipeline.methods.mpi.render import MpiRenderer, occupancy_tables, render_mpi
 from pipeline.geometry.view_selection import spread_cameras
 from pipeline.methods.mpi.stage import direction_spread_deg
 
@@ -99,6 +99,34 @@ def test_front_plane_hides_the_back_one_and_background_shows_through_empty_pixel
     assert res.depth[0, 0] == pytest.approx(2.0, rel=1e-4) and res.depth[0, -1] == pytest.approx(20.0, rel=1e-4)
     empty = render_mpi(Mpi(grid, np.zeros_like(planes)), REF, np.array([0.0, 1.0, 0.0]))
     assert np.allclose(empty.rgb, [0, 1, 0]) and (empty.alpha == 0).all() and (empty.depth == 0).all()
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(-0.4, 0.4), st.floats(-0.4, 0.4), st.floats(-0.3, 0.3), st.integers(0, 1000))
+def test_skipping_empty_blocks_changes_no_pixel(dx, dy, dz, seed):
+    """The renderer with the planes' occupancy tables draws what it draws with every block
+    marked occupied (nothing skipped): sparse blobs of alpha, targets all round."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 6, pad=12)
+    rng = np.random.default_rng(seed)
+    PH, PW = grid.camera.height, grid.camera.width
+    planes = np.zeros((6, PH, PW, 4), np.uint8)
+    yy, xx = np.mgrid[0:PH, 0:PW]
+    for i in range(6):
+        for _ in range(3):
+            cx, cy, r = rng.uniform(0, PW), rng.uniform(0, PH), rng.uniform(2, 12)
+            a = int(rng.integers(1, 256))
+            planes[i][(xx - cx) ** 2 + (yy - cy) ** 2 < r * r] = [*rng.integers(0, a + 1, 3), a]
+    target = _camera((dx, dy, dz), (rng.uniform(-1, 1), rng.uniform(-1, 1), 10.0))
+    mpi = Mpi(grid, planes)
+    occupancy = occupancy_tables(planes)
+    assert occupancy[:, -1, -1].max() < occupancy.shape[1] * occupancy.shape[2] / 4  # sparse: there is something to skip
+    full = np.zeros_like(occupancy)
+    full[:, 1:, 1:] = np.arange(1, occupancy.shape[1])[:, None] * np.arange(1, occupancy.shape[2])[None, :]
+    skipped = render_mpi(mpi, target, np.array([0.1, 0.2, 0.3]), occupancy)
+    every = render_mpi(mpi, target, np.array([0.1, 0.2, 0.3]), full)
+    np.testing.assert_array_equal(skipped.rgb, every.rgb)
+    np.testing.assert_array_equal(skipped.alpha, every.alpha)
+    np.testing.assert_array_equal(skipped.depth, every.depth)
 
 
 def test_fit_compositor_agrees_with_the_renderer():

@@ -1,8 +1,10 @@
-"""Rendering multiplane images: one numba pass per pixel samples each plane through its
-homography (bilinear, premultiplied RGBA in uint8) and composites front to back until
-the pixel is opaque, which also gives the coverage and the expected depth. With several MPIs the
-nearest two (pipeline.render.view_costs) are rendered and blended by inverse cost, as
-Local Light Field Fusion blends its local MPIs.
+"""Rendering multiplane images: one numba pass over tiles of target pixels samples each
+plane through its homography (bilinear, premultiplied RGBA in uint8) and composites front
+to back until a pixel is opaque, which also gives the coverage and the expected depth. A
+plane is skipped for a whole tile where the tile's footprint on it (the hull of its
+corners' images) holds no alpha, looked up in a summed-area table of the plane's occupied
+blocks. With several MPIs the nearest two (pipeline.render.view_costs) are rendered and
+blended by inverse cost, as Local Light Field Fusion blends its local MPIs.
 """
 
 from __future__ import annotations
@@ -14,103 +16,206 @@ from ...geometry.camera import Camera
 from ...render import BACKGROUND, RenderResult, view_costs
 from .planes import Mpi
 
+BLOCK = 8  # plane pixels per side of an occupancy block
+TILE = 16  # target pixels per side of a tile
+
+
+@njit(cache=True, parallel=True)
+def occupancy_tables(planes):
+    """(D, GH + 1, GW + 1) int32 summed-area tables over each plane's BLOCK x BLOCK pixel
+    blocks of whether the block holds any alpha > 0: a rectangle of blocks is empty where
+    its sum is 0."""
+    block = BLOCK
+    D, PH, PW, _ = planes.shape
+    GH = (PH + block - 1) // block
+    GW = (PW + block - 1) // block
+    sat = np.zeros((D, GH + 1, GW + 1), np.int32)
+    for i in prange(D):
+        for by in range(GH):
+            row = 0
+            for bx in range(GW):
+                occ = 0
+                for y in range(by * block, min(PH, (by + 1) * block)):
+                    for x in range(bx * block, min(PW, (bx + 1) * block)):
+                        if planes[i, y, x, 3] > 0:
+                            occ = 1
+                            break
+                    if occ:
+                        break
+                row += occ
+                sat[i, by + 1, bx + 1] = sat[i, by, bx + 1] + row
+    return sat
+
 
 @njit(cache=True, parallel=True, fastmath=True)
-def render_planes(planes, homographies, num, den_coeffs, background, rgb, cover, depth):
-    """Warp and composite in one pass, front to back, stopping where a pixel is opaque.
+def render_planes(planes, occupancy, homographies, num, den_coeffs, background, rgb, cover, depth):
+    """Warp and composite, front to back, per TILE x TILE tile of target pixels, stopping
+    where a pixel is opaque and skipping a plane where the tile sees none of its alpha.
 
-    planes (D, PH, PW, 4) uint8 premultiplied RGBA, nearest first; homographies (D, 3, 3)
-    take target pixels to plane pixels (COLMAP convention, centres at +0.5); plane i's
-    z-depth at target pixel (u, v) is num[i] / (den_coeffs . (u, v, 1)). Writes rgb (H, W, 3)
-    float32 over `background`, cover (H, W) and the expected depth (H, W), 0 where empty.
-    Sampling is bilinear with transparent black outside the planes."""
+    planes (D, PH, PW, 4) uint8 premultiplied RGBA, nearest first; occupancy (D, GH + 1,
+    GW + 1) their occupancy_tables; homographies (D, 3, 3) take target pixels to plane
+    pixels (COLMAP convention, centres at +0.5); plane i's z-depth at target pixel (u, v)
+    is num[i] / (den_coeffs . (u, v, 1)). Writes rgb (H, W, 3) float32 over `background`,
+    cover (H, W) and the expected depth (H, W), 0 where empty. Sampling is bilinear with
+    transparent black outside the planes; the skipping changes no pixel."""
     D, PH, PW, _ = planes.shape
     H, W = cover.shape
-    for y in prange(H):
-        v = y + 0.5
-        for x in range(W):
-            u = x + 0.5
-            t = 1.0
-            r = 0.0
-            g = 0.0
-            b = 0.0
-            z = 0.0
-            for i in range(D):
-                h = homographies[i]
+    GH = occupancy.shape[1] - 1
+    GW = occupancy.shape[2] - 1
+    ntx = (W + TILE - 1) // TILE
+    nty = (H + TILE - 1) // TILE
+    for tile in prange(ntx * nty):
+        ty = tile // ntx
+        tx = tile - ty * ntx
+        xa = tx * TILE
+        ya = ty * TILE
+        xb = min(W, xa + TILE)
+        yb = min(H, ya + TILE)
+        tw = xb - xa
+        n = tw * (yb - ya)
+        T = np.ones(n)
+        R = np.zeros(n)
+        G = np.zeros(n)
+        Bl = np.zeros(n)
+        Z = np.zeros(n)
+        active = n
+        for i in range(D):
+            if active == 0:
+                break
+            h = homographies[i]
+            # the tile's corners on the plane: where all lie in front, the tile's image is
+            # their convex hull, and planes without alpha there are skipped
+            skip = False
+            inside = True
+            mnx = 1e30
+            mny = 1e30
+            mxx = -1e30
+            mxy = -1e30
+            for c in range(4):
+                u = float(xa if c % 2 == 0 else xb)
+                v = float(ya if c < 2 else yb)
                 pz = h[2, 0] * u + h[2, 1] * v + h[2, 2]
                 if pz <= 0.0:
-                    continue
+                    inside = False
+                    break
                 px = (h[0, 0] * u + h[0, 1] * v + h[0, 2]) / pz - 0.5
                 py = (h[1, 0] * u + h[1, 1] * v + h[1, 2]) / pz - 0.5
-                if px <= -1.0 or py <= -1.0 or px >= PW or py >= PH:
+                mnx = min(mnx, px)
+                mny = min(mny, py)
+                mxx = max(mxx, px)
+                mxy = max(mxy, py)
+            if inside:
+                if mxx <= -1.0 or mxy <= -1.0 or mnx >= PW or mny >= PH:
                     continue
-                x0 = int(np.floor(px))
-                y0 = int(np.floor(py))
-                fx = px - x0
-                fy = py - y0
-                if x0 >= 0 and y0 >= 0 and x0 + 1 < PW and y0 + 1 < PH:
-                    # all four taps inside (the common case): no bounds checks
-                    w00 = (1.0 - fx) * (1.0 - fy)
-                    w01 = fx * (1.0 - fy)
-                    w10 = (1.0 - fx) * fy
-                    w11 = fx * fy
-                    a = (w00 * planes[i, y0, x0, 3] + w01 * planes[i, y0, x0 + 1, 3]
-                         + w10 * planes[i, y0 + 1, x0, 3] + w11 * planes[i, y0 + 1, x0 + 1, 3])
+                bx0 = max(0, int(np.floor(mnx)) // BLOCK)
+                by0 = max(0, int(np.floor(mny)) // BLOCK)
+                bx1 = min(GW, (int(np.floor(mxx)) + 1) // BLOCK + 1)
+                by1 = min(GH, (int(np.floor(mxy)) + 1) // BLOCK + 1)
+                if bx1 <= bx0 or by1 <= by0:
+                    continue
+                if occupancy[i, by1, bx1] - occupancy[i, by0, bx1] - occupancy[i, by1, bx0] + occupancy[i, by0, bx0] == 0:
+                    continue
+            h00 = h[0, 0]
+            h10 = h[1, 0]
+            h20 = h[2, 0]
+            for yy_ in range(yb - ya):
+                v = ya + yy_ + 0.5
+                u = xa + 0.5
+                # the homography's rows at the row's first pixel, stepped by column
+                qx = h00 * u + h[0, 1] * v + h[0, 2]
+                qy = h10 * u + h[1, 1] * v + h[1, 2]
+                qz = h20 * u + h[2, 1] * v + h[2, 2]
+                for xx_ in range(tw):
+                    k = yy_ * tw + xx_
+                    ex = qx
+                    ey = qy
+                    ez = qz
+                    qx += h00
+                    qy += h10
+                    qz += h20
+                    t = T[k]
+                    if t < 1e-3 or ez <= 0.0:
+                        continue
+                    inv = 1.0 / ez
+                    px = ex * inv - 0.5
+                    py = ey * inv - 0.5
+                    if px <= -1.0 or py <= -1.0 or px >= PW or py >= PH:
+                        continue
+                    x0 = int(np.floor(px))
+                    y0 = int(np.floor(py))
+                    fx = px - x0
+                    fy = py - y0
+                    if x0 >= 0 and y0 >= 0 and x0 + 1 < PW and y0 + 1 < PH:
+                        w00 = (1.0 - fx) * (1.0 - fy)
+                        w01 = fx * (1.0 - fy)
+                        w10 = (1.0 - fx) * fy
+                        w11 = fx * fy
+                        s3 = (w00 * planes[i, y0, x0, 3] + w01 * planes[i, y0, x0 + 1, 3]
+                              + w10 * planes[i, y0 + 1, x0, 3] + w11 * planes[i, y0 + 1, x0 + 1, 3])
+                        if s3 <= 0.0:
+                            continue
+                        s0 = (w00 * planes[i, y0, x0, 0] + w01 * planes[i, y0, x0 + 1, 0]
+                              + w10 * planes[i, y0 + 1, x0, 0] + w11 * planes[i, y0 + 1, x0 + 1, 0])
+                        s1 = (w00 * planes[i, y0, x0, 1] + w01 * planes[i, y0, x0 + 1, 1]
+                              + w10 * planes[i, y0 + 1, x0, 1] + w11 * planes[i, y0 + 1, x0 + 1, 1])
+                        s2 = (w00 * planes[i, y0, x0, 2] + w01 * planes[i, y0, x0 + 1, 2]
+                              + w10 * planes[i, y0 + 1, x0, 2] + w11 * planes[i, y0 + 1, x0 + 1, 2])
+                    else:
+                        s0 = 0.0
+                        s1 = 0.0
+                        s2 = 0.0
+                        s3 = 0.0
+                        for dy in range(2):
+                            yy = y0 + dy
+                            if yy < 0 or yy >= PH:
+                                continue
+                            wy = fy if dy == 1 else 1.0 - fy
+                            for dx in range(2):
+                                xx = x0 + dx
+                                if xx < 0 or xx >= PW:
+                                    continue
+                                w = wy * (fx if dx == 1 else 1.0 - fx)
+                                s0 += w * planes[i, yy, xx, 0]
+                                s1 += w * planes[i, yy, xx, 1]
+                                s2 += w * planes[i, yy, xx, 2]
+                                s3 += w * planes[i, yy, xx, 3]
+                    a = s3 * (1.0 / 255.0)
                     if a <= 0.0:
                         continue
-                    s0 = (w00 * planes[i, y0, x0, 0] + w01 * planes[i, y0, x0 + 1, 0]
-                          + w10 * planes[i, y0 + 1, x0, 0] + w11 * planes[i, y0 + 1, x0 + 1, 0])
-                    s1 = (w00 * planes[i, y0, x0, 1] + w01 * planes[i, y0, x0 + 1, 1]
-                          + w10 * planes[i, y0 + 1, x0, 1] + w11 * planes[i, y0 + 1, x0 + 1, 1])
-                    s2 = (w00 * planes[i, y0, x0, 2] + w01 * planes[i, y0, x0 + 1, 2]
-                          + w10 * planes[i, y0 + 1, x0, 2] + w11 * planes[i, y0 + 1, x0 + 1, 2])
-                    s3 = a
-                else:
-                    s0 = 0.0
-                    s1 = 0.0
-                    s2 = 0.0
-                    s3 = 0.0
-                    for dy in range(2):
-                        yy = y0 + dy
-                        if yy < 0 or yy >= PH:
-                            continue
-                        wy = fy if dy == 1 else 1.0 - fy
-                        for dx in range(2):
-                            xx = x0 + dx
-                            if xx < 0 or xx >= PW:
-                                continue
-                            w = wy * (fx if dx == 1 else 1.0 - fx)
-                            s0 += w * planes[i, yy, xx, 0]
-                            s1 += w * planes[i, yy, xx, 1]
-                            s2 += w * planes[i, yy, xx, 2]
-                            s3 += w * planes[i, yy, xx, 3]
-                a = s3 / 255.0
-                if a <= 0.0:
-                    continue
-                r += t * s0 / 255.0
-                g += t * s1 / 255.0
-                b += t * s2 / 255.0
-                z += t * a * num[i]
-                t *= 1.0 - a
-                if t < 1e-3:
-                    break
+                    ts = t * (1.0 / 255.0)
+                    R[k] += ts * s0
+                    G[k] += ts * s1
+                    Bl[k] += ts * s2
+                    Z[k] += t * a * num[i]
+                    t *= 1.0 - a
+                    T[k] = t
+                    if t < 1e-3:
+                        active -= 1
+        for k in range(n):
+            y = ya + k // tw
+            x = xa + k - (k // tw) * tw
+            t = T[k]
             c = 1.0 - t
-            rgb[y, x, 0] = r + t * background[0]
-            rgb[y, x, 1] = g + t * background[1]
-            rgb[y, x, 2] = b + t * background[2]
+            rgb[y, x, 0] = R[k] + t * background[0]
+            rgb[y, x, 1] = G[k] + t * background[1]
+            rgb[y, x, 2] = Bl[k] + t * background[2]
             cover[y, x] = c
-            den = den_coeffs[0] * u + den_coeffs[1] * v + den_coeffs[2]
-            depth[y, x] = z / (c * den) if c > 1e-6 and den > 0 else 0.0
+            den = den_coeffs[0] * (x + 0.5) + den_coeffs[1] * (y + 0.5) + den_coeffs[2]
+            depth[y, x] = Z[k] / (c * den) if c > 1e-6 and den > 0 else 0.0
 
 
-def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray) -> RenderResult:
-    """One MPI seen from `target`: colour over `background` (3,), coverage, expected depth."""
+def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray, occupancy: np.ndarray | None = None) -> RenderResult:
+    """One MPI seen from `target`: colour over `background` (3,), coverage, expected depth.
+    occupancy: occupancy_tables(mpi.planes), computed here where not given."""
+    if occupancy is None:
+        occupancy = occupancy_tables(mpi.planes)
     H, W = target.height, target.width
     num, den_coeffs = mpi.grid.depth_in(target)
     rgb = np.empty((H, W, 3), np.float32)
     cover = np.empty((H, W), np.float32)
     depth = np.empty((H, W), np.float32)
-    render_planes(mpi.planes, mpi.grid.homographies(target), num, den_coeffs, np.asarray(background, np.float64), rgb, cover, depth)
+    render_planes(mpi.planes, occupancy, mpi.grid.homographies(target), num, den_coeffs, np.asarray(background, np.float64),
+                  rgb, cover, depth)
     return RenderResult(np.clip(rgb, 0, 1), np.clip(cover, 0, 1), depth)
 
 
@@ -120,6 +225,7 @@ class MpiRenderer:
 
     def __init__(self, mpis: list[Mpi], radius: float, blend: int = 2, background=BACKGROUND):
         self.mpis = mpis
+        self.occupancy = [occupancy_tables(m.planes) for m in mpis]
         self.radius = radius
         self.blend = blend
         self.background = np.asarray(background, np.float32)
@@ -128,10 +234,10 @@ class MpiRenderer:
         costs = view_costs([m.grid.camera for m in self.mpis], camera, self.radius)
         order = np.argsort(costs)[: self.blend]
         if len(order) == 1:
-            return render_mpi(self.mpis[order[0]], camera, self.background)
+            return render_mpi(self.mpis[order[0]], camera, self.background, self.occupancy[order[0]])
         w = 1.0 / np.maximum(costs[order], 1e-6)
         w = w / w.sum()
-        parts = [render_mpi(self.mpis[i], camera, self.background) for i in order]
+        parts = [render_mpi(self.mpis[i], camera, self.background, self.occupancy[i]) for i in order]
         rgb = sum(wi * p.rgb for wi, p in zip(w, parts))
         cover = sum(wi * p.alpha for wi, p in zip(w, parts))
         depth = np.where(cover > 1e-6, sum(wi * p.alpha * p.depth for wi, p in zip(w, parts)) / np.maximum(cover, 1e-6), 0.0)
