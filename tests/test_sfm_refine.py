@@ -165,3 +165,24 @@ def test_focal_length_the_photos_determine_is_refined_over_a_wrong_exif():
                  info=messages.append)
     assert rec.cameras[1].params[0] == pytest.approx(F, rel=0.002)
     assert not any("do not determine" in m for m in messages)
+
+
+def test_glog_info_lines_are_dropped_and_the_rest_passes(capfd):
+    import os
+
+    from pipeline.stages.sfm.glog import info_dropped
+
+    with info_dropped():
+        os.write(2, b"I20261217 10:13:51.298258 140043169287040 bundle_adjustment.cc:46] === Global bundle adjustment ===\n")
+        os.write(2, b"W20261217 10:13:51.301000 140043169287040 reconstruction.cc:12] something to know\n")
+        os.write(2, b"plain text from C++\n")
+    err = capfd.readouterr().err
+    assert "Global bundle adjustment" not in err
+    assert "something to know" in err and "plain text from C++" in err
+
+
+def test_refine_prints_no_glog_info(capfd):
+    cams, points = _truth()
+    refine(_reconstruction(cams, points, 0.2, 0.02), RefineOptions())
+    err = capfd.readouterr().err
+    assert "bundle_adjustment.cc" not in err and "timer.cc" not in err

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .glog import info_dropped
+
 LOSSES = ("cauchy", "soft_l1", "huber", "trivial")
 
 # The refined principal point is kept when its shift from the image centre is this many
@@ -146,17 +148,20 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     import pycolmap
 
     outcome = {} if outcome is None else outcome
-    pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False))
+    with info_dropped():
+        pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False))
     held = hold_undetermined_focals(rec, opts, info) if opts.refine_intrinsics else []
     outcome["focal_held"] = held
     if held:
-        pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False, refine_focal=False))
+        with info_dropped():
+            pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False, refine_focal=False))
     outcome["principal_point"] = "centre"
     if not opts.refine_intrinsics or opts.principal_point == "off":
         return rec
     with_pp = pycolmap.Reconstruction(rec)
     ba = ba_options(opts, refine_pp=True, refine_focal=not held)
-    pycolmap.bundle_adjustment(with_pp, ba)
+    with info_dropped():
+        pycolmap.bundle_adjustment(with_pp, ba)
     if opts.principal_point == "on":
         info("principal point refined")
         outcome["principal_point"] = "refined"

@@ -41,6 +41,7 @@ from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera, cameras_from_reconstruction, opengl_c2w
 from ...io.colmap import model_points, point_visibility, read_model
 from ..ingest import Manifest, read_manifest
+from . import glog
 from .refine import RefineOptions, refine
 
 Matcher = Literal["auto", "exhaustive", "sequential", "retrieval"]
@@ -94,13 +95,6 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float] | None:
     if len(vals) != 4 or min(vals[0], vals[1]) <= 0:
         raise InputError(f"intrinsics {text!r}: expected fx,fy,cx,cy with positive focal lengths")
     return tuple(vals)  # type: ignore[return-value]
-
-
-def _quiet_pycolmap():
-    import pycolmap
-
-    pycolmap.logging.minloglevel = 2  # glog: errors only; the stage reports what matters
-    pycolmap.logging.verbose_level = 0
 
 
 def _match(ctx: StageContext, db: Path, matcher: str, overlap: int) -> None:
@@ -525,7 +519,7 @@ def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work
 
 
 def run(ctx: StageContext) -> dict:
-    _quiet_pycolmap()
+    glog.quiet()
     manifest = read_manifest(ctx.inputs["ingest"])
     work = ctx.out / ".work"
     work.mkdir()

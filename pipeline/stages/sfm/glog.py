@@ -1,0 +1,46 @@
+"""Keeping COLMAP's glog INFO messages off the console: the sfm stage reports what matters.
+
+pycolmap's logging flags set glog's level, but `pycolmap.bundle_adjustment` turns INFO back
+on for the process (minloglevel 0 after the call) and prints its own banner and timer.
+`info_dropped()` runs such calls with file descriptor 2 sent to a temporary file, passes
+everything but glog's INFO lines on to stderr afterwards, and sets the level back.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+import tempfile
+from contextlib import contextmanager
+
+INFO_LINE = re.compile(rb"^I\d{8} [\d:.]+ +\d+ \S+:\d+\] ")
+
+
+def quiet() -> None:
+    """glog: errors only, no verbose messages."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2
+    pycolmap.logging.verbose_level = 0
+
+
+@contextmanager
+def info_dropped():
+    """Within the block, glog INFO lines written to stderr (fd 2) are dropped; warnings,
+    errors and anything else still reach stderr, after the block. quiet() again at its end."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            quiet()
+            captured.seek(0)
+            kept = b"".join(line for line in captured.read().splitlines(keepends=True) if not INFO_LINE.match(line))
+            if kept:
+                sys.stderr.buffer.write(kept) if hasattr(sys.stderr, "buffer") else sys.stderr.write(kept.decode(errors="replace"))
+                sys.stderr.flush()
