@@ -185,6 +185,17 @@ def test_mpi_renderer_blends_the_nearest_references():
     assert near_a.rgb[centre][..., 0].mean() > near_a.rgb[centre][..., 2].mean()
     assert near_b.rgb[centre][..., 2].mean() > near_b.rgb[centre][..., 0].mean()
     assert r.render(REF).rgb.dtype == np.float32
+    # the blend is the cost-weighted mean of the two MPIs' own renders
+    from pipeline.render import view_costs
+
+    between = _camera((0.4, 0.05, 0.0), (0.4, 0.0, 10.0))
+    w = 1.0 / view_costs([m.grid.camera for m in r.mpis], between, 5.0)
+    w = w / w.sum()
+    a, b = (render_mpi(m, between, r.background) for m in r.mpis)
+    both = r.render(between)
+    np.testing.assert_allclose(both.rgb, w[0] * a.rgb + w[1] * b.rgb, atol=1e-5)
+    np.testing.assert_allclose(both.alpha, w[0] * a.alpha + w[1] * b.alpha, atol=1e-5)
+    assert 0.1 < w[0] < 0.9
 
 
 def test_references_spread_and_direction_spread():

@@ -48,16 +48,18 @@ def occupancy_tables(planes):
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def render_planes(planes, occupancy, homographies, num, den_coeffs, background, rgb, cover, depth):
+def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb, cover, depth):
     """Warp and composite, front to back, per TILE x TILE tile of target pixels, stopping
     where a pixel is opaque and skipping a plane where the tile sees none of its alpha.
 
     planes (D, PH, PW, 4) uint8 premultiplied RGBA, nearest first; occupancy (D, GH + 1,
     GW + 1) their occupancy_tables; homographies (D, 3, 3) take target pixels to plane
     pixels (COLMAP convention, centres at +0.5); plane i's z-depth at target pixel (u, v)
-    is num[i] / (den_coeffs . (u, v, 1)). Writes rgb (H, W, 3) float32 over `background`,
-    cover (H, W) and the expected depth (H, W), 0 where empty. Sampling is bilinear with
-    transparent black outside the planes; the skipping changes no pixel."""
+    is num[i] / (den_coeffs . (u, v, 1)). Adds `weight` times the composite to the
+    accumulators: rgb (H, W, 3) the premultiplied colour, cover (H, W) the coverage and
+    depth (H, W) coverage times the expected depth (finish_composite turns them into an
+    image). Sampling is bilinear with transparent black outside the planes; the skipping
+    changes no pixel."""
     D, PH, PW, _ = planes.shape
     H, W = cover.shape
     GH = occupancy.shape[1] - 1
@@ -194,29 +196,48 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, background, 
         for k in range(n):
             y = ya + k // tw
             x = xa + k - (k // tw) * tw
-            t = T[k]
-            c = 1.0 - t
-            rgb[y, x, 0] = R[k] + t * background[0]
-            rgb[y, x, 1] = G[k] + t * background[1]
-            rgb[y, x, 2] = Bl[k] + t * background[2]
-            cover[y, x] = c
+            c = 1.0 - T[k]
+            rgb[y, x, 0] += weight * R[k]
+            rgb[y, x, 1] += weight * G[k]
+            rgb[y, x, 2] += weight * Bl[k]
+            cover[y, x] += weight * c
             den = den_coeffs[0] * (x + 0.5) + den_coeffs[1] * (y + 0.5) + den_coeffs[2]
-            depth[y, x] = Z[k] / (c * den) if c > 1e-6 and den > 0 else 0.0
+            if c > 1e-6 and den > 0:
+                depth[y, x] += weight * Z[k] / den
+
+
+@njit(cache=True, parallel=True)
+def finish_composite(rgb, cover, depth, background):
+    """In place: the accumulated premultiplied colour over `background` (3,), clipped to
+    [0, 1]; coverage clipped to [0, 1]; depth divided by the coverage (0 where empty)."""
+    H, W = cover.shape
+    for y in prange(H):
+        for x in range(W):
+            c = cover[y, x]
+            for ch in range(3):
+                rgb[y, x, ch] = min(max(rgb[y, x, ch] + (1.0 - c) * background[ch], 0.0), 1.0)
+            depth[y, x] = depth[y, x] / c if c > 1e-6 else 0.0
+            cover[y, x] = min(max(c, 0.0), 1.0)
 
 
 def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray, occupancy: np.ndarray | None = None) -> RenderResult:
     """One MPI seen from `target`: colour over `background` (3,), coverage, expected depth.
     occupancy: occupancy_tables(mpi.planes), computed here where not given."""
-    if occupancy is None:
-        occupancy = occupancy_tables(mpi.planes)
+    return blend_mpis([mpi], [1.0], target, background, [occupancy_tables(mpi.planes) if occupancy is None else occupancy])
+
+
+def blend_mpis(mpis: list[Mpi], weights, target: Camera, background: np.ndarray, occupancy: list[np.ndarray]) -> RenderResult:
+    """The MPIs seen from `target`, their composites blended with `weights` (summing to 1)
+    before the background goes under them. occupancy: each MPI's occupancy_tables."""
     H, W = target.height, target.width
-    num, den_coeffs = mpi.grid.depth_in(target)
-    rgb = np.empty((H, W, 3), np.float32)
-    cover = np.empty((H, W), np.float32)
-    depth = np.empty((H, W), np.float32)
-    render_planes(mpi.planes, occupancy, mpi.grid.homographies(target), num, den_coeffs, np.asarray(background, np.float64),
-                  rgb, cover, depth)
-    return RenderResult(np.clip(rgb, 0, 1), np.clip(cover, 0, 1), depth)
+    rgb = np.zeros((H, W, 3), np.float32)
+    cover = np.zeros((H, W), np.float32)
+    depth = np.zeros((H, W), np.float32)
+    for mpi, w, occ in zip(mpis, weights, occupancy):
+        num, den_coeffs = mpi.grid.depth_in(target)
+        render_planes(mpi.planes, occ, mpi.grid.homographies(target), num, den_coeffs, float(w), rgb, cover, depth)
+    finish_composite(rgb, cover, depth, np.asarray(background, np.float64))
+    return RenderResult(rgb, cover, depth)
 
 
 class MpiRenderer:
@@ -233,12 +254,5 @@ class MpiRenderer:
     def render(self, camera: Camera) -> RenderResult:
         costs = view_costs([m.grid.camera for m in self.mpis], camera, self.radius)
         order = np.argsort(costs)[: self.blend]
-        if len(order) == 1:
-            return render_mpi(self.mpis[order[0]], camera, self.background, self.occupancy[order[0]])
         w = 1.0 / np.maximum(costs[order], 1e-6)
-        w = w / w.sum()
-        parts = [render_mpi(self.mpis[i], camera, self.background, self.occupancy[i]) for i in order]
-        rgb = sum(wi * p.rgb for wi, p in zip(w, parts))
-        cover = sum(wi * p.alpha for wi, p in zip(w, parts))
-        depth = np.where(cover > 1e-6, sum(wi * p.alpha * p.depth for wi, p in zip(w, parts)) / np.maximum(cover, 1e-6), 0.0)
-        return RenderResult(rgb.astype(np.float32), cover.astype(np.float32), depth.astype(np.float32))
+        return blend_mpis([self.mpis[i] for i in order], w / w.sum(), camera, self.background, [self.occupancy[i] for i in order])
