@@ -170,7 +170,7 @@ def test_focal_length_the_photos_determine_is_refined_over_a_wrong_exif():
 def test_glog_info_lines_are_dropped_and_the_rest_passes(capfd):
     import os
 
-    from pipeline.stages.sfm.glog import info_dropped
+    from pipeline.io.glog import info_dropped
 
     with info_dropped():
         os.write(2, b"I20261217 10:13:51.298258 140043169287040 bundle_adjustment.cc:46] === Global bundle adjustment ===\n")

@@ -34,6 +34,7 @@ from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera, cameras_from_reconstruction, depth_percentiles
 from ...io.colmap import model_points, point_visibility, read_model
 from ...io.colmap_dense import read_colmap_array, write_colmap_array
+from ...io.glog import info_dropped
 from ..sfm import read_sfm
 from ..split import read_split
 
@@ -155,7 +156,8 @@ def _colmap_depth(ctx: StageContext, names: list[str], sources: dict[str, list[s
     opts.window_radius = p.window // 2
     opts.filter_min_num_consistent = p.min_consistent
     task = ctx.progress.task("COLMAP patch match (CUDA)", None)
-    pycolmap.patch_match_stereo(str(ctx.out), options=opts)
+    with info_dropped():
+        pycolmap.patch_match_stereo(str(ctx.out), options=opts)
     task.done()
     maps = stereo / "depth_maps"
     photometric = {n: read_colmap_array(maps / f"{n}.photometric.bin") for n in names if (maps / f"{n}.photometric.bin").exists()}
@@ -224,7 +226,8 @@ def _fuse(ctx: StageContext, p: DepthParams) -> int:
     task = ctx.progress.task("stereo fusion", None)
     fopts = pycolmap.StereoFusionOptions()
     fopts.min_num_pixels = max(2, min(5, p.min_consistent + 1))
-    fused = pycolmap.stereo_fusion(str(ctx.out / "fused.ply"), str(ctx.out), input_type="geometric", options=fopts, output_type="PLY")
+    with info_dropped():  # it logs its options and progress at INFO
+        fused = pycolmap.stereo_fusion(str(ctx.out / "fused.ply"), str(ctx.out), input_type="geometric", options=fopts, output_type="PLY")
     task.done()
     return int(fused.num_points3D()) if hasattr(fused, "num_points3D") else 0
 

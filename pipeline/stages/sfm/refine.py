@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .glog import info_dropped
+from ...io.glog import info_dropped
 
 LOSSES = ("cauchy", "soft_l1", "huber", "trivial")
 

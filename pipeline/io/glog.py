@@ -1,9 +1,10 @@
-"""Keeping COLMAP's glog INFO messages off the console: the sfm stage reports what matters.
+"""Keeping COLMAP's glog INFO messages off the console: the stages report what matters.
 
-pycolmap's logging flags set glog's level, but `pycolmap.bundle_adjustment` turns INFO back
-on for the process (minloglevel 0 after the call) and prints its own banner and timer.
-`info_dropped()` runs such calls with file descriptor 2 sent to a temporary file, passes
-everything but glog's INFO lines on to stderr afterwards, and sets the level back.
+pycolmap's logging flags set glog's level, but some of its calls turn INFO back on for the
+process (`pycolmap.bundle_adjustment` leaves minloglevel at 0 and prints its banner and
+timer; `stereo_fusion` logs its options). `info_dropped()` runs such calls with file
+descriptor 2 sent to a temporary file, passes everything but glog's INFO lines on to stderr
+afterwards, and sets the level back.
 """
 
 from __future__ import annotations
