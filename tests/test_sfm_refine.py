@@ -97,8 +97,10 @@ def test_principal_point_is_kept_only_when_well_determined(offset):
 
 def test_fixed_intrinsics_stay_fixed():
     cams, points = _truth(pp_offset=(7.0, -5.0))
-    rec = refine(_reconstruction(cams, points, 0.1, 0.02), RefineOptions(refine_intrinsics=False))
+    outcome = {}
+    rec = refine(_reconstruction(cams, points, 0.1, 0.02), RefineOptions(refine_intrinsics=False), outcome=outcome)
     assert list(next(iter(rec.cameras.values())).params) == [F, W / 2, H / 2, 0.0]
+    assert outcome == {"focal_held": [], "principal_point": "given"}
 
 
 def test_relative_rotation_error_needs_no_alignment():

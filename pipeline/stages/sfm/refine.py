@@ -142,9 +142,9 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     intrinsics are fixed or `principal_point` is "off", once more with the principal point
     free, kept per `principal_point`. Returns the reconstruction to use (`rec` is changed).
     `outcome`, where given, receives what was decided: "focal_held" (camera ids held at their
-    EXIF focal length), "principal_point" ("centre" or "refined") and, where judged,
-    "principal_point_sigma" (the smallest offset from the centre over the cameras, in
-    standard deviations)."""
+    EXIF focal length), "principal_point" ("centre", "refined", or "given" with the
+    intrinsics fixed) and, where judged, "principal_point_sigma" (the smallest offset from
+    the centre over the cameras, in standard deviations)."""
     import pycolmap
 
     outcome = {} if outcome is None else outcome
@@ -155,8 +155,11 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     if held:
         with info_dropped():
             pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False, refine_focal=False))
+    if not opts.refine_intrinsics:
+        outcome["principal_point"] = "given"
+        return rec
     outcome["principal_point"] = "centre"
-    if not opts.refine_intrinsics or opts.principal_point == "off":
+    if opts.principal_point == "off":
         return rec
     with_pp = pycolmap.Reconstruction(rec)
     ba = ba_options(opts, refine_pp=True, refine_focal=not held)
