@@ -39,9 +39,9 @@ from ...core.errors import InputError
 from ...core.params import ParamError, Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera, cameras_from_reconstruction, opengl_c2w
+from ...io import glog
 from ...io.colmap import model_points, point_visibility, read_model
 from ..ingest import Manifest, read_manifest
-from ...io import glog
 from .refine import RefineOptions, refine
 
 Matcher = Literal["auto", "exhaustive", "sequential", "retrieval"]
