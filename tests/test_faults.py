@@ -26,7 +26,8 @@ from pipeline.core.config import build_config
 from pipeline.core.run import run_pipeline
 
 SETS = SMALL_DEPTH + (
-    "mesh.max_faces=20000", "path.duration=1", "path.fps=6",
+    "mesh.max_faces=20000", "mesh.atlas_faces=5000", "mesh.texture_size=512", "mesh.poisson_depth=7",
+    "path.duration=1", "path.fps=6",
     "gaussians.iterations=80", "gaussians.densify_from=20", "gaussians.densify_until=60", "gaussians.densify_every=20",
     "mpi.references=2", "mpi.iterations=20", "mpi.planes=16", "mpi.max_size=160",
 )
