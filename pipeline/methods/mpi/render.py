@@ -87,7 +87,6 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb,
             h = homographies[i]
             # the tile's corners on the plane: where all lie in front, the tile's image is
             # their convex hull, and planes without alpha there are skipped
-            skip = False
             inside = True
             mnx = 1e30
             mny = 1e30
