@@ -65,6 +65,14 @@ def ba_options(opts: RefineOptions, refine_pp: bool, refine_focal: bool = True):
     return ba
 
 
+def bundle_adjust(rec, ba) -> None:
+    """pycolmap.bundle_adjustment of `rec` under `ba`, its glog INFO lines dropped."""
+    import pycolmap
+
+    with info_dropped():
+        pycolmap.bundle_adjustment(rec, ba)
+
+
 def _intrinsics_covariance(rec, ba):
     """pycolmap's BA covariance estimate of `rec` under `ba` with the gauge fixed, and the
     scale (mean reprojection error squared) it takes; (None, 0) where it fails."""
@@ -148,13 +156,11 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     import pycolmap
 
     outcome = {} if outcome is None else outcome
-    with info_dropped():
-        pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False))
+    bundle_adjust(rec, ba_options(opts, refine_pp=False))
     held = hold_undetermined_focals(rec, opts, info) if opts.refine_intrinsics else []
     outcome["focal_held"] = held
     if held:
-        with info_dropped():
-            pycolmap.bundle_adjustment(rec, ba_options(opts, refine_pp=False, refine_focal=False))
+        bundle_adjust(rec, ba_options(opts, refine_pp=False, refine_focal=False))
     if not opts.refine_intrinsics:
         outcome["principal_point"] = "given"
         return rec
@@ -163,8 +169,7 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
         return rec
     with_pp = pycolmap.Reconstruction(rec)
     ba = ba_options(opts, refine_pp=True, refine_focal=not held)
-    with info_dropped():
-        pycolmap.bundle_adjustment(with_pp, ba)
+    bundle_adjust(with_pp, ba)
     if opts.principal_point == "on":
         info("principal point refined")
         outcome["principal_point"] = "refined"
