@@ -42,13 +42,14 @@ def run_measured(args: list[str]) -> tuple[float, float]:
 
 
 def run_sfm(photos: Path, workdir: Path, *sets: str) -> dict:
-    """`ibr run --until sfm` in its own process: seconds and peak resident memory."""
+    """`ibr run --until sfm` in its own process: seconds, peak resident memory, and from the
+    stage's report the matcher and the final adjustment's principal-point decision."""
     wall, rss = run_measured([*IBR, "run", str(photos), "--workdir", str(workdir), "--until", "sfm", *sum((["--set", s] for s in sets), [])])
     doc = json.loads((workdir / "out" / "run.json").read_text())
     sfm_seconds = next(s["seconds"] for s in doc["stages"] if s["stage"] == "sfm")
     report = json.loads(next((workdir / "cache" / "sfm").glob("*/report.json")).read_text())
     adjustment = report.get("final_adjustment", {})
-    return {"wall_s": round(wall, 1), "sfm_s": round(sfm_seconds, 1), "peak_rss_mb": round(rss),
+    return {"wall_s": round(wall, 1), "sfm_s": round(sfm_seconds, 1), "peak_rss_mb": round(rss), "matcher": report["matcher"],
             "principal_point": adjustment.get("principal_point"), "principal_point_sigma": adjustment.get("principal_point_sigma")}
 
 
@@ -105,7 +106,6 @@ def growth(args, tmp: Path) -> list[dict]:
                 row = {"bench": "growth", "path": path, "views": n, "mapper": mapper, "generate_s": round(gen_s, 1), **r,
                        **pose_errors(wd, cap / "ground_truth_cameras.json")}
                 row["s_per_photo"] = round(r["sfm_s"] / n, 2)
-                row["matcher"] = json.loads(next((wd / "cache" / "sfm").glob("*/report.json")).read_text())["matcher"]
                 print(json.dumps(row), flush=True)
                 rows.append(row)
     return rows
