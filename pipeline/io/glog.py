@@ -43,5 +43,5 @@ def info_dropped():
             captured.seek(0)
             kept = b"".join(line for line in captured.read().splitlines(keepends=True) if not INFO_LINE.match(line))
             if kept:
-                sys.stderr.buffer.write(kept) if hasattr(sys.stderr, "buffer") else sys.stderr.write(kept.decode(errors="replace"))
+                sys.stderr.write(kept.decode(errors="replace"))
                 sys.stderr.flush()
