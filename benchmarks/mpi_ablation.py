@@ -62,7 +62,7 @@ def main() -> None:
     from pipeline.methods.mpi.render import MpiRenderer
     from pipeline.geometry.view_selection import spread_cameras
     from pipeline.methods.mpi.stage import fit_mpi
-    from pipeline.stages.path import load_path
+    from benchmarks.render_speed import fly_through_cameras, frames_per_second
     from pipeline.stages.sfm import read_sfm
     from pipeline.stages.split import read_split
 
@@ -74,8 +74,7 @@ def main() -> None:
     split = read_split(cache.load("split", keys["split"]))
     cams = [c for c in sfm.cameras if c.name in set(split.train)]
     heldout = list(sfm.iter_views(split.test))
-    path, _ = load_path(cache.load("path", keys["path"]))
-    path = [c.scaled(640, 360) for c in path[:: max(1, len(path) // 20)][:20]]
+    path = fly_through_cameras(cache.load("path", keys["path"]), 20)
     background = np.full(3, 0.5, np.float32)
     rows = []
     for config in a.configs:
@@ -89,10 +88,7 @@ def main() -> None:
         fit_s = time.perf_counter() - t0
         renderer = MpiRenderer(mpis, sfm.radius, background=background)
         scores = [score(np.clip(renderer.render(cam).rgb, 0, 1).astype(np.float64), img.astype(np.float64)) for cam, img in heldout]
-        t0 = time.perf_counter()
-        for cam in path:
-            renderer.render(cam)
-        fps = len(path) / (time.perf_counter() - t0)
+        fps = frames_per_second(renderer, path)
         row = {"config": name, "overrides": config.partition(":")[2], "mpis": len(mpis), "fit_s": round(fit_s, 1),
                "heldout_psnr": float(np.mean([s[0] for s in scores])), "heldout_ssim": float(np.mean([s[1] for s in scores])),
                "per_view_psnr": [round(s[0], 2) for s in scores], "fps_640x360": round(fps, 1), "workdir": str(a.workdir)}
