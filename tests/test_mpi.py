@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.mpi.fit import MpiModel, composite, plane_sweep_init
+from pipeline.methods.mpi.fit import DEAD_LOGIT, FitOptions, MpiModel, composite, fit, plane_sweep_init, prune
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
 from pipeline.methods.mpi.render import MpiRenderer, occupancy_tables, render_mpi
 from pipeline.geometry.view_selection import spread_cameras
@@ -168,6 +168,47 @@ def test_plane_sweep_init_puts_a_textured_plane_on_its_depth():
     winner = np.argmax(a * trans, axis=0)
     centre = winner[10:-10, 10:-10]
     assert (centre == 5).mean() > 0.8
+
+
+def test_pruned_plane_pixels_stay_transparent_and_the_fit_still_fits():
+    """Pruning two thirds into the fit clears the faint plane pixels for good (0 in the
+    stored uint8 after the remaining steps) and keeps the opaque ones: the fitted MPI still
+    reproduces its training views."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 8, pad=0)
+    truth = Mpi(grid, _textured_plane(grid, 4, seed=2))
+    views = []
+    for k, eye in enumerate([(0, 0, 0), (0.3, 0, 0), (-0.3, 0.1, 0), (0, -0.3, 0.05)]):
+        cam = _camera(eye, name=f"v{k}")
+        views.append((cam, render_mpi(truth, cam, np.zeros(3)).rgb))
+    init = plane_sweep_init(grid, views, temperature=0.0003, window=5)
+    faint = init[:, 3] < 0.05
+    assert 0.2 < faint.mean() < 0.99  # the initialisation is foggy: something to prune
+    model = MpiModel(grid, init)
+    fit(model, views, np.zeros(3, np.float32), FitOptions(iterations=12, prune_alpha=0.05, prune_at=0.5))
+    with torch.no_grad():
+        fitted = Mpi.from_rgba(grid, model.rgba().numpy())
+    # every plane pixel faint at the start was still faint at the pruning, or was pruned:
+    # none of them is visible now, and pruning left none between 0 and the threshold
+    alpha = fitted.planes[..., 3]
+    assert (alpha[faint] == 0).mean() > 0.95
+    assert ((alpha > 0) & (alpha < 0.05 * 255 * 0.5)).mean() < 0.01
+    for cam, img in views:
+        err = np.abs(render_mpi(fitted, cam, np.zeros(3)).rgb - img).mean()
+        assert err < 0.03, err
+
+
+def test_prune_clears_below_the_threshold_only():
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 3, pad=0)
+    rgba = np.full((3, 4, grid.camera.height, grid.camera.width), 0.5, np.float32)
+    rgba[0, 3] = 0.01
+    rgba[1, 3, :10] = 0.2
+    model = MpiModel(grid, rgba)
+    n = prune(model, 0.1)
+    assert n == grid.camera.height * grid.camera.width
+    a = torch.sigmoid(model.alpha).detach().numpy()[:, 0]
+    assert a[0].max() < 1e-9 and float(model.alpha.detach()[0].max()) == DEAD_LOGIT
+    np.testing.assert_allclose(a[1, :10], 0.2, rtol=1e-4)
+    np.testing.assert_allclose(a[2], 0.5, rtol=1e-4)
 
 
 def test_mpi_renderer_blends_the_nearest_references():

@@ -44,6 +44,11 @@ class FitOptions:
     """Softmax temperature over the planes of the photos' colour variance (RGB in [0, 1])."""
     init_window: int = 5
     """The variance is box-averaged over this many plane pixels square before the softmax."""
+    prune_alpha: float = 0.0
+    """Plane pixels whose alpha is below this at `prune_at` of the steps are made
+    transparent for good, and the remaining steps fit the rest without them (0: none)."""
+    prune_at: float = 2 / 3
+    """The share of the steps after which the pruning happens."""
     seed: int = 0
     """Random seed of the view order."""
 
@@ -172,7 +177,10 @@ def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.
     targets = [torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))) for _, img in views]
     grids = [_grid(model.grid.homographies(cam), model.grid, cam) for cam, _ in views]
     losses = []
+    prune_step = int(opt.prune_at * opt.iterations) if opt.prune_alpha > 0 else -1
     for step in range(opt.iterations):
+        if step == prune_step:
+            prune(model, opt.prune_alpha)
         colour, alpha = torch.sigmoid(model.colour), torch.sigmoid(model.alpha)
         loss = 0.0
         for k in rng.choice(len(views), size=min(opt.views_per_step, len(views)), replace=False):
@@ -195,7 +203,25 @@ def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.
         losses.append(float(loss.detach()))
         if progress is not None:
             progress(step, losses[-1])
+    if opt.prune_alpha > 0 and opt.iterations == 0:
+        prune(model, opt.prune_alpha)
     return losses
+
+
+# an alpha logit this low is 0 in the stored uint8 and has no gradient left to revive it
+DEAD_LOGIT = -30.0
+
+
+def prune(model: MpiModel, threshold: float) -> int:
+    """Make the plane pixels with alpha below `threshold` transparent; returns how many.
+
+    The fit is too short for the sparsity prior to drive faint alphas to zero (Adam moves a
+    logit at most about lr a step), and the fog they leave costs the renderer most of its
+    time: a pixel passes every faintly opaque plane before it is covered."""
+    with torch.no_grad():
+        faint = torch.sigmoid(model.alpha) < threshold
+        model.alpha[faint] = DEAD_LOGIT
+    return int(faint.sum())
 
 
 def working_camera(cam: Camera, max_size: int) -> Camera:

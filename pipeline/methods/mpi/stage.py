@@ -49,6 +49,7 @@ class MpiParams(Params):
     lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
     lambda_tv: float = param(0.01, "weight of the total variation of alpha (smooth layers)", ge=0)
     lambda_sparsity: float = param(0.002, "weight of a (1 - a): alpha near 0 or 1 (no fog)", ge=0)
+    prune_alpha: float = param(0.1, "plane pixels fainter than this alpha two thirds into the fit are made transparent and the fit goes on without them (faster rendering; 0: none)", ge=0, lt=1)
     max_spread_deg: float = param(35.0, "views turning more than this from their mean direction make the capture not forward-facing (a warning)", gt=0)
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
     seed: int = param(0, "random seed of the view order")
@@ -81,7 +82,7 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     names = [cams[i].name for i in np.argsort(np.linalg.norm(centers - cams[r].center, axis=1))[: p.neighbors]]
     views = list(sfm.iter_views(names, max_size=p.max_size))
     opts = FitOptions(iterations=p.iterations, lr=p.lr, lambda_ssim=p.lambda_ssim, lambda_tv=p.lambda_tv,
-                      lambda_sparsity=p.lambda_sparsity, seed=seed)
+                      lambda_sparsity=p.lambda_sparsity, prune_alpha=p.prune_alpha, seed=seed)
     model = MpiModel(grid, plane_sweep_init(grid, views, opts.init_temperature, opts.init_window))
     losses = fit(model, views, background, opts, progress=progress)
     with torch.no_grad():
