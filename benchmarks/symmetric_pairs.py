@@ -1,0 +1,104 @@
+"""How many verified image pairs of a synthetic capture match across a symmetry (issue 16).
+
+    .venv/bin/python benchmarks/symmetric_pairs.py CAPTURE [--work DIR]
+
+CAPTURE is a synthetic capture with true cameras (`ibr sample OUT --scene object`: a box
+whose opposite faces carry the same print). Its photos are matched exhaustively with the
+sfm stage's feature options (affine-adapted DSP-SIFT), and each verified pair's inlier
+matches are checked against the true epipolar geometry: a pair whose median Sampson
+distance is over 3 px is wrong, matched across the symmetry. Prints how many pairs are
+wrong, their inlier counts beside the right ones', and where the wrong pairs rank among
+each photo's pairs by inliers (rank 0: a photo's strongest pair is wrong); appends the
+figures to benchmarks/results/symmetric_pairs.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+WRONG_PX = 3.0
+
+
+def sampson_px(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(N,) Sampson distances in pixels of matches x1 <-> x2 (N, 2) under x2^T F x1 = 0."""
+    h1, h2 = np.c_[x1, np.ones(len(x1))], np.c_[x2, np.ones(len(x2))]
+    l2, l1 = h1 @ F.T, h2 @ F
+    return np.abs(np.sum(h2 * l2, 1)) / np.sqrt(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2)
+
+
+def true_fundamental(a: dict, b: dict) -> np.ndarray:
+    """F taking camera a's pixels to epipolar lines in b's, from true world-to-camera R, t and K."""
+    Ka, Kb = np.array(a["K"]), np.array(b["K"])
+    Ra, Rb = np.array(a["R_world_to_cam"]), np.array(b["R_world_to_cam"])
+    R = Rb @ Ra.T
+    t = np.array(b["t_world_to_cam"]) - R @ np.array(a["t_world_to_cam"])
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return np.linalg.inv(Kb).T @ tx @ R @ np.linalg.inv(Ka)
+
+
+def main() -> None:
+    import pycolmap
+
+    from pipeline.io.glog import info_dropped
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("capture", type=Path)
+    ap.add_argument("--work", type=Path, default=None, help="keep the database here (default: a temporary folder)")
+    a = ap.parse_args()
+    gt = json.loads((a.capture / "ground_truth_cameras.json").read_text())
+    with tempfile.TemporaryDirectory() as tmp:
+        work = a.work or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        db = work / "database.db"
+        if not db.exists():
+            ext = pycolmap.FeatureExtractionOptions()
+            ext.sift.estimate_affine_shape = True
+            ext.sift.domain_size_pooling = True
+            with info_dropped():
+                pycolmap.extract_features(db, a.capture / "images", camera_mode=pycolmap.CameraMode.SINGLE, extraction_options=ext)
+                pycolmap.match_exhaustive(db)
+        d = pycolmap.Database.open(str(db))
+        names = {im.image_id: im.name for im in d.read_all_images()}
+        keypoints = {i: d.read_keypoints(i)[:, :2] for i in names}
+        pair_ids, geometries = d.read_two_view_geometries()
+        d.close()
+    pairs = []
+    for pid, g in zip(pair_ids, geometries):
+        m = g.inlier_matches
+        if len(m) == 0:
+            continue
+        i, j = pycolmap.pair_id_to_image_pair(int(pid))
+        err = sampson_px(true_fundamental(gt[names[i]], gt[names[j]]), keypoints[i][m[:, 0]], keypoints[j][m[:, 1]])
+        pairs.append({"a": names[i], "b": names[j], "inliers": int(len(m)), "median_sampson_px": float(np.median(err))})
+    wrong = [p for p in pairs if p["median_sampson_px"] > WRONG_PX]
+    right = [p for p in pairs if p["median_sampson_px"] <= WRONG_PX]
+    ranks = []
+    for name in names.values():
+        mine = sorted((p for p in pairs if name in (p["a"], p["b"])), key=lambda p: -p["inliers"])
+        ranks += [k for k, p in enumerate(mine) if p["median_sampson_px"] > WRONG_PX]
+    row = {
+        "capture": str(a.capture), "photos": len(names), "verified_pairs": len(pairs), "wrong_pairs": len(wrong),
+        "wrong_inliers_median": float(np.median([p["inliers"] for p in wrong])) if wrong else None,
+        "wrong_inliers_max": max((p["inliers"] for p in wrong), default=None),
+        "right_inliers_median": float(np.median([p["inliers"] for p in right])) if right else None,
+        "photos_whose_strongest_pair_is_wrong": int(sum(1 for r in ranks if r == 0)),
+        "when": time.strftime("%Y-%m-%d %H:%M"),
+    }
+    print(json.dumps(row, indent=1))
+    out = ROOT / "benchmarks" / "results" / "symmetric_pairs.json"
+    doc = json.loads(out.read_text()) if out.exists() else {"rows": []}
+    doc["rows"].append(row)
+    out.write_text(json.dumps(doc, indent=1))
+
+
+if __name__ == "__main__":
+    main()
