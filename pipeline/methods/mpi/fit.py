@@ -5,7 +5,9 @@ PlaneGrid. A view is rendered by warping every plane into it with its homography
 (grid_sample) and compositing front to back, C = sum_i c_i a_i prod_{j<i} (1 - a_j), the
 background showing through what is left. The loss is (1 - l) L1 + l (1 - SSIM) against the
 photo, plus priors on alpha: total variation (smooth layers, no speckle) and a sparsity
-term that prefers each pixel's opacity on few planes (no fog of floaters).
+term that prefers each pixel's opacity on few planes (no fog of floaters). Part way
+through, the faintest plane pixels are made transparent for good (prune), so that the
+renderer finds empty space to skip.
 
 Initialisation is the plane sweep of the photos (Stereo Magnification's input volume): each
 plane's colour is the mean of the photos warped onto it, and its alpha follows their
@@ -26,7 +28,8 @@ from .planes import PlaneGrid
 
 @dataclass(frozen=True)
 class FitOptions:
-    """How one MPI is fitted (the stage's MpiParams set the first six)."""
+    """How one MPI is fitted (the stage's MpiParams set iterations, lr, the lambdas,
+    prune_alpha and seed)."""
 
     iterations: int = 600
     """Adam steps after the plane-sweep initialisation (0: the initialisation alone)."""

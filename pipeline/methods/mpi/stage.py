@@ -7,7 +7,8 @@ sampling of their centres, from the one nearest their centroid); each gets an MP
 from the SfM points it sees (robust percentiles, widened by `depth_margin`), on its image
 grid at `max_size` pixels widened by `pad` on every side. Each MPI is initialised from the
 plane sweep of its `neighbors` nearest training views and optimised on them (fit.py: L1 +
-SSIM, total variation and sparsity priors on alpha). A capture whose views turn more
+SSIM, total variation and sparsity priors on alpha; plane pixels fainter than
+`prune_alpha` made transparent two thirds into the fit). A capture whose views turn more
 than `max_spread_deg` from their mean direction is not forward-facing: the stage warns
 and names the methods made for it.
 
