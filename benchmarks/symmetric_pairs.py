@@ -7,9 +7,9 @@ whose opposite faces carry the same print). Its photos are matched exhaustively 
 sfm stage's feature options (affine-adapted DSP-SIFT), and each verified pair's inlier
 matches are checked against the true epipolar geometry: a pair whose median Sampson
 distance is over 3 px is wrong, matched across the symmetry. Prints how many pairs are
-wrong, their inlier counts beside the right ones', and where the wrong pairs rank among
-each photo's pairs by inliers (rank 0: a photo's strongest pair is wrong); appends the
-figures to benchmarks/results/symmetric_pairs.json.
+wrong, their inlier counts beside the right ones', and how many photos have a wrong pair
+as their strongest (most inliers); appends the figures to
+benchmarks/results/symmetric_pairs.json.
 """
 
 from __future__ import annotations
@@ -35,26 +35,26 @@ def sampson_px(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     return np.abs(np.sum(h2 * l2, 1)) / np.sqrt(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2)
 
 
-def true_fundamental(a: dict, b: dict) -> np.ndarray:
-    """F taking camera a's pixels to epipolar lines in b's, from true world-to-camera R, t and K."""
-    Ka, Kb = np.array(a["K"]), np.array(b["K"])
-    Ra, Rb = np.array(a["R_world_to_cam"]), np.array(b["R_world_to_cam"])
-    R = Rb @ Ra.T
-    t = np.array(b["t_world_to_cam"]) - R @ np.array(a["t_world_to_cam"])
+def true_fundamental(a, b) -> np.ndarray:
+    """F taking camera a's pixels to epipolar lines in camera b's (pipeline Cameras:
+    world-to-camera R, t and K)."""
+    R = b.R @ a.R.T
+    t = b.t - R @ a.t
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    return np.linalg.inv(Kb).T @ tx @ R @ np.linalg.inv(Ka)
+    return np.linalg.inv(b.K).T @ tx @ R @ np.linalg.inv(a.K)
 
 
 def main() -> None:
     import pycolmap
 
+    from pipeline.eval.poses import load_gt_cameras
     from pipeline.io.glog import info_dropped
 
     ap = argparse.ArgumentParser()
     ap.add_argument("capture", type=Path)
     ap.add_argument("--work", type=Path, default=None, help="keep the database here (default: a temporary folder)")
     a = ap.parse_args()
-    gt = json.loads((a.capture / "ground_truth_cameras.json").read_text())
+    gt = load_gt_cameras(a.capture / "ground_truth_cameras.json")
     with tempfile.TemporaryDirectory() as tmp:
         work = a.work or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
@@ -81,16 +81,17 @@ def main() -> None:
         pairs.append({"a": names[i], "b": names[j], "inliers": int(len(m)), "median_sampson_px": float(np.median(err))})
     wrong = [p for p in pairs if p["median_sampson_px"] > WRONG_PX]
     right = [p for p in pairs if p["median_sampson_px"] <= WRONG_PX]
-    ranks = []
-    for name in names.values():
-        mine = sorted((p for p in pairs if name in (p["a"], p["b"])), key=lambda p: -p["inliers"])
-        ranks += [k for k, p in enumerate(mine) if p["median_sampson_px"] > WRONG_PX]
+    strongest = {}  # photo -> its pair with the most inliers
+    for p in pairs:
+        for name in (p["a"], p["b"]):
+            if name not in strongest or p["inliers"] > strongest[name]["inliers"]:
+                strongest[name] = p
     row = {
         "capture": str(a.capture), "photos": len(names), "verified_pairs": len(pairs), "wrong_pairs": len(wrong),
         "wrong_inliers_median": float(np.median([p["inliers"] for p in wrong])) if wrong else None,
         "wrong_inliers_max": max((p["inliers"] for p in wrong), default=None),
         "right_inliers_median": float(np.median([p["inliers"] for p in right])) if right else None,
-        "photos_whose_strongest_pair_is_wrong": int(sum(1 for r in ranks if r == 0)),
+        "photos_whose_strongest_pair_is_wrong": sum(1 for p in strongest.values() if p["median_sampson_px"] > WRONG_PX),
         "when": time.strftime("%Y-%m-%d %H:%M"),
     }
     print(json.dumps(row, indent=1))
