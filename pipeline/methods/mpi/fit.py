@@ -49,7 +49,8 @@ class FitOptions:
     """The variance is box-averaged over this many plane pixels square before the softmax."""
     prune_alpha: float = 0.0
     """Plane pixels whose alpha is below this at `prune_at` of the steps are made
-    transparent for good, and the remaining steps fit the rest without them (0: none)."""
+    transparent for good, and the remaining steps fit the rest without them (0: none;
+    with no steps, the initialisation itself is pruned)."""
     prune_at: float = 2 / 3
     """The share of the steps after which the pruning happens."""
     seed: int = 0
