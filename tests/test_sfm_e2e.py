@@ -40,6 +40,8 @@ def test_small_capture_registers_accurately(small_run):
     tj = json.loads((sfm / "transforms.json").read_text())
     assert len(tj["frames"]) == 12 and all(len(f["transform_matrix"]) == 4 for f in tj["frames"])
     assert len(list((sfm / "images").iterdir())) == 12
+    look = json.loads((sfm / "report.json").read_text())["look_alike"]
+    assert look["pairs_checked"] > 0 and look["conflicts"] == []  # nearby photos agree
 
 
 def test_run_json_and_no_change_rerun(small_run):

@@ -214,8 +214,21 @@ def _camera_section(run: MethodRun) -> str:
     arts = run.artifacts
     if not all(k in arts for k in ("sfm", "split", "path")):
         return ""
-    top, side = camera_figures(camera_map(read_sfm(arts["sfm"]), read_split(arts["split"]), load_path(arts["path"])[0]))
-    return f'<h2>Cameras and fly-through</h2><div class="row">{top}{side}</div>'
+    sfm = read_sfm(arts["sfm"])
+    top, side = camera_figures(camera_map(sfm, read_split(arts["split"]), load_path(arts["path"])[0]))
+    return f'<h2>Cameras and fly-through</h2><div class="row">{top}{side}</div>' + _look_alike_note(sfm.report.get("look_alike"))
+
+
+def _look_alike_note(check: dict | None) -> str:
+    """A warning naming the nearby photos that disagree (sfm's look-alike check), if any."""
+    if not check or not check.get("conflicts"):
+        return ""
+    pairs = ", ".join(f'{escape(c["photos"][0])} / {escape(c["photos"][1])} ({c["disagreement"]:.0%})' for c in check["conflicts"][:8])
+    more = " ..." if len(check["conflicts"]) > 8 else ""
+    return (
+        f'<p class="warn">Suspect poses: {len(check["conflicts"])} pairs of nearby photos look different where the model says they '
+        f"see the same surface ({pairs}{more}); the scene may look alike from several sides and some photos be placed on the wrong side.</p>"
+    )
 
 
 def _page(title: str, body: str) -> str:

@@ -19,7 +19,8 @@ Output::
     scene.json         normalized scene frame: centre, up, radius, normalized_from_world (4x4)
     transforms.json    nerfstudio-style cameras (OpenGL camera axes)
     report.json        registered / unregistered images, reprojection error, matcher, the final
-                       adjustment's decisions (focal lengths held, principal point), timings
+                       adjustment's decisions (focal lengths held, principal point), the
+                       look-alike check (nearby photos that disagree: look_alike.py), timings
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from ...geometry.camera import Camera, cameras_from_reconstruction, opengl_c2w
 from ...io import glog
 from ...io.colmap import model_points, point_visibility, read_model
 from ..ingest import Manifest, read_manifest
+from .look_alike import LookAlikeCheck, check_reconstruction
 from .refine import RefineOptions, refine
 
 Matcher = Literal["auto", "exhaustive", "sequential", "retrieval"]
@@ -498,6 +500,26 @@ def _check_registered(ctx: StageContext, names: list[str], rec) -> tuple[list[st
     return registered, unregistered
 
 
+def _check_look_alike(ctx: StageContext, rec, images: Path) -> LookAlikeCheck:
+    """Compare nearby photos where the model says they see the same surface; warn, naming
+    the pairs, where they disagree (a scene that looks alike from several sides,
+    registered with photos on the wrong side)."""
+    task = ctx.progress.task("checking nearby photos against each other", None)
+    check = check_reconstruction(rec, lambda name: images / name)
+    task.done()
+    bad = check.conflicts
+    if bad:
+        pairs = ", ".join(f"{p.a} / {p.b} ({p.disagreement:.0%} of {p.points} points)" for p in bad[:5])
+        ctx.warn(
+            f"{len(bad)} pairs of nearby photos look different where the model says they see the same surface: {pairs}"
+            + (" ..." if len(bad) > 5 else "")
+            + ". The scene probably looks alike from several sides (a box, a can, a symmetric building) and some photos"
+            " are registered on the wrong side; the poses, and every method's views, are then wrong. Photos that show"
+            " what tells the sides apart (a label, the top, the surroundings) help; so does removing the photos named."
+        )
+    return check
+
+
 def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work: Path):
     """Write raw_sparse/0, then the undistorted PINHOLE model to sparse/0 and its images to
     images/. Returns the undistorted reconstruction."""
@@ -531,6 +553,7 @@ def run(ctx: StageContext) -> dict:
     t_map = time.perf_counter() - t0
     names = [e.name for e in manifest.photos]
     registered, unregistered = _check_registered(ctx, names, rec)
+    look_alike = _check_look_alike(ctx, rec, manifest.images_dir)
     und_rec = _undistort(ctx, rec, manifest.images_dir, registered, work)
     shutil.rmtree(work)
 
@@ -545,6 +568,7 @@ def run(ctx: StageContext) -> dict:
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "matcher": matcher,
         "final_adjustment": adjustment,
+        "look_alike": look_alike.to_json(),
         "mapping_seconds": round(t_map, 3),
         "cameras": [
             {"camera_id": int(cid), "model": c.model_name, "params": [float(v) for v in c.params], "width": c.width, "height": c.height}
@@ -567,7 +591,7 @@ def space_needed(inputs, params: SfmParams, source) -> int:
 
 STAGE = Stage(
     name="sfm",
-    version="7",
+    version="8",
     params=SfmParams,
     needs=("ingest",),
     run=run,
