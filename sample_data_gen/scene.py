@@ -39,6 +39,7 @@ from pipeline.io.o3d import import_open3d
 
 LIGHT_DIR = np.array([0.45, -0.55, 0.70]) / np.linalg.norm([0.45, -0.55, 0.70])
 TEXTURE_SIZE = 2048
+BAND_RAYS = 2_000_000  # rays cast at once when rendering (about 0.3 GB of working arrays)
 TEXTURE_METRES = 12.0  # the texture spans 12 m, more than the room: no repetition
 TARGET = np.array([0.0, 0.4, 0.55])
 
@@ -227,11 +228,23 @@ class Renderer:
     def render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
         """Returns (H, W, 3) uint8 RGB and (H, W) float32 z-depth in metres (inf where empty)."""
         H, W = cam.height, cam.width
+        rgb = np.zeros((H, W, 3), np.uint8)
+        depth = np.zeros((H, W), np.float32)
+        # Bands of rows keep the rays of a 12-megapixel photo (5 a pixel) within memory.
+        band = max(1, BAND_RAYS // (5 * W))
+        for top in range(0, H, band):
+            rows = slice(top, min(H, top + band))
+            rgb[rows], depth[rows] = self._render_rows(cam, rows.start, rows.stop)
+        return rgb, depth
+
+    def _render_rows(self, cam: Camera, top: int, bottom: int) -> tuple[np.ndarray, np.ndarray]:
+        """(bottom - top, W, 3) uint8 RGB and z-depth of the rows [top, bottom) of cam's photo."""
+        H, W = bottom - top, cam.width
         Kinv = np.linalg.inv(cam.K)
         center = cam.center
         # 4 anti-aliasing samples per pixel, then the pixel centres for depth, in one cast
         offsets = ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75), (0.5, 0.5))
-        j, i = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        j, i = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(top, bottom, dtype=np.float64))
         pix = np.concatenate(
             [np.stack([(j + dx).ravel(), (i + dy).ravel(), np.ones(H * W)], axis=1) for dx, dy in offsets]
         )
@@ -273,21 +286,27 @@ def _write_set(folder: Path, cams: list[Camera], renderer: Renderer, depth_dir: 
     if depth_dir is not None:
         depth_dir.mkdir(parents=True, exist_ok=True)
     doc = {}
+    # Each view is written as soon as it is rendered: a hundred 12-megapixel views and their
+    # depth maps would not fit in memory together.
     with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
-        rendered = list(pool.map(renderer.render, cams))
-    for cam, (rgb, depth) in zip(cams, rendered):
-        if exif:
-            from PIL import Image
-
-            Image.fromarray(rgb).save(folder / "images" / cam.name, exif=_exif_focal(cam))
-        else:
-            cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        if depth_dir is not None:
-            np.save(depth_dir / (Path(cam.name).stem + ".npy"), depth)
-        d = cam.to_json()
-        d.pop("name")
-        doc[cam.name] = d
+        for cam, (rgb, depth) in zip(cams, pool.map(renderer.render, cams)):
+            _write_view(folder, cam, rgb, depth, depth_dir, exif)
+            d = cam.to_json()
+            d.pop("name")
+            doc[cam.name] = d
     (folder / "ground_truth_cameras.json").write_text(json.dumps(doc, indent=1))
+
+
+def _write_view(folder: Path, cam: Camera, rgb: np.ndarray, depth: np.ndarray, depth_dir: Path | None, exif: bool) -> None:
+    """The photo (with phone-like EXIF if asked) under folder/images and its depth map."""
+    if exif:
+        from PIL import Image
+
+        Image.fromarray(rgb).save(folder / "images" / cam.name, exif=_exif_focal(cam))
+    else:
+        cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if depth_dir is not None:
+        np.save(depth_dir / (Path(cam.name).stem + ".npy"), depth)
 
 
 def generate(out, views: int = 32, novel: int = 8, width: int = 480, height: int = 360, seed: int = 0, path: str = "arc") -> Path:

@@ -24,6 +24,20 @@ def test_sample_is_deterministic_and_complete(tmp_path):
     assert (a / "images/view_000.png").read_bytes() != (c / "images/view_000.png").read_bytes()
 
 
+def test_rendering_in_bands_of_rows_gives_the_same_photo(monkeypatch):
+    """Large photos are rendered a band of rows at a time (memory); the bands must not show."""
+    from sample_data_gen import scene
+
+    rng = np.random.default_rng(0)
+    renderer = scene.Renderer(scene._scene(np.random.default_rng(1)), scene._fractal_texture(rng, 256))
+    cam = scene._cameras(3, 0, 160, 120, "arc", 0)[0][1]
+    whole = renderer.render(cam)
+    monkeypatch.setattr(scene, "BAND_RAYS", 5 * 160 * 7)  # 7 rows a band, the last one short
+    banded = renderer.render(cam)
+    assert np.array_equal(whole[0], banded[0]) and np.array_equal(whole[1], banded[1])
+    assert whole[0].std() > 10 and np.isfinite(whole[1]).mean() > 0.5  # a real picture, not blank
+
+
 def test_eval_poses_cli(small_run):
     photos, wd, _ = small_run
     res = CliRunner().invoke(cli, ["eval-poses", str(wd), str(photos / "ground_truth_cameras.json"), "--json"])
