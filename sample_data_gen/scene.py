@@ -9,7 +9,7 @@ its photos with the EXIF focal length a phone writes).
 Textures are fractal noise without repetition (periodic textures defeat SIFT matching),
 applied by triplanar projection so every surface gets detail at all scales; shading is
 Lambertian with one directional light and cast shadows, so every view sees the same
-radiance (no view-dependent effects). Each pixel averages 2x2 rays (anti-aliasing);
+radiance (no view-dependent effects). Each pixel averages 2x2 rays (anti-aliasing; one ray above 4 megapixels);
 ground-truth depth is the z-depth of the ray through the pixel centre.
 
 Output of `generate(out)`::
@@ -40,6 +40,8 @@ from pipeline.io.o3d import import_open3d
 LIGHT_DIR = np.array([0.45, -0.55, 0.70]) / np.linalg.norm([0.45, -0.55, 0.70])
 TEXTURE_SIZE = 2048
 BAND_RAYS = 2_000_000  # rays cast at once when rendering (about 0.3 GB of working arrays)
+AA_OFFSETS = ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75))  # 2x2 anti-aliasing, pixel units
+AA_MAX_PIXELS = 4_000_000  # larger photos: one sample a pixel
 TEXTURE_METRES = 12.0  # the texture spans 12 m, more than the room: no repetition
 TARGET = np.array([0.0, 0.4, 0.55])
 
@@ -181,7 +183,8 @@ def _cameras(views: int, novel: int, width: int, height: int, path: str = "arc",
 
 
 class Renderer:
-    """Ray-casts the scene: colour with 2x2 anti-aliasing and z-depth at pixel centres."""
+    """Ray-casts the scene: colour with 2x2 anti-aliasing (up to AA_MAX_PIXELS) and z-depth
+    at pixel centres."""
 
     def __init__(self, surfaces: list[Surface], texture: np.ndarray):
         o3d = import_open3d()
@@ -226,41 +229,46 @@ class Renderer:
         return np.clip(surf.base + (tex - 0.5) @ surf.mix.T * 1.4, 0.02, 0.98)
 
     def render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """Returns (H, W, 3) uint8 RGB and (H, W) float32 z-depth in metres (inf where empty)."""
+        """Returns (H, W, 3) uint8 RGB and (H, W) float32 z-depth in metres (inf where empty).
+        Colour is the mean of AA_OFFSETS samples a pixel up to AA_MAX_PIXELS, above that
+        the pixel centre's (a pixel of a 12-megapixel view is finer than the textures)."""
         H, W = cam.height, cam.width
+        aa = AA_OFFSETS if W * H <= AA_MAX_PIXELS else ()
         rgb = np.zeros((H, W, 3), np.uint8)
         depth = np.zeros((H, W), np.float32)
-        # Bands of rows keep the rays of a 12-megapixel photo (5 a pixel) within memory.
-        band = max(1, BAND_RAYS // (5 * W))
+        # Bands of rows keep the rays of a 12-megapixel photo within memory.
+        band = max(1, BAND_RAYS // ((len(aa) + 1) * W))
         for top in range(0, H, band):
             rows = slice(top, min(H, top + band))
-            rgb[rows], depth[rows] = self._render_rows(cam, rows.start, rows.stop)
+            rgb[rows], depth[rows] = self._render_rows(cam, rows.start, rows.stop, aa)
         return rgb, depth
 
-    def _render_rows(self, cam: Camera, top: int, bottom: int) -> tuple[np.ndarray, np.ndarray]:
-        """(bottom - top, W, 3) uint8 RGB and z-depth of the rows [top, bottom) of cam's photo."""
+    def _render_rows(self, cam: Camera, top: int, bottom: int, aa: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """(bottom - top, W, 3) uint8 RGB and z-depth of the rows [top, bottom) of cam's photo,
+        colour from the `aa` sample offsets (the pixel centre when empty)."""
         H, W = bottom - top, cam.width
         Kinv = np.linalg.inv(cam.K)
         center = cam.center
-        # 4 anti-aliasing samples per pixel, then the pixel centres for depth, in one cast
-        offsets = ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75), (0.5, 0.5))
+        # the anti-aliasing samples, then the pixel centres for depth, in one cast
+        offsets = tuple(aa) + ((0.5, 0.5),)
         j, i = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(top, bottom, dtype=np.float64))
         pix = np.concatenate(
             [np.stack([(j + dx).ravel(), (i + dy).ravel(), np.ones(H * W)], axis=1) for dx, dy in offsets]
         )
         dirs = (pix @ Kinv.T) @ cam.R  # camera z = 1, so t_hit is the z-depth
         hit = self._cast(np.broadcast_to(center, dirs.shape), dirs)
-        n_aa = 4 * H * W
-        t = hit["t_hit"][:n_aa]
+        samples = max(1, len(aa))
+        n_colour = samples * H * W
+        t = hit["t_hit"][:n_colour]
         ok = np.isfinite(t)
-        color = np.zeros((n_aa, 3))
+        color = np.zeros((n_colour, 3))
         if ok.any():
-            d = dirs[:n_aa][ok]
+            d = dirs[:n_colour][ok]
             pts = center + d * t[ok, None]
-            normals = hit["primitive_normals"][:n_aa][ok].astype(np.float64)
-            color[ok] = self._shade(pts, normals, hit["geometry_ids"][:n_aa][ok], d)
-        color = color.reshape(4, H, W, 3).mean(axis=0)
-        depth = hit["t_hit"][n_aa:].reshape(H, W).astype(np.float32)
+            normals = hit["primitive_normals"][:n_colour][ok].astype(np.float64)
+            color[ok] = self._shade(pts, normals, hit["geometry_ids"][:n_colour][ok], d)
+        color = color.reshape(samples, H, W, 3).mean(axis=0)
+        depth = hit["t_hit"][-H * W :].reshape(H, W).astype(np.float32)
         rgb = np.clip(np.round(color * 255), 0, 255).astype(np.uint8)
         return rgb, depth
 
