@@ -7,7 +7,8 @@ For each --max-size (0: the photos as they are; else `ibr run --max-size M`, the
 capture given at that size), a fresh workdir runs `ibr run CAPTURE --config C --eval` in
 its own process: wall seconds, peak resident memory (wait4: the largest of the process
 and the stage processes it waited for), each stage's seconds from out/run.json, and the
-held-out and novel PSNR from out/metrics.json. Appends to benchmarks/results/e2e_scale.json.
+held-out and novel PSNR from out/metrics.json. Appends to benchmarks/results/e2e_scale.json
+after each run.
 """
 
 from __future__ import annotations
@@ -47,7 +48,9 @@ def main() -> None:
     args = ap.parse_args()
     base = args.work or Path(tempfile.mkdtemp(prefix="ibr_e2e_"))
     base.mkdir(parents=True, exist_ok=True)
-    rows = []
+    history = json.loads(OUT.read_text()) if OUT.is_file() else []
+    entry = {"date": time.strftime("%Y-%m-%d"), "cpus": os.cpu_count(), "runs": []}
+    history.append(entry)
     for size in (int(s) for s in args.max_size.split(",")):
         wd = base / f"{args.config}_{size}"
         shutil.rmtree(wd, ignore_errors=True)
@@ -62,11 +65,9 @@ def main() -> None:
             "stages_s": {s["stage"]: round(s["seconds"], 1) for s in doc["stages"]},
             "heldout_psnr": round(metrics["heldout"]["psnr"], 2), "novel_psnr": round(metrics["novel"]["psnr"], 2) if metrics.get("novel") else None,
         }
-        rows.append(row)
+        entry["runs"].append(row)
+        OUT.write_text(json.dumps(history, indent=1))  # after each run: an interrupted later run loses none
         print(json.dumps(row), flush=True)
-    history = json.loads(OUT.read_text()) if OUT.is_file() else []
-    history.append({"date": time.strftime("%Y-%m-%d"), "cpus": os.cpu_count(), "runs": rows})
-    OUT.write_text(json.dumps(history, indent=1))
 
 
 if __name__ == "__main__":
