@@ -168,9 +168,10 @@ def _local_planes(xyz: np.ndarray, centres: np.ndarray, k: int) -> tuple[np.ndar
 
 
 def _warped_patches(a: View, b: View, xy_a: np.ndarray, normals: np.ndarray, offsets: np.ndarray, r: int):
-    """Patches of a around xy_a (N, 2) (COLMAP pixels of a's photo) and the same patches
-    of b, each pixel carried through its point's plane (normals (N, 3), offsets (N,)):
-    (N, P) and (N, P, 2) b's sampling positions in cv2 pixels at b's working size."""
+    """a's (N, P) grey patches around xy_a (N, 2) (COLMAP pixels of a's photo), and where
+    each of their pixels lands in b when carried through its point's plane (normals (N, 3),
+    offsets (N,)): (N, P, 2) cv2 pixels at b's working size, far outside b's image for
+    pixels whose plane point is behind b."""
     from ...io.images import sample_bilinear
 
     dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
@@ -184,7 +185,11 @@ def _warped_patches(a: View, b: View, xy_a: np.ndarray, normals: np.ndarray, off
     depth = (offsets - normals @ centre)[:, None] / np.where(np.abs(denom) < 1e-9, 1e-9, denom)
     X = centre + rays_w * depth[..., None]
     cam_b = X.reshape(-1, 3) @ b.R.T + b.t
-    uv_b = np.asarray(b.camera.img_from_cam(np.where(cam_b[:, 2:] > 1e-9, cam_b, 1e-9)), float).reshape(n, p, 2) * b.scale - 0.5
+    ahead = cam_b[:, 2] > 1e-9
+    uv_b = np.full((n * p, 2), -1e9)
+    if ahead.any():
+        uv_b[ahead] = np.asarray(b.camera.img_from_cam(cam_b[ahead]), float).reshape(-1, 2) * b.scale - 0.5
+    uv_b = uv_b.reshape(n, p, 2)
     pa = sample_bilinear(a.image.astype(np.float32), cv_a[..., 0].ravel(), cv_a[..., 1].ravel()).reshape(n, p)
     return pa, uv_b
 
@@ -230,6 +235,8 @@ def compare_one_way(a: View, b: View, xyz: np.ndarray, opts: LookAlikeOptions) -
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             pb = sample_bilinear(image_b, (uv_b[..., 0] + dx).ravel(), (uv_b[..., 1] + dy).ravel()).reshape(pa.shape)
+            # A flat patch in b (blur, glare) says nothing either way: counted as agreeing,
+            # so that only texture that differs raises the share.
             flat = pb.std(1) <= opts.min_texture
             best = np.maximum(best, np.where(flat, 1.0, _ncc(pa, pb)))
     return len(pa), int((best < opts.min_correlation).sum())
