@@ -29,6 +29,8 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 
+from ...io.images import working_scale
+
 
 class Projection(Protocol):
     def img_from_cam(self, xyz: np.ndarray) -> np.ndarray:
@@ -268,7 +270,7 @@ def read_grey(path, working_size: int) -> tuple[np.ndarray, float]:
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise FileNotFoundError(f"cannot read image {path}")
-    scale = min(1.0, working_size / max(image.shape))
+    scale = working_scale(image.shape[1], image.shape[0], 1.0, working_size)
     if scale < 1.0:
         image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     return image, scale
