@@ -60,9 +60,21 @@ def test_changed_sfm_parameter_reruns_only_sfm(small_run, tmp_path):
     photos, wd, first = small_run
     wd2 = tmp_path / "w"
     shutil.copytree(wd, wd2)
-    recs, _ = run_pipeline(photos, wd2, _cfg("sfm.max_features=4000"), until="sfm", show_progress=False)
+    recs, _ = run_pipeline(photos, wd2, _cfg("sfm.photo_max_size=200"), until="sfm", show_progress=False)
     assert [r.computed for r in recs] == [False, True]
     assert recs[0].key == first[0].key and recs[1].key != first[1].key
+    # the undistorted photos are stored at 200 px with their cameras scaled: 320x240 -> 200x150
+    full = {c.name: c for c in model_cameras(_sfm_dir(wd, first) / "sparse" / "0")}
+    small = model_cameras(_sfm_dir(wd2, recs) / "sparse" / "0")
+    assert len(small) == len(full) == 12
+    import cv2
+
+    for c in small:
+        f = full[c.name]
+        assert max(c.width, c.height) == 200 and abs(c.width / c.height - f.width / f.height) < 0.02
+        assert cv2.imread(str(_sfm_dir(wd2, recs) / "images" / c.name)).shape[:2] == (c.height, c.width)
+        assert np.allclose(c.K[0, 0] / f.K[0, 0], c.width / f.width, rtol=0.01)
+        assert np.allclose(c.K[:2, 2] / f.K[:2, 2], c.width / f.width, rtol=0.01)
 
 
 def test_status_detects_a_changed_artifact_and_run_recomputes(small_run, tmp_path):

@@ -14,7 +14,7 @@ reconstructed.
 Output::
 
     sparse/0/          undistorted PINHOLE model (COLMAP binary; opens in COLMAP's GUI)
-    images/            undistorted images, named as in the model
+    images/            undistorted images, named as in the model, at most photo_max_size pixels
     raw_sparse/0/      the model before undistortion
     scene.json         normalized scene frame: centre, up, radius, normalized_from_world (4x4)
     transforms.json    nerfstudio-style cameras (OpenGL camera axes)
@@ -66,9 +66,12 @@ class SfmParams(Params):
     max_features: int = param(8192, "SIFT features per photo", ge=100)
     max_image_size: int = param(1600, "features are extracted from the photo downscaled to at most this many pixels on its longest side (keypoints in full-size pixels)", ge=256)
     accurate_features: bool = param(True, "affine-adapted, domain-size-pooled SIFT (DSP-SIFT): slower extraction, better poses")
+    photo_max_size: int = param(1600, "the undistorted photos (and their PINHOLE cameras) are stored at most this many pixels on their longest side, the largest size a later stage reads by default; 0: the size of the input photos", ge=0)
     seed: int = param(0, "random seed of RANSAC and mapping")
 
     def check(self) -> None:
+        if 0 < self.photo_max_size < 64:
+            raise ParamError("photo_max_size", str(self.photo_max_size), "must be 0 (the input size) or at least 64 pixels")
         try:
             parse_intrinsics(self.intrinsics)
         except InputError as e:
@@ -522,7 +525,8 @@ def _check_look_alike(ctx: StageContext, rec, images: Path) -> LookAlikeCheck:
 
 def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work: Path):
     """Write raw_sparse/0, then the undistorted PINHOLE model to sparse/0 and its images to
-    images/. Returns the undistorted reconstruction."""
+    images/, at most `photo_max_size` pixels on their longest side. Returns the undistorted
+    reconstruction."""
     import pycolmap
 
     raw = ctx.out / "raw_sparse" / "0"
@@ -530,7 +534,11 @@ def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work
     rec.write_binary(str(raw))
     task = ctx.progress.task("undistorting", None)
     und = work / "undistorted"
-    pycolmap.undistort_images(str(und), str(raw), str(images), image_names=registered)
+    # COLMAP warps at the input size and downscales the result (no aliasing), and rescales
+    # the cameras and keypoints of the model it writes with the photos.
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = ctx.params.photo_max_size or -1
+    pycolmap.undistort_images(str(und), str(raw), str(images), image_names=registered, undistort_options=options)
     task.done()
     shutil.move(str(und / "images"), str(ctx.out / "images"))
     sparse = ctx.out / "sparse" / "0"
@@ -591,7 +599,7 @@ def space_needed(inputs, params: SfmParams, source) -> int:
 
 STAGE = Stage(
     name="sfm",
-    version="8",
+    version="9",
     params=SfmParams,
     needs=("ingest",),
     run=run,
