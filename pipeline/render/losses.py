@@ -42,15 +42,29 @@ def ssim_autograd(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return s.mean()
 
 
+def _blur_hwc(x: torch.Tensor) -> torch.Tensor:
+    """Gaussian blur of (H, W, C) with zero padding, as `_blur`. On the CPU through OpenCV's
+    separable filter, several times faster than torch's grouped convolutions on images of a
+    megapixel or more (the SSIM of a 1600 px training view was a quarter of each step)."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or x.requires_grad:
+        return _blur(x.permute(2, 0, 1)[None])[0].permute(1, 2, 0)
+    import cv2
+
+    k = _kernel_1d(x.dtype).numpy()
+    a = x.detach().contiguous().numpy()
+    out = cv2.sepFilter2D(a, -1, k, k, borderType=cv2.BORDER_CONSTANT)
+    return torch.from_numpy(out.reshape(a.shape))
+
+
 class _SSIM(torch.autograd.Function):
     """SSIM with a hand-written backward: one blur of 15 maps forward, one of 9 backward
-    (autograd would blur the 15 maps' gradients and keep every intermediate)."""
+    (autograd would blur the 15 maps' gradients and keep every intermediate). Maps are kept
+    (H, W, C), the layout of the rendered images."""
 
     @staticmethod
     def forward(ctx, img, ref):
-        x = img.permute(2, 0, 1)[None]
-        y = ref.permute(2, 0, 1)[None]
-        mx, my, exx, eyy, exy = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1)).split(3, dim=1)
+        x, y = img, ref
+        mx, my, exx, eyy, exy = _blur_hwc(torch.cat([x, y, x * x, y * y, x * y], dim=2)).split(3, dim=2)
         A = 2 * mx * my + C1
         B = 2 * (exy - mx * my) + C2
         C = mx * mx + my * my + C1
@@ -68,9 +82,8 @@ class _SSIM(torch.autograd.Function):
         d_mx = (2 * my * (B - A)) / CD - 2 * mx * S / C + 2 * mx * S / D
         d_exx = -S / D
         d_exy = 2 * A / CD
-        bm, be, bxy = _blur(torch.cat([d_mx, d_exx, d_exy], dim=1) * g).split(3, dim=1)
-        dx = bm + 2 * x * be + y * bxy
-        return dx[0].permute(1, 2, 0), None
+        bm, be, bxy = _blur_hwc(torch.cat([d_mx, d_exx, d_exy], dim=2) * g).split(3, dim=2)
+        return bm + 2 * x * be + y * bxy, None
 
 
 def ssim(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
