@@ -15,6 +15,7 @@ Output::
 
     sparse/0/          undistorted PINHOLE model (COLMAP binary; opens in COLMAP's GUI)
     images/            undistorted images, named as in the model, at most photo_max_size pixels
+    masks/             their masks (<name>.png, uint8, 255 opaque) where the photos had alpha
     raw_sparse/0/      the model before undistortion
     scene.json         normalized scene frame: centre, up, radius, normalized_from_world (4x4)
     transforms.json    nerfstudio-style cameras (OpenGL camera axes)
@@ -260,6 +261,8 @@ def _reader_options(p: SfmParams, manifest: Manifest):
     reader = pycolmap.ImageReaderOptions()
     model = p.camera_model if p.camera_model != "auto" else ("PINHOLE" if intr else "SIMPLE_RADIAL")
     reader.camera_model = model
+    if manifest.masks_dir is not None:
+        reader.mask_path = str(manifest.masks_dir)  # no features where a photo is transparent
     if intr:
         if len(manifest.sizes) > 1:
             raise InputError("--intrinsics fixes one camera, but the photos come in several sizes")
@@ -523,29 +526,38 @@ def _check_look_alike(ctx: StageContext, rec, images: Path) -> LookAlikeCheck:
     return check
 
 
-def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work: Path):
+def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work: Path, masks: Path | None):
     """Write raw_sparse/0, then the undistorted PINHOLE model to sparse/0 and its images to
-    images/, at most `photo_max_size` pixels on their longest side. Returns the undistorted
-    reconstruction."""
+    images/ (their masks to masks/, where the photos have them), at most `photo_max_size`
+    pixels on their longest side. Returns the undistorted reconstruction."""
     import pycolmap
+
+    from .undistort import undistort_photos
 
     raw = ctx.out / "raw_sparse" / "0"
     raw.mkdir(parents=True)
     rec.write_binary(str(raw))
-    task = ctx.progress.task("undistorting", None)
     und = work / "undistorted"
-    # COLMAP warps at the input size and downscales the result (no aliasing), and rescales
-    # the cameras and keypoints of the model it writes with the photos.
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = ctx.params.photo_max_size or -1
-    pycolmap.undistort_images(str(und), str(raw), str(images), image_names=registered, undistort_options=options)
-    task.done()
-    shutil.move(str(und / "images"), str(ctx.out / "images"))
+    # COLMAP writes the undistorted model (cameras rescaled to photo_max_size, keypoints
+    # with them) for every registered image, whichever photos it is asked to warp: it
+    # warps one, and undistort.py all of them at the working size (it says why).
+    pycolmap.undistort_images(str(und), str(raw), str(images), image_names=registered[:1], undistort_options=options)
     sparse = ctx.out / "sparse" / "0"
     sparse.mkdir(parents=True)
     for f in (und / "sparse").iterdir():
         shutil.move(str(f), str(sparse / f.name))
-    return read_model(sparse)
+    und_rec = read_model(sparse)
+    if und_rec.num_reg_images() != len(registered):
+        raise RuntimeError(f"the undistorted model holds {und_rec.num_reg_images()} images, the model {len(registered)}")
+    task = ctx.progress.task("undistorting the photos", len(registered))
+    undistort_photos(
+        rec, und_rec, images, ctx.out / "images", work / "warp_maps", masks, ctx.out / "masks" if masks is not None else None,
+        progress=lambda: task.advance(1),
+    )
+    task.done()
+    return und_rec
 
 
 def run(ctx: StageContext) -> dict:
@@ -562,7 +574,7 @@ def run(ctx: StageContext) -> dict:
     names = [e.name for e in manifest.photos]
     registered, unregistered = _check_registered(ctx, names, rec)
     look_alike = _check_look_alike(ctx, rec, manifest.images_dir)
-    und_rec = _undistort(ctx, rec, manifest.images_dir, registered, work)
+    und_rec = _undistort(ctx, rec, manifest.images_dir, registered, work, manifest.masks_dir)
     shutil.rmtree(work)
 
     cams = cameras_from_reconstruction(und_rec)
@@ -718,6 +730,26 @@ class SfmScene:
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
                 c = c.scaled(w, h)
             yield c, img
+
+    @property
+    def has_masks(self) -> bool:
+        """Whether the photos carry masks (they had alpha channels; masks/<name>.png)."""
+        return self.artifact.file("masks").is_dir()
+
+    def mask(self, name: str, width: int | None = None, height: int | None = None) -> np.ndarray | None:
+        """(H, W) float32 opacity in [0, 1] of an undistorted photo (1: the subject), at
+        width x height when given (area-averaged); None when the capture has no masks."""
+        import cv2
+
+        if not self.has_masks:
+            return None
+        m = cv2.imread(str(self.artifact.file(f"masks/{name}.png")), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise FileNotFoundError(f"the mask of {name} is missing from {self.artifact.path}")
+        m = m.astype(np.float32) / 255.0
+        if width is not None and (m.shape[1], m.shape[0]) != (width, height):
+            m = cv2.resize(m, (width, height), interpolation=cv2.INTER_AREA)
+        return m
 
     def views(self, names, max_size: int = 0, scale: float = 1.0) -> list[tuple[Camera, np.ndarray]]:
         """list(iter_views(...)): every photo is downscaled as it is read, so only the
