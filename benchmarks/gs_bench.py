@@ -78,7 +78,7 @@ def speed(counts: list[int], kernels: list[str], iterations: int = 30, warmup: i
         arts = _capture(Path(tmp), 24, 480, 360)
         sfm = read_sfm(arts["sfm"])
         xyz, rgb, _ = sfm.points
-        cams, images = training_images(arts["sfm"], arts["split"], 1.0)
+        cams, images, _ = training_images(arts["sfm"], arts["split"], 1.0)
         radius = sfm.radius
         for kernel in kernels:
             os.environ["IBR_RASTER_KERNELS"] = kernel  # read by every TileBins

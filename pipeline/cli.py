@@ -253,7 +253,8 @@ def clean(workdir, stage):
               help="room: objects before three walls; object: a printed box on white, all round at two heights")
 @click.option("--path", "camera_path", type=click.Choice(["arc", "random", "forward"]), default="arc", show_default=True,
               help="room cameras: an arc in capture order, random unordered viewpoints, or a forward-facing grid")
-def sample(out, views, novel, size, seed, scene, camera_path):
+@click.option("--alpha", is_flag=True, help="object scene: the photos as RGBA cut-outs of the box (masks)")
+def sample(out, views, novel, size, seed, scene, camera_path, alpha):
     """Write a synthetic capture (photos, true cameras, depth, novel views) to OUT."""
     from sample_data_gen import generate, generate_object
     from sample_data_gen.scene import parse_size
@@ -262,9 +263,11 @@ def sample(out, views, novel, size, seed, scene, camera_path):
         w, h = parse_size(size)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--size")
+    if alpha and scene != "object":
+        raise click.BadParameter("cut-outs are made of the object scene only (--scene object)", param_hint="--alpha")
     t0 = time.perf_counter()
     if scene == "object":
-        generate_object(out, views=views, novel=novel, width=w, height=h, seed=seed)
+        generate_object(out, views=views, novel=novel, width=w, height=h, seed=seed, alpha=alpha)
     else:
         generate(out, views=views, novel=novel, width=w, height=h, seed=seed, path=camera_path)
     console.print(f"sample capture: {views} views + {novel} novel views at {w}x{h} in {out} ({time.perf_counter() - t0:.1f} s)")

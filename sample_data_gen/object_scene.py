@@ -83,6 +83,25 @@ class ObjectRenderer:
         self._o3d = o3d
 
     def render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 RGB on the white background, (H, W) float32 ray depth."""
+        color, on_box, depth = self._samples(cam)
+        rgb = np.clip(np.round(color.mean(axis=0) * 255), 0, 255).astype(np.uint8)
+        return rgb, depth
+
+    def render_rgba(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 4) uint8 RGBA of the box alone (alpha: the share of the pixel it covers,
+        colour: its mean where it covers some), (H, W) float32 ray depth. Over the scene's
+        white (WHITE) it is `render`'s photo."""
+        color, on_box, depth = self._samples(cam)
+        cover = on_box.sum(axis=0)
+        straight = np.where(cover[..., None] > 0, (color * on_box[..., None]).sum(axis=0) / np.maximum(cover, 1)[..., None], WHITE)
+        alpha = cover / on_box.shape[0]
+        rgba = np.concatenate([straight, alpha[..., None]], axis=2)
+        return np.clip(np.round(rgba * 255), 0, 255).astype(np.uint8), depth
+
+    def _samples(self, cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Four anti-aliasing samples a pixel: (4, H, W, 3) colour (white off the box), (4,
+        H, W) whether each hits the box; and the (H, W) ray depth through pixel centres."""
         H, W = cam.height, cam.width
         offsets = ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75), (0.5, 0.5))
         j, i = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
@@ -107,9 +126,8 @@ class ObjectRenderer:
                     albedo[sel] = sample_bilinear(tex, u[sel] * (s - 1), v[sel] * (s - 1), cv2.BORDER_REFLECT_101)
             lambert = np.clip(n @ LIGHT_DIR, 0.0, 1.0)
             color[on_box] = albedo * (0.45 + 0.55 * lambert)[:, None]
-        rgb = np.clip(np.round(color.reshape(4, H, W, 3).mean(axis=0) * 255), 0, 255).astype(np.uint8)
         depth = np.where(geom[n_aa:] == self.box_id, t[n_aa:], np.inf).reshape(H, W).astype(np.float32)
-        return rgb, depth
+        return color.reshape(4, H, W, 3), on_box.reshape(4, H, W), depth
 
 
 def _ring(count: int, elevation_deg: float, distance: float, phase_deg: float, rng) -> list[tuple[float, float, float]]:
@@ -128,10 +146,10 @@ def _camera(az: float, el: float, dist: float, K, width: int, height: int, name:
     return Camera(K, R, -R @ eye, width, height, name)
 
 
-def generate_object(out, views: int = 36, novel: int = 6, width: int = 480, height: int = 360, seed: int = 0) -> Path:
+def generate_object(out, views: int = 36, novel: int = 6, width: int = 480, height: int = 360, seed: int = 0, alpha: bool = False) -> Path:
     """Write the object capture to `out`: `views` photos on two rings (elevation about 25
     and 50 deg, 5/9 and 4/9 of them), shuffled names, and `novel` test views between the
-    rings. Deterministic for a seed."""
+    rings. alpha: the photos and novel views as RGBA cut-outs of the box. Deterministic for a seed."""
     if views < 6:
         raise ValueError("views must be >= 6")
     out = Path(out)
@@ -154,8 +172,12 @@ def generate_object(out, views: int = 36, novel: int = 6, width: int = 480, heig
             depth_dir.mkdir(parents=True, exist_ok=True)
         doc = {}
         for cam in cams:
-            rgb, depth = renderer.render(cam)
-            cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            if alpha:
+                rgba, depth = renderer.render_rgba(cam)
+                cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+            else:
+                rgb, depth = renderer.render(cam)
+                cv2.imwrite(str(folder / "images" / cam.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             if depth_dir is not None:
                 np.save(depth_dir / (Path(cam.name).stem + ".npy"), depth)
             d = cam.to_json()

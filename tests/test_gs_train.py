@@ -193,3 +193,65 @@ def test_training_images_are_capped_at_max_size():
     assert working_scale(479, 359, 1.0, 1600) == 1.0
     assert working_scale(4000, 3000, 0.25, 1600) == 0.25
     assert working_scale(4000, 3000, 1.0, 0) == 1.0
+
+
+def _cutouts(cams, s):
+    """The true scene's views as cut-outs stored over white: (photos, masks)."""
+    photos_, masks = [], []
+    for c in cams:
+        img, alpha, _ = rasterization(
+            s["means"], s["quats"], s["scales"], s["opac"], s["rgb"], torch.tensor(c.world_to_camera, dtype=torch.float32),
+            torch.tensor(c.K, dtype=torch.float32), W, H, background=torch.ones(3), backend="cpu",
+        )
+        photos_.append(img.numpy())
+        masks.append(alpha.numpy().reshape(H, W))
+    return photos_, masks
+
+
+def test_masked_photos_are_trained_over_each_steps_background():
+    s = true_scene()
+    cams = cameras(2)
+    imgs, masks = _cutouts(cams, s)
+    g = init_from_points(s["means"].numpy(), np.full((80, 3), 128, np.uint8), 0)
+    t = Trainer(TrainConfig(sh_degree=0), g, cams, imgs, 2.75, None, masks=masks, photo_background=np.ones(3))
+    t.background = torch.tensor([0.1, 0.6, 0.3])
+    target = t.target(0, 0).numpy()
+    bg = np.array([0.1, 0.6, 0.3])
+    clear = masks[0] < 1e-3
+    assert clear.sum() > 100 and (masks[0] > 0.5).sum() > 100
+    assert np.allclose(target[clear], bg, atol=1e-3)  # the step's background where nothing is
+    # elsewhere the subject's colour over it: photo = C a + 1 (1 - a) -> C a + bg (1 - a)
+    m = masks[0][..., None]
+    assert np.allclose(target, imgs[0] - (1 - m) + bg * (1 - m), atol=1e-5)
+    assert not np.allclose(target, imgs[0], atol=0.05)
+
+
+def test_training_on_cutouts_learns_the_subjects_outline():
+    """Trained on random backgrounds behind the cut-outs, the Gaussians' alpha follows the
+    masks, and the scene renders right over a background it never saw: even its white
+    parts, which a fit over the white the photos were stored on could leave transparent."""
+    s = true_scene()
+    s["rgb"][::2] = 1.0
+    cams = cameras(8)
+    imgs, masks = _cutouts(cams, s)
+    rng = np.random.default_rng(0)
+    pts = s["means"].numpy() + rng.normal(0, 0.05, s["means"].shape)
+    cfg = TrainConfig(iterations=600, sh_degree=0, densify_from=50, densify_every=50, densify_until=450, opacity_reset_every=0, lr_sh0=1e-2)
+    t = Trainer(cfg, init_from_points(pts, np.full((len(pts), 3), 128, np.uint8), 0), cams, imgs, 2.75, None, masks=masks, photo_background=np.ones(3))
+    while t.step < cfg.iterations:
+        t.train_step()
+    black = torch.zeros(3)
+    errs, alpha_err = [], []
+    with torch.no_grad():
+        for i, c in enumerate(cams):
+            t.background = black
+            img, alpha, _ = t.render(i)
+            truth, _, _ = rasterization(
+                s["means"], s["quats"], s["scales"], s["opac"], s["rgb"], torch.tensor(c.world_to_camera, dtype=torch.float32),
+                torch.tensor(c.K, dtype=torch.float32), W, H, background=black, backend="cpu",
+            )
+            errs.append(float(((img - truth) ** 2).mean()))
+            alpha_err.append(float((alpha.reshape(H, W) - torch.from_numpy(masks[i])).abs().mean()))
+    # trained over white without the masks instead: 16.0 dB, alpha off by 0.079 on average
+    assert -10 * math.log10(np.mean(errs)) > 22
+    assert np.mean(alpha_err) < 0.05

@@ -25,13 +25,14 @@ from ...core.errors import InputError
 from ...core.params import param
 from ...core.stage import Stage, StageContext
 from ...render import BACKGROUND_HELP, BackgroundChoice, background_rgb
-from ...stages.ingest import read_manifest
+from ...stages.ingest import ALPHA_BACKGROUND, read_manifest
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
 from .config import TrainConfig
 
 CHECKPOINT_SECONDS = float(os.environ.get("IBR_CHECKPOINT_SECONDS", "30"))
 CHECKPOINT = "checkpoint.npz"
+PHOTO_BACKGROUND = np.full(3, ALPHA_BACKGROUND / 255.0, np.float32)  # what cut-outs are stored over
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class GaussiansParams(TrainConfig):
     images' size."""
 
     resolution: float = param(1.0, "training image size as a fraction of the undistorted photos", gt=0, le=1)
-    background: BackgroundChoice = param("auto", BACKGROUND_HELP + "; random: a new colour each training step")
+    background: BackgroundChoice = param("auto", BACKGROUND_HELP + "; random: a new colour each training step (what auto does for cut-outs: photos with an alpha channel)")
     max_size: int = param(1600, "and at most this many pixels on the longest side, as the Inria code (0 = no limit)", ge=0)
 
 
@@ -50,10 +51,14 @@ def train_config(p: GaussiansParams) -> TrainConfig:
 
 
 def training_images(sfm_artifact, split_artifact, resolution: float, max_size: int = 0):
-    """The training views' cameras and (H, W, 3) float32 photos, each downscaled as it is
-    read by `resolution` and to at most `max_size` pixels (pipeline.io.images.working_scale)."""
-    views = read_sfm(sfm_artifact).views(read_split(split_artifact).train, max_size=max_size, scale=resolution)
-    return [c for c, _ in views], [img for _, img in views]
+    """The training views' cameras, (H, W, 3) float32 photos, each downscaled as it is
+    read by `resolution` and to at most `max_size` pixels (pipeline.io.images.working_scale),
+    and their (H, W) float32 masks at that size (None: the capture has none)."""
+    sfm = read_sfm(sfm_artifact)
+    views = sfm.views(read_split(split_artifact).train, max_size=max_size, scale=resolution)
+    cams = [c for c, _ in views]
+    masks = [sfm.mask(c.name, c.width, c.height) for c in cams] if sfm.has_masks else None
+    return cams, [img for _, img in views], masks
 
 
 def save_checkpoint(path: Path, state: dict[str, np.ndarray]) -> None:
@@ -119,7 +124,7 @@ def run(ctx: StageContext) -> dict:
     xyz, rgb, _ = sfm.points
     if len(xyz) < 4:
         raise InputError(f"gaussians: the SfM model has {len(xyz)} points; at least 4 are needed to initialise Gaussians")
-    cams, images = training_images(ctx.inputs["sfm"], ctx.inputs["split"], p.resolution, p.max_size)
+    cams, images, masks = training_images(ctx.inputs["sfm"], ctx.inputs["split"], p.resolution, p.max_size)
     if not cams:
         raise InputError("gaussians: no training views (every view is held out)")
     extent = 1.1 * sfm.radius  # Inria: 1.1 x the cameras' distance from their centre
@@ -130,9 +135,15 @@ def run(ctx: StageContext) -> dict:
 
     detected = read_manifest(ctx.inputs["ingest"]).background
     rendered_background = background_rgb(p.background, detected)
-    training_background = None if p.background == "random" else rendered_background
+    # Photos with masks (cut-outs) train on a new background colour each step unless one
+    # is named: the Gaussians then cannot leave any of the background to the splats.
+    random_background = p.background == "random" or (p.background == "auto" and masks is not None)
+    training_background = None if random_background else rendered_background
     trainer, resumed_from, history = _resume(
-        ctx, lambda: Trainer(train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, training_background)
+        ctx, lambda: Trainer(
+            train_config(p), init_from_points(xyz, rgb, p.sh_degree), cams, images, extent, training_background,
+            masks=masks, photo_background=PHOTO_BACKGROUND,
+        )
     )
     t0 = time.perf_counter()
     losses, history = _train(ctx, trainer, backend, history)
@@ -156,6 +167,7 @@ def run(ctx: StageContext) -> dict:
         "training_size": [cams[0].width, cams[0].height],
         "background": [float(v) for v in rendered_background],
         "training_background": "random" if training_background is None else [float(v) for v in training_background],
+        "masks": masks is not None,
     }
     (ctx.out / "gaussians.json").write_text(json.dumps(report, indent=1))
     ctx.info(f"{trainer.count:,} Gaussians after {p.iterations} iterations, {seconds:.0f} s ({report['seconds_per_iteration']:.3f} s/iteration)")

@@ -59,9 +59,15 @@ class Trainer:
     the position learning rate and the split/prune sizes). background: (3,) RGB, or None
     for a random colour each step (drawn from the trainer's generator, so a resumed run
     draws the same ones): the Gaussians then cannot leave the background to it.
+    masks: None, or per image (H, W) float32 opacity in [0, 1] of photos stored composited
+    over `photo_background` (3,) RGB; each step's target is then the photo over the
+    step's background instead.
     """
 
-    def __init__(self, config: TrainConfig, gaussians: dict[str, torch.Tensor], cameras, images, extent: float, background):
+    def __init__(
+        self, config: TrainConfig, gaussians: dict[str, torch.Tensor], cameras, images, extent: float, background,
+        masks=None, photo_background=(1.0, 1.0, 1.0),
+    ):
         import cv2
 
         self.cfg = config
@@ -76,9 +82,11 @@ class Trainer:
         self.params = {k: gaussians[k].clone().float().to(dev).requires_grad_(True) for k in FIELDS}
         self.opt = Adam(self.params, self._lrs(0))
         self.cameras = cameras
+        self.photo_background = torch.as_tensor(np.asarray(photo_background, np.float32)).to(dev)
         self.pyramids = []  # per view, per level: (image tensor, K tensor, width, height)
-        for cam, img in zip(cameras, images):
-            levels = []
+        self.clear = []  # per view, per level: (H, W, 1) transparency 1 - mask, or None
+        for i, (cam, img) in enumerate(zip(cameras, images)):
+            levels, clear = [], []
             for level in range(config.coarse_levels + 1):
                 if level == 0:
                     w, h, im = cam.width, cam.height, img
@@ -87,7 +95,11 @@ class Trainer:
                     im = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
                 K = cam.scaled(w, h).K  # pixel centres at +0.5 scale exactly
                 levels.append((torch.from_numpy(np.ascontiguousarray(im, np.float32)).to(dev), torch.from_numpy(K.astype(np.float32)).to(dev), w, h))
+                if masks is not None:
+                    m = masks[i] if level == 0 else cv2.resize(masks[i], (w, h), interpolation=cv2.INTER_AREA)
+                    clear.append(torch.from_numpy(np.ascontiguousarray(1.0 - m, np.float32)[..., None]).to(dev))
             self.pyramids.append(levels)
+            self.clear.append(clear or None)
         self.viewmats = [torch.from_numpy(cam.world_to_camera.astype(np.float32)).to(dev) for cam in cameras]
         self.generator = torch.Generator().manual_seed(config.seed)
         self.order: list[int] = []
@@ -143,6 +155,14 @@ class Trainer:
             background=self.background, near=self.near, backend=self.cfg.backend,
         )
 
+    def target(self, index: int, level: int) -> torch.Tensor:
+        """(H, W, 3) the training photo at a pyramid level; a photo with a mask is put over
+        the current background instead of the one it was stored over."""
+        image = self.pyramids[index][level][0]
+        if self.clear[index] is None:
+            return image
+        return image + self.clear[index][level] * (self.background - self.photo_background)
+
     def train_step(self) -> float:
         """One iteration; returns the loss."""
         c = self.cfg
@@ -150,7 +170,8 @@ class Trainer:
         if self.random_background:
             self.background = torch.rand(3, generator=self.generator).to(self.device)
         level = self.level(self.step)
-        target, _, w, h = self.pyramids[index][level]
+        target = self.target(index, level)
+        _, _, w, h = self.pyramids[index][level]
         t0 = time.perf_counter()
         image, _, info = self.render(index, level)
         info["means2d"].retain_grad()

@@ -6,6 +6,11 @@ palette or alpha images, EXIF-rotated photos, TIFF, HEIC, downscaled photos) is 
 to 8-bit RGB and written again: as PNG when the source was lossless (PNG, TIFF), as a
 high-quality JPEG when it was lossy (JPEG, HEIC), so the stored photos stay about the size
 of the input files.
+
+A photo with an alpha channel (a cut-out: an object with its background removed) is stored
+composited over white, as a viewer shows it, and its alpha is kept beside it as a mask
+(`decode_alpha`): the Gaussians train on random backgrounds behind it, and SfM ignores
+features outside it.
 """
 
 from __future__ import annotations
@@ -26,12 +31,14 @@ KEEPABLE = {".jpg": ".jpg", ".jpeg": ".jpeg", ".png": ".png"}
 MAX_PIXELS = 250_000_000  # a photo larger than this is refused (a decompression bomb, not a photo)
 LOSSLESS = {".png", ".tif", ".tiff"}
 ORIENTATION_TAG = 0x0112
+ALPHA_BACKGROUND = 255  # photos with alpha are stored composited over white
 
 
 @dataclass(frozen=True)
 class StoredPhoto:
     """A photo as stored: its file name, size (after downscaling) and original size in
-    pixels (after EXIF rotation), and whether the file holds the original bytes."""
+    pixels (after EXIF rotation), whether the file holds the original bytes, and its
+    alpha at the stored size ((H, W) uint8; None: opaque)."""
 
     name: str
     width: int
@@ -39,21 +46,25 @@ class StoredPhoto:
     source_width: int
     source_height: int
     original_bytes: bool
+    alpha: np.ndarray | None = None
 
 
 def decode_rgb8(path: Path, apply_exif: bool = True) -> np.ndarray:
     """Decode any supported photo to an (H, W, 3) uint8 RGB array.
 
     EXIF orientation is applied; 16-bit data is scaled (x / 257), grayscale is
-    replicated, alpha is dropped, palettes are expanded. Raises ValueError/OSError
-    on unreadable files.
+    replicated, alpha is composited over white (ALPHA_BACKGROUND), palettes are
+    expanded. Raises ValueError/OSError on unreadable files.
     """
     if path.suffix.lower() in (".png", ".tif", ".tiff"):
         # Pillow truncates 16-bit RGB; OpenCV keeps it. (PNG/TIFF orientation tags are rare.)
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
         if raw is not None and raw.dtype == np.uint16 and raw.ndim == 3:
-            rgb = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2RGB)
-            return np.round(rgb.astype(np.float32) / 257.0).astype(np.uint8)
+            rgb = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2RGB).astype(np.float32) / 257.0
+            if raw.shape[2] == 4:
+                a = raw[..., 3:].astype(np.float32) / 65535.0
+                rgb = rgb * a + ALPHA_BACKGROUND * (1.0 - a)
+            return np.clip(np.round(rgb), 0, 255).astype(np.uint8)
     with Image.open(path) as im:
         im.load()
         if apply_exif:
@@ -69,9 +80,33 @@ def decode_rgb8(path: Path, apply_exif: bool = True) -> np.ndarray:
             return np.repeat(g[..., None], 3, axis=2)
         if im.mode == "P" and "transparency" in im.info:
             im = im.convert("RGBA")
+        if im.mode in ("RGBA", "LA", "PA", "RGBa", "La"):
+            im = im.convert("RGBA")
+            white = Image.new("RGBA", im.size, (ALPHA_BACKGROUND,) * 3 + (255,))
+            im = Image.alpha_composite(white, im)
         if im.mode != "RGB":
             im = im.convert("RGB")
         return np.asarray(im, dtype=np.uint8).copy()
+
+
+def decode_alpha(path: Path, apply_exif: bool = True) -> np.ndarray | None:
+    """(H, W) uint8 alpha of a photo (255: opaque), EXIF orientation applied as in
+    decode_rgb8; None when the photo has no alpha channel or is opaque everywhere."""
+    if path.suffix.lower() in (".png", ".tif", ".tiff"):
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+        if raw is not None and raw.dtype == np.uint16 and raw.ndim == 3:
+            if raw.shape[2] != 4:
+                return None
+            a = np.round(raw[..., 3].astype(np.float32) / 257.0).astype(np.uint8)
+            return None if a.min() == 255 else a
+    with Image.open(path) as im:
+        if not (im.mode in ("RGBA", "LA", "PA", "RGBa", "La") or (im.mode == "P" and "transparency" in im.info)):
+            return None
+        im.load()
+        if apply_exif:
+            im = ImageOps.exif_transpose(im)
+        a = np.asarray(im.convert("RGBA"), dtype=np.uint8)[..., 3].copy()
+    return None if a.min() == 255 else a
 
 
 def resize_longest(img: np.ndarray, max_size: int) -> np.ndarray:
@@ -88,6 +123,13 @@ def write_image(path: Path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     params = [cv2.IMWRITE_PNG_COMPRESSION, 1] if path.suffix == ".png" else [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
     if not cv2.imwrite(str(path), bgr, params):
+        raise OSError(f"could not write {path}")
+
+
+def write_mask(path: Path, alpha: np.ndarray) -> None:
+    """(H, W) uint8 mask to a PNG, making its folder."""
+    path.parent.mkdir(exist_ok=True)
+    if not cv2.imwrite(str(path), alpha, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"could not write {path}")
 
 
@@ -153,4 +195,7 @@ def store_photo(path: Path, target: Path, plan: StoragePlan, max_size: int, jpeg
     h0, w0 = rgb.shape[:2]
     rgb = resize_longest(rgb, max_size)
     write_image(target, rgb, jpeg_quality)
-    return StoredPhoto(target.name, int(rgb.shape[1]), int(rgb.shape[0]), int(w0), int(h0), False)
+    alpha = decode_alpha(path, apply_exif=apply_exif)
+    if alpha is not None:
+        alpha = resize_longest(alpha, max_size)
+    return StoredPhoto(target.name, int(rgb.shape[1]), int(rgb.shape[0]), int(w0), int(h0), False, alpha)

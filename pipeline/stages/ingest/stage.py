@@ -9,7 +9,9 @@ length from EXIF (pipeline.io.exif) is recorded for sfm.
 
 Output: `images/<name>`, `manifest.json` (one entry per photo: name, source file, sha256,
 sizes, focal_px or null), and when present `colmap_model/`, `ground_truth_cameras.json`,
-`novel/images/*.png` + `novel/ground_truth_cameras.json`.
+`novel/images/*.png` + `novel/ground_truth_cameras.json`. Photos with an alpha channel are
+stored composited over white and give `masks/<name>.png` (uint8, 255 opaque; then every
+photo has one).
 """
 
 from __future__ import annotations
@@ -26,11 +28,12 @@ from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...io.exif import read_exif_focal
 from .background import detect_background
-from .photos import decode_rgb8, plan_storage, store_photo, write_image
+from .photos import decode_rgb8, plan_storage, store_photo, write_image, write_mask
 from .sources import HEIC_SUFFIXES, IMAGE_SUFFIXES, MODEL_FILES, Source, find_source, photo_files
 from .video import sharpest_frames
 
 MIN_IMAGES = 3
+MASKS = "masks"  # masks/<photo name>.png, COLMAP's naming for feature masks
 
 
 @dataclass(frozen=True)
@@ -127,6 +130,8 @@ def _ingest_photos(ctx: StageContext, src: Source, candidates: list[Path], out_i
             ctx.warn(f"skipping unreadable image {path.name}: {e}")
             continue
         seen[digest] = path.name
+        if stored.alpha is not None:
+            write_mask(out_images.parent / MASKS / f"{stored.name}.png", stored.alpha)
         entries.append(
             {
                 "name": stored.name,
@@ -145,7 +150,24 @@ def _ingest_photos(ctx: StageContext, src: Source, candidates: list[Path], out_i
             f"EXIF focal length ignored for {len(ignored_focal)} photo(s), which start from the default focal length: "
             + "; ".join(ignored_focal[:5]) + (" ..." if len(ignored_focal) > 5 else "")
         )
+    masks = out_images.parent / MASKS
+    if masks.is_dir():
+        _complete_masks(entries, masks)
+        ctx.info(f"{sum(e['has_alpha'] for e in entries)} photo(s) with an alpha channel: stored over white, their alpha kept as masks")
     return entries, duplicates, unreadable
+
+
+def _complete_masks(entries: list[dict], masks: Path) -> None:
+    """Every photo gets a mask once one has (opaque ones: all 255), so that every stage can
+    rely on one per photo; entries record `mask` and whether the photo had alpha."""
+    import numpy as np
+
+    for e in entries:
+        f = masks / f"{e['name']}.png"
+        e["has_alpha"] = f.is_file()
+        if not e["has_alpha"]:
+            write_mask(f, np.full((e["height"], e["width"]), 255, np.uint8))
+        e["mask"] = f"{MASKS}/{f.name}"
 
 
 def _ingest_video(ctx: StageContext, video: Path, out_images: Path) -> tuple[list, dict]:
@@ -243,7 +265,7 @@ def space_needed(inputs, params: IngestParams, source: Path | None) -> int:
 
 STAGE = Stage(
     name="ingest",
-    version="2",
+    version="3",
     params=IngestParams,
     needs=(),
     run=run,
@@ -266,6 +288,7 @@ class Photo:
     source_width: int
     source_height: int
     focal_px: float | None = None
+    mask: str | None = None
 
 
 @dataclass(frozen=True)
@@ -287,6 +310,11 @@ class Manifest:
 
     def image_path(self, name: str) -> Path:
         return self.artifact.file(f"images/{name}")
+
+    @property
+    def masks_dir(self) -> Path | None:
+        """masks/ (`<photo name>.png` for every photo) when photos had alpha, else None."""
+        return self.artifact.file(MASKS) if any(ph.mask for ph in self.photos) else None
 
     @property
     def images_dir(self) -> Path:
@@ -319,7 +347,10 @@ def read_manifest(artifact: Artifact) -> Manifest:
     return Manifest(
         artifact=artifact,
         source_kind=doc["source_kind"],
-        photos=[Photo(e["name"], e["source"], e["width"], e["height"], e["source_width"], e["source_height"], e.get("focal_px")) for e in doc["images"]],
+        photos=[
+            Photo(e["name"], e["source"], e["width"], e["height"], e["source_width"], e["source_height"], e.get("focal_px"), e.get("mask"))
+            for e in doc["images"]
+        ],
         duplicates=doc["duplicates"],
         unreadable=doc["unreadable"],
         sizes=[tuple(s) for s in doc["sizes"]],
