@@ -9,7 +9,7 @@ of the input files.
 
 A photo with an alpha channel (a cut-out: an object with its background removed) is stored
 composited over white, as a viewer shows it, and its alpha is kept beside it as a mask
-(`decode_alpha`): the Gaussians train on random backgrounds behind it, and SfM ignores
+(`decode_photo`): the Gaussians train on random backgrounds behind it, and SfM ignores
 features outside it.
 """
 
@@ -32,6 +32,7 @@ MAX_PIXELS = 250_000_000  # a photo larger than this is refused (a decompression
 LOSSLESS = {".png", ".tif", ".tiff"}
 ORIENTATION_TAG = 0x0112
 ALPHA_BACKGROUND = 255  # photos with alpha are stored composited over white
+ALPHA_MODES = ("RGBA", "LA", "PA", "RGBa", "La")  # Pillow modes with an alpha channel
 
 
 @dataclass(frozen=True)
@@ -56,15 +57,28 @@ def decode_rgb8(path: Path, apply_exif: bool = True) -> np.ndarray:
     replicated, alpha is composited over white (ALPHA_BACKGROUND), palettes are
     expanded. Raises ValueError/OSError on unreadable files.
     """
+    return decode_photo(path, apply_exif)[0]
+
+
+def _opaque_none(alpha: np.ndarray) -> np.ndarray | None:
+    return None if alpha.min() == 255 else alpha
+
+
+def decode_photo(path: Path, apply_exif: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """One decoding of a photo: its (H, W, 3) uint8 RGB as decode_rgb8 gives it, and its
+    (H, W) uint8 alpha (255: opaque), or None when it has no alpha channel or is opaque
+    everywhere."""
     if path.suffix.lower() in (".png", ".tif", ".tiff"):
         # Pillow truncates 16-bit RGB; OpenCV keeps it. (PNG/TIFF orientation tags are rare.)
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
         if raw is not None and raw.dtype == np.uint16 and raw.ndim == 3:
             rgb = cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2RGB).astype(np.float32) / 257.0
+            alpha = None
             if raw.shape[2] == 4:
                 a = raw[..., 3:].astype(np.float32) / 65535.0
                 rgb = rgb * a + ALPHA_BACKGROUND * (1.0 - a)
-            return np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+                alpha = _opaque_none(np.round(raw[..., 3].astype(np.float32) / 257.0).astype(np.uint8))
+            return np.clip(np.round(rgb), 0, 255).astype(np.uint8), alpha
     with Image.open(path) as im:
         im.load()
         if apply_exif:
@@ -73,40 +87,20 @@ def decode_rgb8(path: Path, apply_exif: bool = True) -> np.ndarray:
             a = np.asarray(im, dtype=np.float64)
             peak = 65535.0 if im.mode.startswith("I;16") or a.max() > 255 else 255.0
             g = np.clip(np.round(a * 255.0 / peak), 0, 255).astype(np.uint8)
-            return np.repeat(g[..., None], 3, axis=2)
+            return np.repeat(g[..., None], 3, axis=2), None
         if im.mode == "F":
             a = np.asarray(im, dtype=np.float64)
             g = np.clip(np.round(a * (255.0 if a.max() <= 1.0 else 1.0)), 0, 255).astype(np.uint8)
-            return np.repeat(g[..., None], 3, axis=2)
-        if im.mode == "P" and "transparency" in im.info:
+            return np.repeat(g[..., None], 3, axis=2), None
+        alpha = None
+        if im.mode in ALPHA_MODES or (im.mode == "P" and "transparency" in im.info):
             im = im.convert("RGBA")
-        if im.mode in ("RGBA", "LA", "PA", "RGBa", "La"):
-            im = im.convert("RGBA")
+            alpha = _opaque_none(np.asarray(im, dtype=np.uint8)[..., 3].copy())
             white = Image.new("RGBA", im.size, (ALPHA_BACKGROUND,) * 3 + (255,))
             im = Image.alpha_composite(white, im)
         if im.mode != "RGB":
             im = im.convert("RGB")
-        return np.asarray(im, dtype=np.uint8).copy()
-
-
-def decode_alpha(path: Path, apply_exif: bool = True) -> np.ndarray | None:
-    """(H, W) uint8 alpha of a photo (255: opaque), EXIF orientation applied as in
-    decode_rgb8; None when the photo has no alpha channel or is opaque everywhere."""
-    if path.suffix.lower() in (".png", ".tif", ".tiff"):
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-        if raw is not None and raw.dtype == np.uint16 and raw.ndim == 3:
-            if raw.shape[2] != 4:
-                return None
-            a = np.round(raw[..., 3].astype(np.float32) / 257.0).astype(np.uint8)
-            return None if a.min() == 255 else a
-    with Image.open(path) as im:
-        if not (im.mode in ("RGBA", "LA", "PA", "RGBa", "La") or (im.mode == "P" and "transparency" in im.info)):
-            return None
-        im.load()
-        if apply_exif:
-            im = ImageOps.exif_transpose(im)
-        a = np.asarray(im.convert("RGBA"), dtype=np.uint8)[..., 3].copy()
-    return None if a.min() == 255 else a
+        return np.asarray(im, dtype=np.uint8).copy(), alpha
 
 
 def resize_longest(img: np.ndarray, max_size: int) -> np.ndarray:
@@ -191,11 +185,10 @@ def store_photo(path: Path, target: Path, plan: StoragePlan, max_size: int, jpeg
         shutil.copyfile(path, target)
         w, h = plan.size
         return StoredPhoto(target.name, w, h, w, h, True)
-    rgb = decode_rgb8(path, apply_exif=apply_exif)
+    rgb, alpha = decode_photo(path, apply_exif=apply_exif)
     h0, w0 = rgb.shape[:2]
     rgb = resize_longest(rgb, max_size)
     write_image(target, rgb, jpeg_quality)
-    alpha = decode_alpha(path, apply_exif=apply_exif)
     if alpha is not None:
         alpha = resize_longest(alpha, max_size)
     return StoredPhoto(target.name, int(rgb.shape[1]), int(rgb.shape[0]), int(w0), int(h0), False, alpha)
