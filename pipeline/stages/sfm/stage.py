@@ -154,21 +154,30 @@ def _choose_and_match(ctx: StageContext, db: Path, manifest: Manifest, work: Pat
     return "retrieval"
 
 
-def _map(ctx: StageContext, db: Path, images: Path, out: Path, fixed_camera: bool, num_photos: int):
-    """Map the matched database into `out`; the model with the most registered images."""
+def incremental_options(p: SfmParams, fixed_camera: bool):
+    """pycolmap's IncrementalPipelineOptions for these parameters."""
+    import pycolmap
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = p.seed
+    if fixed_camera:
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        opts.mapper.abs_pose_refine_focal_length = False
+        opts.mapper.abs_pose_refine_extra_params = False
+    return opts
+
+
+def _map(ctx: StageContext, db: Path, images: Path, out: Path, fixed_camera: bool, num_photos: int, options=None):
+    """Map the matched database into `out`; the model with the most registered images.
+    options: the incremental mapper's options where not incremental_options' (benchmarks)."""
     import pycolmap
 
     p: SfmParams = ctx.params
     out.mkdir()
     if p.mapper == "incremental":
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.random_seed = p.seed
-        if fixed_camera:
-            opts.ba_refine_focal_length = False
-            opts.ba_refine_principal_point = False
-            opts.ba_refine_extra_params = False
-            opts.mapper.abs_pose_refine_focal_length = False
-            opts.mapper.abs_pose_refine_extra_params = False
+        opts = options if options is not None else incremental_options(p, fixed_camera)
         reg = ctx.progress.task("registering images", num_photos)
         recs = pycolmap.incremental_mapping(db, images, out, options=opts, next_image_callback=lambda: reg.advance())
         reg.done()
