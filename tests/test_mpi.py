@@ -1,6 +1,7 @@
-"""Multiplane images: plane geometry, the renderer against warps of the planes, the torch
-compositor of the fit against the numba renderer, the plane-sweep initialisation, and the
-stage's warning on a capture that is not forward-facing."""
+"""Multiplane images: plane geometry, the renderer (both kernels) against warps of the
+planes and the C++ kernel against the numba one, the torch compositor of the fit against
+the renderer, the plane-sweep initialisation, and the stage's warning on a capture that is
+not forward-facing."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.mpi.fit import DEAD_LOGIT, FitOptions, MpiModel, composite, fit, plane_sweep_init, prune
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
-from pipeline.methods.mpi.render import MpiRenderer, occupancy_tables, render_mpi
+from pipeline.methods.mpi import render_cpp
+from pipeline.methods.mpi.render import MpiRenderer, occupancy_tables, render_kernel, render_mpi
 from pipeline.geometry.view_selection import spread_cameras
 from pipeline.methods.mpi.stage import direction_spread_deg
 
@@ -28,6 +30,15 @@ def _camera(eye, target=(0.0, 0.0, 10.0), name="c") -> Camera:
 
 
 REF = _camera((0.0, 0.0, 0.0), name="ref")
+KERNELS = ("cpp", "numba") if render_cpp.available() else ("numba",)
+
+
+@pytest.fixture(params=("cpp", "numba"))
+def kernels(request):
+    """Each renderer kernel; the C++ one skipped where it does not build here."""
+    if request.param == "cpp" and not render_cpp.available():
+        pytest.skip("the C++ MPI kernel does not build on this machine (no compiler or no AVX2)")
+    return request.param
 
 
 @settings(max_examples=25, deadline=None)
@@ -70,11 +81,11 @@ def _textured_plane(grid: PlaneGrid, i: int, seed: int = 0) -> np.ndarray:
     return planes
 
 
-def test_render_of_one_opaque_plane_is_its_homography_warp():
+def test_render_of_one_opaque_plane_is_its_homography_warp(kernels):
     grid = PlaneGrid.around(REF, 2.0, 20.0, 8, pad=16)
     mpi = Mpi(grid, _textured_plane(grid, 3))
     target = _camera((0.2, -0.1, 0.1), (0.0, 0.0, 10.0))
-    res = render_mpi(mpi, target, np.array([0.0, 0.0, 0.0]))
+    res = render_mpi(mpi, target, np.array([0.0, 0.0, 0.0]), kernels=kernels)
     Hm = grid.homographies(target)[3]
     to_cv, from_cv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]]), np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
     want = cv2.warpPerspective(mpi.planes[3], to_cv @ Hm @ from_cv, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
@@ -88,45 +99,93 @@ def test_render_of_one_opaque_plane_is_its_homography_warp():
     np.testing.assert_allclose(res.depth[inside], (num[3] / (c[0] * u + c[1] * v + c[2]))[inside], rtol=1e-4)
 
 
-def test_front_plane_hides_the_back_one_and_background_shows_through_empty_pixels():
+def test_front_plane_hides_the_back_one_and_background_shows_through_empty_pixels(kernels):
     grid = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
     planes = np.zeros((4, grid.camera.height, grid.camera.width, 4), np.uint8)
     planes[3] = (0, 0, 255, 255)  # far plane blue, everywhere
     planes[0, :, : grid.camera.width // 2] = (255, 0, 0, 255)  # near plane red, left half
-    res = render_mpi(Mpi(grid, planes), REF, np.array([0.0, 1.0, 0.0]))
+    res = render_mpi(Mpi(grid, planes), REF, np.array([0.0, 1.0, 0.0]), kernels=kernels)
     assert np.allclose(res.rgb[:, : W // 2 - 2], [1, 0, 0], atol=1e-3)
     assert np.allclose(res.rgb[:, W // 2 + 2 :], [0, 0, 1], atol=1e-3)
     assert res.depth[0, 0] == pytest.approx(2.0, rel=1e-4) and res.depth[0, -1] == pytest.approx(20.0, rel=1e-4)
-    empty = render_mpi(Mpi(grid, np.zeros_like(planes)), REF, np.array([0.0, 1.0, 0.0]))
+    empty = render_mpi(Mpi(grid, np.zeros_like(planes)), REF, np.array([0.0, 1.0, 0.0]), kernels=kernels)
     assert np.allclose(empty.rgb, [0, 1, 0]) and (empty.alpha == 0).all() and (empty.depth == 0).all()
 
 
-@settings(max_examples=10, deadline=None)
-@given(st.floats(-0.4, 0.4), st.floats(-0.4, 0.4), st.floats(-0.3, 0.3), st.integers(0, 1000))
-def test_skipping_empty_blocks_changes_no_pixel(dx, dy, dz, seed):
-    """The renderer with the planes' occupancy tables draws what it draws with every block
-    marked occupied (nothing skipped): sparse blobs of alpha, targets all round."""
-    grid = PlaneGrid.around(REF, 2.0, 20.0, 6, pad=12)
-    rng = np.random.default_rng(seed)
+def _sparse_planes(grid: PlaneGrid, n: int, rng) -> np.ndarray:
+    """(n, H, W, 4) uint8 premultiplied planes holding a few discs of alpha each."""
     PH, PW = grid.camera.height, grid.camera.width
-    planes = np.zeros((6, PH, PW, 4), np.uint8)
+    planes = np.zeros((n, PH, PW, 4), np.uint8)
     yy, xx = np.mgrid[0:PH, 0:PW]
-    for i in range(6):
+    for i in range(n):
         for _ in range(3):
             cx, cy, r = rng.uniform(0, PW), rng.uniform(0, PH), rng.uniform(2, 12)
             a = int(rng.integers(1, 256))
             planes[i][(xx - cx) ** 2 + (yy - cy) ** 2 < r * r] = [*rng.integers(0, a + 1, 3), a]
+    return planes
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(-0.4, 0.4), st.floats(-0.4, 0.4), st.floats(-0.3, 0.3), st.integers(0, 1000), st.sampled_from(KERNELS))
+def test_skipping_empty_blocks_changes_no_pixel(dx, dy, dz, seed, kernels):
+    """The renderer with the planes' occupancy tables draws what it draws with every block
+    marked occupied (nothing skipped): sparse blobs of alpha, targets all round."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 6, pad=12)
+    rng = np.random.default_rng(seed)
+    planes = _sparse_planes(grid, 6, rng)
     target = _camera((dx, dy, dz), (rng.uniform(-1, 1), rng.uniform(-1, 1), 10.0))
     mpi = Mpi(grid, planes)
     occupancy = occupancy_tables(planes)
     assert occupancy[:, -1, -1].max() < occupancy.shape[1] * occupancy.shape[2] / 4  # sparse: there is something to skip
     full = np.zeros_like(occupancy)
     full[:, 1:, 1:] = np.arange(1, occupancy.shape[1])[:, None] * np.arange(1, occupancy.shape[2])[None, :]
-    skipped = render_mpi(mpi, target, np.array([0.1, 0.2, 0.3]), occupancy)
-    every = render_mpi(mpi, target, np.array([0.1, 0.2, 0.3]), full)
+    skipped = render_mpi(mpi, target, np.array([0.1, 0.2, 0.3]), occupancy, kernels=kernels)
+    every = render_mpi(mpi, target, np.array([0.1, 0.2, 0.3]), full, kernels=kernels)
     np.testing.assert_array_equal(skipped.rgb, every.rgb)
     np.testing.assert_array_equal(skipped.alpha, every.alpha)
     np.testing.assert_array_equal(skipped.depth, every.depth)
+
+
+@pytest.mark.skipif(not render_cpp.available(), reason="the C++ MPI kernel does not build on this machine")
+@settings(max_examples=15, deadline=None)
+@given(st.floats(-0.5, 0.5), st.floats(-0.5, 0.5), st.floats(-0.4, 0.4), st.integers(0, 1000), st.integers(1, 3))
+def test_cpp_kernel_draws_what_the_numba_kernel_draws(dx, dy, dz, seed, size):
+    """Sparse planes seen from targets all round, at sizes that are not multiples of a
+    tile, some looking past the planes' edges: the two kernels agree to float32 rounding
+    (a pixel may stop compositing one plane apart at the 1e-3 transmittance cut)."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 7, pad=12)
+    rng = np.random.default_rng(seed)
+    planes = _sparse_planes(grid, 7, rng)
+    planes[-1, ..., :3] = rng.integers(0, 256, (*planes.shape[1:3], 3))
+    planes[-1, ..., 3] = 255  # an opaque back plane: most pixels stop before the end
+    target = _camera((dx, dy, dz), (rng.uniform(-2, 2), rng.uniform(-2, 2), 10.0)).scaled(W * size // 2 + 3, H * size // 2 + 5)
+    bg = np.array([0.1, 0.2, 0.3])
+    a = render_mpi(Mpi(grid, planes), target, bg, kernels="numba")
+    b = render_mpi(Mpi(grid, planes), target, bg, kernels="cpp")
+    np.testing.assert_allclose(b.rgb, a.rgb, atol=2e-3)
+    np.testing.assert_allclose(b.alpha, a.alpha, atol=2e-3)
+    np.testing.assert_allclose(b.depth, a.depth, rtol=2e-3, atol=1e-3)
+    assert np.abs(b.rgb - a.rgb).mean() < 1e-4
+
+
+def test_without_the_cpp_kernel_the_numba_one_renders(monkeypatch, tmp_path, caplog):
+    monkeypatch.setattr(render_cpp, "_compiler", lambda: None)
+    monkeypatch.setenv("IBR_KERNEL_CACHE", str(tmp_path))
+    render_cpp.library.cache_clear()
+    try:
+        with caplog.at_level("WARNING"):
+            assert render_kernel("auto") == "numba"
+        assert "no C++ compiler" in caplog.text
+        with pytest.raises(RuntimeError, match="could not be built"):
+            render_kernel("cpp")
+        grid = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
+        planes = np.zeros((4, grid.camera.height, grid.camera.width, 4), np.uint8)
+        planes[2] = (0, 255, 0, 255)
+        assert np.allclose(MpiRenderer([Mpi(grid, planes)], radius=5.0).render(REF).rgb, [0, 1, 0], atol=1e-3)
+    finally:
+        render_cpp.library.cache_clear()
+    with pytest.raises(ValueError, match="kernels must be one of"):
+        render_kernel("fortran")
 
 
 def test_fit_compositor_agrees_with_the_renderer():
@@ -211,7 +270,7 @@ def test_prune_clears_below_the_threshold_only():
     np.testing.assert_allclose(a[2], 0.5, rtol=1e-4)
 
 
-def test_mpi_renderer_blends_the_nearest_references():
+def test_mpi_renderer_blends_the_nearest_references(kernels):
     grid_a = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
     other = _camera((1.0, 0.0, 0.0), (1.0, 0.0, 10.0), name="other")
     grid_b = PlaneGrid.around(other, 2.0, 20.0, 4, pad=8)
@@ -219,7 +278,7 @@ def test_mpi_renderer_blends_the_nearest_references():
     red[3] = (255, 0, 0, 255)
     blue = red.copy()
     blue[3] = (0, 0, 255, 255)
-    r = MpiRenderer([Mpi(grid_a, red), Mpi(grid_b, blue)], radius=5.0, blend=2)
+    r = MpiRenderer([Mpi(grid_a, red), Mpi(grid_b, blue)], radius=5.0, blend=2, kernels=kernels)
     near_a = r.render(_camera((0.05, 0.0, 0.0), (0.05, 0.0, 10.0)))
     near_b = r.render(_camera((0.95, 0.0, 0.0), (0.95, 0.0, 10.0)))
     centre = (slice(H // 2 - 5, H // 2 + 5), slice(W // 2 - 5, W // 2 + 5))
@@ -232,7 +291,7 @@ def test_mpi_renderer_blends_the_nearest_references():
     between = _camera((0.4, 0.05, 0.0), (0.4, 0.0, 10.0))
     w = 1.0 / view_costs([m.grid.camera for m in r.mpis], between, 5.0)
     w = w / w.sum()
-    a, b = (render_mpi(m, between, r.background) for m in r.mpis)
+    a, b = (render_mpi(m, between, r.background, kernels=kernels) for m in r.mpis)
     both = r.render(between)
     np.testing.assert_allclose(both.rgb, w[0] * a.rgb + w[1] * b.rgb, atol=1e-5)
     np.testing.assert_allclose(both.alpha, w[0] * a.alpha + w[1] * b.alpha, atol=1e-5)

@@ -5,102 +5,37 @@ and outputs as the numba kernels of pipeline.methods.gs.raster_cpu, which remain
 where no C++ compiler works. projection.cpp: the EWA projection with a hand-written
 backward (pipeline.methods.gs.projection is its torch definition and reference).
 
-One shared library, compiled with ``g++ -O3 -march=native`` (composite.cpp also with
-``-ffast-math``, for glibc's vector exp) into ``$IBR_KERNEL_CACHE`` (default
-``~/.cache/ibr/kernels``), named by a hash of the sources, the compiler commands and the
-CPU's feature flags, so an edit, a new compiler or another CPU builds anew; it is written
-under a temporary name and renamed into place.
+One shared library (pipeline.native builds and caches it), composite.cpp compiled with
+``-ffast-math`` for glibc's vector exp.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
-import os
-import shutil
-import subprocess
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from ... import native
+
 log = logging.getLogger(__name__)
 
 KERNELS_DIR = Path(__file__).with_name("kernels")
-COMPILE_FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fPIC", "-std=c++17"]
 # source file -> its extra flags
 SOURCES = {"composite.cpp": ["-ffast-math"], "projection.cpp": []}
-HEADERS = ["parallel.h"]
-# Linked in a separate step without -ffast-math: with it, GCC links crtfastmath.o into the
-# library, whose load would switch the whole process to flush-denormals-to-zero.
-LINK_FLAGS = ["-shared", "-pthread"]
-LIBS = ["-lmvec", "-lm"]
-
-
-def cache_dir() -> Path:
-    env = os.environ.get("IBR_KERNEL_CACHE")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "ibr" / "kernels"
-
-
-def _build_dir() -> Path:
-    """cache_dir(), created; the temporary directory where it cannot be written (a
-    read-only home)."""
-    d = cache_dir()
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-        if os.access(d, os.W_OK):
-            return d
-    except OSError:
-        pass
-    d = Path(tempfile.gettempdir()) / f"ibr-kernels-{os.getuid()}"
-    d.mkdir(parents=True, exist_ok=True)
-    return d
-
-
-def _cpu_flags() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return line
-    except OSError:
-        pass
-    return ""
 
 
 def _compiler() -> str | None:
-    return os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    return native.compiler()
 
 
 def build() -> Path:
     """Path of the compiled library, compiling it if needed. Raises RuntimeError (with the
     compiler's message) where it cannot be built."""
-    cxx = _compiler()
-    if cxx is None:
-        raise RuntimeError("no C++ compiler (g++) found")
-    sources = [(KERNELS_DIR / name).read_bytes() for name in [*SOURCES, *HEADERS]]
-    version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
-    flags = repr((COMPILE_FLAGS, SOURCES, LINK_FLAGS, LIBS)).encode()
-    digest = hashlib.sha256(b"\0".join([*sources, flags, version.encode(), _cpu_flags().encode()])).hexdigest()[:16]
-    name = f"raster_kernels-{digest}.so"
-    for lib in (cache_dir() / name, _build_dir() / name):  # a read-only cache may hold it already
-        if lib.exists():
-            return lib
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        objs = [Path(tmp) / (Path(name).stem + ".o") for name in SOURCES]
-        so = Path(tmp) / "raster_kernels.so"
-        cmds = [[cxx, *COMPILE_FLAGS, *extra, "-c", str(KERNELS_DIR / name), "-o", str(obj)] for (name, extra), obj in zip(SOURCES.items(), objs)]
-        cmds.append([cxx, *LINK_FLAGS, *map(str, objs), "-o", str(so), *LIBS])
-        for cmd in cmds:
-            res = subprocess.run(cmd, capture_output=True, text=True)
-            if res.returncode != 0:
-                raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
-        os.replace(so, lib)
-    return lib
+    lib = native.Library("raster_kernels", KERNELS_DIR, SOURCES, libs=("-lmvec", "-lm"))
+    return native.build(lib, _compiler())
 
 
 _F = {np.dtype(np.float32): "f32", np.dtype(np.float64): "f64"}
@@ -128,11 +63,7 @@ def available() -> bool:
     return library() is not None
 
 
-def threads() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+threads = native.threads
 
 
 def _ptr(a: np.ndarray, dtype) -> int:

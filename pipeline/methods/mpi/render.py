@@ -1,10 +1,14 @@
-"""Rendering multiplane images: one numba pass over tiles of target pixels samples each
-plane through its homography (bilinear, premultiplied RGBA in uint8) and composites front
-to back until a pixel is opaque, which also gives the coverage and the expected depth. A
+"""Rendering multiplane images: one pass over tiles of target pixels samples each plane
+through its homography (bilinear, premultiplied RGBA in uint8) and composites front to
+back until a pixel is opaque, which also gives the coverage and the expected depth. A
 plane is skipped for a whole tile where the tile's footprint on it (the hull of its
 corners' images) holds no alpha, looked up in a summed-area table of the plane's occupied
 blocks. With several MPIs the nearest two (pipeline.render.view_costs) are rendered and
 blended by inverse cost, as Local Light Field Fusion blends its local MPIs.
+
+Two kernels draw the same images: the C++ one of pipeline.methods.mpi.render_cpp
+(vectorized over pixels; used where it builds) and the numba one here (the fallback and
+the reference).
 """
 
 from __future__ import annotations
@@ -16,8 +20,9 @@ from ...geometry.camera import Camera
 from ...render import BACKGROUND, RenderResult, view_costs
 from .planes import Mpi
 
-BLOCK = 8  # plane pixels per side of an occupancy block
-TILE = 16  # target pixels per side of a tile
+BLOCK = 4  # plane pixels per side of an occupancy block
+TILE = 16  # target pixels per side of a tile (the numba kernel's)
+KERNELS = ("auto", "cpp", "numba")
 
 
 @njit(cache=True, parallel=True)
@@ -205,12 +210,12 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb,
                 depth[y, x] += weight * Z[k] / den
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def finish_composite(rgb, cover, depth, background):
     """In place: the accumulated premultiplied colour over `background` (3,), clipped to
     [0, 1]; coverage clipped to [0, 1]; depth divided by the coverage (0 where empty)."""
     H, W = cover.shape
-    for y in prange(H):
+    for y in range(H):
         for x in range(W):
             c = cover[y, x]
             for ch in range(3):
@@ -219,33 +224,74 @@ def finish_composite(rgb, cover, depth, background):
             cover[y, x] = min(max(c, 0.0), 1.0)
 
 
-def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray, occupancy: np.ndarray | None = None) -> RenderResult:
-    """One MPI seen from `target`: colour over `background` (3,), coverage, expected depth.
-    occupancy: occupancy_tables(mpi.planes), computed here where not given."""
-    return blend_mpis([mpi], [1.0], target, background, [occupancy_tables(mpi.planes) if occupancy is None else occupancy])
+def render_kernel(name: str = "auto"):
+    """The plane kernel: `cpp` (pipeline.methods.mpi.render_cpp, built on first use),
+    `numba` (render_planes here), or `auto`, the C++ one where it builds. Both take
+    (planes, occupancy, homographies, num, den_coeffs, weight, rgb, cover, depth) as
+    render_planes does; the C++ one wants the planes as render_cpp.packed_texels."""
+    from . import render_cpp
+
+    if name not in KERNELS:
+        raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, not {name!r}")
+    if name == "numba" or (name == "auto" and not render_cpp.available()):
+        return "numba"
+    if not render_cpp.available():
+        raise RuntimeError("the C++ MPI kernel could not be built (see the warning above)")
+    return "cpp"
 
 
-def blend_mpis(mpis: list[Mpi], weights, target: Camera, background: np.ndarray, occupancy: list[np.ndarray]) -> RenderResult:
+class _Planes:
+    """One MPI as the chosen kernel reads it: its texels and occupancy tables."""
+
+    def __init__(self, mpi: Mpi, kernel: str, occupancy: np.ndarray | None = None):
+        from . import render_cpp
+
+        self.mpi = mpi
+        self.kernel = kernel
+        self.occupancy = occupancy_tables(mpi.planes) if occupancy is None else occupancy
+        self.texels = render_cpp.packed_texels(mpi.planes) if kernel == "cpp" else mpi.planes
+
+    def draw(self, target: Camera, weight: float, rgb, cover, depth) -> None:
+        """Add `weight` times this MPI's composite seen from `target` to the accumulators."""
+        from . import render_cpp
+
+        num, den_coeffs = self.mpi.grid.depth_in(target)
+        homographies = self.mpi.grid.homographies(target)
+        if self.kernel == "cpp":
+            render_cpp.render_planes(self.texels, self.occupancy, BLOCK, homographies, num, den_coeffs, weight, rgb, cover, depth)
+        else:
+            render_planes(self.texels, self.occupancy, homographies, num, den_coeffs, weight, rgb, cover, depth)
+
+
+def _composite(planes: list[_Planes], weights, target: Camera, background) -> RenderResult:
     """The MPIs seen from `target`, their composites blended with `weights` (summing to 1)
-    before the background goes under them. occupancy: each MPI's occupancy_tables."""
+    before the background (3,) goes under them."""
     H, W = target.height, target.width
     rgb = np.zeros((H, W, 3), np.float32)
     cover = np.zeros((H, W), np.float32)
     depth = np.zeros((H, W), np.float32)
-    for mpi, w, occ in zip(mpis, weights, occupancy):
-        num, den_coeffs = mpi.grid.depth_in(target)
-        render_planes(mpi.planes, occ, mpi.grid.homographies(target), num, den_coeffs, float(w), rgb, cover, depth)
+    for p, w in zip(planes, weights):
+        p.draw(target, float(w), rgb, cover, depth)
     finish_composite(rgb, cover, depth, np.asarray(background, np.float64))
     return RenderResult(rgb, cover, depth)
 
 
+def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray, occupancy: np.ndarray | None = None, kernels: str = "auto") -> RenderResult:
+    """One MPI seen from `target`: colour over `background` (3,), coverage, expected depth.
+    occupancy: occupancy_tables(mpi.planes), computed here where not given. kernels: see
+    render_kernel."""
+    return _composite([_Planes(mpi, render_kernel(kernels), occupancy)], [1.0], target, background)
+
+
 class MpiRenderer:
     """The nearest MPIs of the target, blended by inverse view cost. radius: the scene
-    radius (scene units) that scales camera distances in view_costs."""
+    radius (scene units) that scales camera distances in view_costs. kernels: see
+    render_kernel."""
 
-    def __init__(self, mpis: list[Mpi], radius: float, blend: int = 2, background=BACKGROUND):
+    def __init__(self, mpis: list[Mpi], radius: float, blend: int = 2, background=BACKGROUND, kernels: str = "auto"):
+        kernel = render_kernel(kernels)
         self.mpis = mpis
-        self.occupancy = [occupancy_tables(m.planes) for m in mpis]
+        self.planes = [_Planes(m, kernel) for m in mpis]
         self.radius = radius
         self.blend = blend
         self.background = np.asarray(background, np.float32)
@@ -254,4 +300,4 @@ class MpiRenderer:
         costs = view_costs([m.grid.camera for m in self.mpis], camera, self.radius)
         order = np.argsort(costs)[: self.blend]
         w = 1.0 / np.maximum(costs[order], 1e-6)
-        return blend_mpis([self.mpis[i] for i in order], w / w.sum(), camera, self.background, [self.occupancy[i] for i in order])
+        return _composite([self.planes[i] for i in order], w / w.sum(), camera, self.background)

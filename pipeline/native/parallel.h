@@ -1,4 +1,5 @@
-// Shared by the rasterizer's C++ kernels (pipeline/gs/raster_cpp.py builds them).
+// Shared by every C++ kernel library (pipeline/native builds them; this folder is on the
+// include path).
 #pragma once
 
 #include <algorithm>

@@ -1,0 +1,234 @@
+// CPU kernel of the multiplane-image renderer: AVX2, the 8 pixels of a tile row at once.
+//
+// Same inputs, outputs and conventions as render_planes in pipeline/methods/mpi/render.py
+// (the numba kernel, kept as the reference and the fallback where this one does not
+// build): per TILE x TILE tile of target pixels, the planes front to back, each sampled
+// through its homography (target pixel centres at +0.5 to plane pixel centres at +0.5;
+// bilinear, transparent black outside the plane) from premultiplied RGBA uint8 texels,
+// composited until a pixel's transmittance is below T_MIN; a plane is skipped for a
+// whole tile where the tile's footprint on it holds no alpha (the summed-area table of
+// its occupied blocks).
+//
+// Why a second implementation: numba samples one pixel at a time, and every texel read
+// waits on memory (a frame reads tens of megabytes of planes once). Here a tile row is one
+// vector; each texel comes with its right neighbour in one 64-bit gather (the planes carry
+// a transparent border, so no sample reads outside them and none needs a bounds test);
+// the next plane's footprint is prefetched while one is composited; and tiles are handed
+// to threads dynamically.
+//
+// Built by pipeline/methods/mpi/render_cpp.py (pipeline.native) with -ffast-math.
+
+#include <cmath>
+#include <cstdint>
+#include <immintrin.h>
+
+#include "parallel.h"
+
+#if !defined(__AVX2__) || !defined(__FMA__)
+#error "the MPI kernel needs AVX2 and FMA (the numba kernel renders elsewhere)"
+#endif
+
+namespace {
+
+constexpr int TILE = 8;  // target pixels per side of a tile; a tile row is one __m256
+constexpr int NPX = TILE * TILE;
+constexpr float T_MIN = 1e-3f;
+constexpr int MAX_PLANES = 256;
+
+struct Frame {
+    const uint32_t* planes;      // (D, PH + 2, PW + 2) RGBA texels, R in the low byte,
+                                 // premultiplied, with a transparent black border of one
+    const int32_t* occupancy;    // (D, GH + 1, GW + 1) summed-area tables of occupied blocks
+    const double* homographies;  // (D, 3, 3) target pixel -> plane pixel
+    const double* num;           // (D,) plane i's z-depth at (u, v) is num[i] / (den . (u, v, 1))
+    const double* den;           // (3,)
+    int64_t D, PH, PW, GH, GW, block, H, W;
+    float weight;
+    float* rgb;    // (H, W, 3) accumulated premultiplied colour
+    float* cover;  // (H, W) accumulated coverage
+    float* depth;  // (H, W) accumulated coverage x expected depth
+
+    const uint32_t* plane(int64_t i) const { return planes + i * (PH + 2) * (PW + 2); }
+};
+
+// The plane pixels a tile samples, [x0, x1] x [y0, y1]; empty (x1 < x0) where unknown.
+struct Footprint {
+    int x0 = 0, y0 = 0, x1 = -1, y1 = -1;
+};
+
+// Whether plane i may hold alpha where the tile [xa, xb) x [ya, yb) sees it: false where
+// the hull of the tile corners' images (all in front of the camera) misses the plane or
+// covers only empty blocks; `fp` gets the hull. In double, as the numba kernel.
+bool tile_sees_plane(const Frame& f, int64_t i, int64_t xa, int64_t xb, int64_t ya, int64_t yb, Footprint& fp) {
+    const double* h = f.homographies + 9 * i;
+    fp = Footprint();
+    double mnx = 1e30, mny = 1e30, mxx = -1e30, mxy = -1e30;
+    for (int c = 0; c < 4; ++c) {
+        const double u = double(c % 2 == 0 ? xa : xb), v = double(c < 2 ? ya : yb);
+        const double pz = h[6] * u + h[7] * v + h[8];
+        if (pz <= 0.0) return true;  // the hull is not the footprint: sample the plane
+        const double px = (h[0] * u + h[1] * v + h[2]) / pz - 0.5;
+        const double py = (h[3] * u + h[4] * v + h[5]) / pz - 0.5;
+        mnx = std::min(mnx, px);
+        mny = std::min(mny, py);
+        mxx = std::max(mxx, px);
+        mxy = std::max(mxy, py);
+    }
+    if (mxx <= -1.0 || mxy <= -1.0 || mnx >= double(f.PW) || mny >= double(f.PH)) return false;
+    // mnx, mny > -1 here: the block indices are never negative before the max
+    const int64_t bx0 = std::max<int64_t>(0, (int64_t)std::floor(mnx) / f.block);
+    const int64_t by0 = std::max<int64_t>(0, (int64_t)std::floor(mny) / f.block);
+    const int64_t bx1 = std::min<int64_t>(f.GW, ((int64_t)std::floor(mxx) + 1) / f.block + 1);
+    const int64_t by1 = std::min<int64_t>(f.GH, ((int64_t)std::floor(mxy) + 1) / f.block + 1);
+    if (bx1 <= bx0 || by1 <= by0) return false;
+    const int32_t* o = f.occupancy + i * (f.GH + 1) * (f.GW + 1);
+    const int64_t s = f.GW + 1;
+    if (o[by1 * s + bx1] - o[by0 * s + bx1] - o[by1 * s + bx0] + o[by0 * s + bx0] == 0) return false;
+    fp.x0 = int(std::max(-1.0, std::floor(mnx)));
+    fp.y0 = int(std::max(-1.0, std::floor(mny)));
+    fp.x1 = int(std::min(double(f.PW), std::floor(mxx) + 1));
+    fp.y1 = int(std::min(double(f.PH), std::floor(mxy) + 1));
+    return true;
+}
+
+// Ask for the bordered plane's texels under a footprint before they are read.
+void prefetch(const Frame& f, int64_t i, const Footprint& q) {
+    const uint32_t* p = f.plane(i);
+    const int64_t stride = f.PW + 2;
+    for (int y = q.y0; y <= q.y1 + 1; ++y)
+        for (int x = q.x0; x <= q.x1 + 1; x += 16) __builtin_prefetch(p + (y + 1) * stride + x + 1);
+}
+
+// Texels lo = (4 x [texel, right neighbour]) of lanes 0-3 and hi of lanes 4-7 -> the
+// 8 texels and the 8 right neighbours.
+inline void split_pairs(__m256i lo, __m256i hi, __m256i& left, __m256i& right) {
+    const __m256 a = _mm256_castsi256_ps(lo), b = _mm256_castsi256_ps(hi);
+    left = _mm256_permute4x64_epi64(_mm256_castps_si256(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0))), _MM_SHUFFLE(3, 1, 2, 0));
+    right = _mm256_permute4x64_epi64(_mm256_castps_si256(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1))), _MM_SHUFFLE(3, 1, 2, 0));
+}
+
+struct Bilinear {
+    __m256 w00, w01, w10, w11;  // weights (0 for lanes that do not sample)
+    __m256i t00, t01, t10, t11;  // texels at (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)
+
+    // One channel (its byte at `shift` bits) interpolated.
+    __m256 sample(int shift) const {
+        const __m256i byte = _mm256_set1_epi32(255);
+        const __m256i sh = _mm256_set1_epi32(shift);
+        auto c = [&](__m256i t) { return _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srlv_epi32(t, sh), byte)); };
+        __m256 s = _mm256_mul_ps(w00, c(t00));
+        s = _mm256_fmadd_ps(w01, c(t01), s);
+        s = _mm256_fmadd_ps(w10, c(t10), s);
+        return _mm256_fmadd_ps(w11, c(t11), s);
+    }
+};
+
+void render_tile(const Frame& f, int64_t tile) {
+    const int64_t ntx = (f.W + TILE - 1) / TILE;
+    const int64_t xa = (tile % ntx) * TILE, ya = (tile / ntx) * TILE;
+    const int64_t xb = std::min(f.W, xa + TILE), yb = std::min(f.H, ya + TILE);
+    alignas(32) float T[NPX], R[NPX], G[NPX], B[NPX], Z[NPX];
+    int row_live[TILE];  // pixels of each tile row still compositing
+    int active = 0;
+    for (int r = 0; r < TILE; ++r) {
+        row_live[r] = 0;
+        for (int l = 0; l < TILE; ++l) {
+            const int p = r * TILE + l;
+            const bool inside = xa + l < xb && ya + r < yb;
+            T[p] = inside ? 1.f : 0.f;  // pixels outside the image start (and stay) finished
+            R[p] = G[p] = B[p] = Z[p] = 0.f;
+            row_live[r] += inside;
+        }
+        active += row_live[r];
+    }
+    int64_t seen[MAX_PLANES];  // the planes this tile samples, found first for the prefetch
+    Footprint footprints[MAX_PLANES];
+    int n_seen = 0;
+    for (int64_t i = 0; i < f.D; ++i)
+        if (tile_sees_plane(f, i, xa, xb, ya, yb, footprints[n_seen])) seen[n_seen++] = i;
+
+    const int stride = int(f.PW) + 2;  // of the bordered plane
+    const __m256 lane = _mm256_setr_ps(0.f, 1.f, 2.f, 3.f, 4.f, 5.f, 6.f, 7.f);
+    const __m256 one = _mm256_set1_ps(1.f), zero = _mm256_setzero_ps(), minus_one = _mm256_set1_ps(-1.f);
+    const __m256 half = _mm256_set1_ps(0.5f), t_min = _mm256_set1_ps(T_MIN), inv255 = _mm256_set1_ps(1.f / 255.f);
+    const __m256 plane_w = _mm256_set1_ps(float(f.PW)), plane_h = _mm256_set1_ps(float(f.PH));
+    const __m256i one_i = _mm256_set1_epi32(1), stride_i = _mm256_set1_epi32(stride);
+    const __m128i stride_4 = _mm_set1_epi32(stride);
+    for (int j = 0; j < n_seen && active > 0; ++j) {
+        const int64_t i = seen[j];
+        if (j + 1 < n_seen && footprints[j + 1].x1 >= footprints[j + 1].x0) prefetch(f, seen[j + 1], footprints[j + 1]);
+        const double* h = f.homographies + 9 * i;
+        const long long* pairs = reinterpret_cast<const long long*>(f.plane(i));
+        const __m256 zi = _mm256_set1_ps(float(f.num[i]));
+        const __m256 h0 = _mm256_set1_ps(float(h[0])), h3 = _mm256_set1_ps(float(h[3])), h6 = _mm256_set1_ps(float(h[6]));
+        for (int r = 0; r < TILE; ++r) {
+            if (row_live[r] == 0) continue;
+            // the homography's rows at the row's first pixel centre, stepped by column
+            const double v = double(ya + r) + 0.5, u0 = double(xa) + 0.5;
+            const __m256 ex = _mm256_fmadd_ps(lane, h0, _mm256_set1_ps(float(h[0] * u0 + h[1] * v + h[2])));
+            const __m256 ey = _mm256_fmadd_ps(lane, h3, _mm256_set1_ps(float(h[3] * u0 + h[4] * v + h[5])));
+            const __m256 ez = _mm256_fmadd_ps(lane, h6, _mm256_set1_ps(float(h[6] * u0 + h[7] * v + h[8])));
+            float* Tr = T + r * TILE;
+            const __m256 t = _mm256_load_ps(Tr);
+            const __m256 inv = _mm256_div_ps(one, ez);
+            const __m256 px = _mm256_fmsub_ps(ex, inv, half), py = _mm256_fmsub_ps(ey, inv, half);
+            __m256 ok = _mm256_and_ps(_mm256_cmp_ps(t, t_min, _CMP_GE_OQ), _mm256_cmp_ps(ez, zero, _CMP_GT_OQ));
+            ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(px, minus_one, _CMP_GT_OQ), _mm256_cmp_ps(py, minus_one, _CMP_GT_OQ)));
+            ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(px, plane_w, _CMP_LT_OQ), _mm256_cmp_ps(py, plane_h, _CMP_LT_OQ)));
+            if (_mm256_movemask_ps(ok) == 0) continue;
+            // x0 in [-1, PW - 1] reads columns x0 + 1 and x0 + 2 of the bordered plane
+            const __m256 sx = _mm256_and_ps(px, ok), sy = _mm256_and_ps(py, ok);
+            const __m256 fx0 = _mm256_floor_ps(sx), fy0 = _mm256_floor_ps(sy);
+            const __m256i k = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_add_epi32(_mm256_cvttps_epi32(fy0), one_i), stride_i),
+                                               _mm256_add_epi32(_mm256_cvttps_epi32(fx0), one_i));
+            const __m256 fx = _mm256_sub_ps(sx, fx0), fy = _mm256_sub_ps(sy, fy0);
+            const __m256 live = _mm256_and_ps(one, ok);
+            const __m256 gx = _mm256_sub_ps(one, fx), gy = _mm256_mul_ps(live, _mm256_sub_ps(one, fy)), ly = _mm256_mul_ps(live, fy);
+            Bilinear b{_mm256_mul_ps(gx, gy), _mm256_mul_ps(fx, gy), _mm256_mul_ps(gx, ly), _mm256_mul_ps(fx, ly), {}, {}, {}, {}};
+            const __m128i k_lo = _mm256_castsi256_si128(k), k_hi = _mm256_extracti128_si256(k, 1);
+            split_pairs(_mm256_i32gather_epi64(pairs, k_lo, 4), _mm256_i32gather_epi64(pairs, k_hi, 4), b.t00, b.t01);
+            split_pairs(_mm256_i32gather_epi64(pairs, _mm_add_epi32(k_lo, stride_4), 4),
+                        _mm256_i32gather_epi64(pairs, _mm_add_epi32(k_hi, stride_4), 4), b.t10, b.t11);
+            const __m256 alpha = _mm256_mul_ps(b.sample(24), inv255);
+            const __m256 hit = _mm256_cmp_ps(alpha, zero, _CMP_GT_OQ);
+            if (_mm256_movemask_ps(hit) == 0) continue;
+            const __m256 ts = _mm256_and_ps(hit, _mm256_mul_ps(t, inv255));
+            float *Rr = R + r * TILE, *Gr = G + r * TILE, *Br = B + r * TILE, *Zr = Z + r * TILE;
+            _mm256_store_ps(Rr, _mm256_fmadd_ps(ts, b.sample(0), _mm256_load_ps(Rr)));
+            _mm256_store_ps(Gr, _mm256_fmadd_ps(ts, b.sample(8), _mm256_load_ps(Gr)));
+            _mm256_store_ps(Br, _mm256_fmadd_ps(ts, b.sample(16), _mm256_load_ps(Br)));
+            _mm256_store_ps(Zr, _mm256_fmadd_ps(_mm256_and_ps(hit, _mm256_mul_ps(t, alpha)), zi, _mm256_load_ps(Zr)));
+            const __m256 t_next = _mm256_blendv_ps(t, _mm256_mul_ps(t, _mm256_sub_ps(one, alpha)), hit);
+            _mm256_store_ps(Tr, t_next);
+            const int ended = __builtin_popcount(_mm256_movemask_ps(_mm256_and_ps(hit, _mm256_cmp_ps(t_next, t_min, _CMP_LT_OQ))));
+            row_live[r] -= ended;
+            active -= ended;
+        }
+    }
+    for (int p = 0; p < NPX; ++p) {
+        const int64_t x = xa + p % TILE, y = ya + p / TILE;
+        if (x >= xb || y >= yb) continue;
+        const int64_t q = y * f.W + x;
+        const float c = 1.f - T[p];
+        f.rgb[3 * q] += f.weight * R[p];
+        f.rgb[3 * q + 1] += f.weight * G[p];
+        f.rgb[3 * q + 2] += f.weight * B[p];
+        f.cover[q] += f.weight * c;
+        const double d = f.den[0] * (double(x) + 0.5) + f.den[1] * (double(y) + 0.5) + f.den[2];
+        if (c > 1e-6f && d > 0) f.depth[q] += float(f.weight * Z[p] / d);
+    }
+}
+
+}  // namespace
+
+// Returns 0, or -1 where D > MAX_PLANES (nothing drawn).
+extern "C" int ibr_mpi_render(const uint32_t* planes, const int32_t* occupancy, const double* homographies,
+                              const double* num, const double* den, int64_t D, int64_t PH, int64_t PW,
+                              int64_t GH, int64_t GW, int64_t block, int64_t H, int64_t W, double weight,
+                              int n_threads, float* rgb, float* cover, float* depth) {
+    if (D > MAX_PLANES) return -1;
+    const Frame f{planes, occupancy, homographies, num, den, D, PH, PW, GH, GW, block, H, W, float(weight), rgb, cover, depth};
+    const int64_t n = ((W + TILE - 1) / TILE) * ((H + TILE - 1) / TILE);
+    ibr::parallel_for(n, n_threads, [&](int64_t k, int) { render_tile(f, k); });
+    return 0;
+}
