@@ -50,6 +50,26 @@ inline void pixel_rect(double mx, double my, int64_t ex, int64_t ey, int64_t tx,
     y_hi = (int)std::min<int64_t>(TILE, (int64_t)std::floor(my + ey - 0.5) + 1 - ty * TILE);
 }
 
+// The columns [lo, hi) of a tile row (its pixel centres dy below the mean, the tile's
+// first column at x0) where sigma may be at most sig_max: the row's chord of the ellipse
+// sigma = sig_max, widened by a pixel for rounding, within [x_lo, x_hi). Pixels outside it
+// are not hit, so skipping them changes nothing.
+template <typename F>
+inline void row_span(F mx, F ca, F cb, F cc, F dy, F sig_max, double x0, int x_lo, int x_hi, int& lo, int& hi) {
+    const double disc = double(cb) * cb * dy * dy - double(ca) * (double(cc) * dy * dy - 2.0 * sig_max);
+    if (!(disc >= 0.0) || !(ca > 0)) {  // no chord (or a degenerate conic: keep the box)
+        lo = ca > 0 ? x_hi : x_lo;
+        hi = x_hi;
+        return;
+    }
+    const double r = std::sqrt(disc);
+    // sigma(dx) = 0.5 ca dx^2 + cb dy dx + 0.5 cc dy^2 <= sig_max for dx in [d_lo, d_hi];
+    // the pixel centre is at u = mx - dx
+    const double d_lo = (-double(cb) * dy - r) / ca, d_hi = (-double(cb) * dy + r) / ca;
+    lo = std::max(x_lo, (int)std::floor(double(mx) - d_hi - 0.5 - x0) - 1);
+    hi = std::min(x_hi, (int)std::ceil(double(mx) - d_lo - 0.5 - x0) + 2);
+}
+
 template <typename F>
 void forward_tile(const Frame<F>& f, const F* depths, int64_t tile, F* image, F* t_final,
                   int64_t* last, F* depth_sum) {
@@ -87,7 +107,9 @@ void forward_tile(const Frame<F>& f, const F* depths, int64_t tile, F* image, F*
         const int32_t e_next = (int32_t)(e + 1);
         for (int py = y_lo; py < y_hi; ++py) {
             const F dy = my - (F(ty * TILE + py) + half);
-            for (int c0 = (x_lo / LANES) * LANES; c0 < x_hi; c0 += LANES) {
+            int r_lo, r_hi;
+            row_span(mx, ca, cb, cc, dy, sig_max, double(tx * TILE), x_lo, x_hi, r_lo, r_hi);
+            for (int c0 = (r_lo / LANES) * LANES; c0 < r_hi; c0 += LANES) {
                 const int base = py * TILE + c0;
                 if (chunk_live[base / LANES] == 0) continue;
                 int ended = 0;
@@ -164,6 +186,14 @@ void backward_tile(const Frame<F>& f, int64_t tile, const F* t_final, const int6
             end[p] = (int32_t)start;  // outside the image: no entry is used
         }
     }
+    // the last entry any pixel of each 8-pixel chunk of a row composited: chunks whose
+    // pixels all stopped in front of an entry are skipped for it
+    int32_t chunk_end[NPX / LANES];
+    for (int c = 0; c < NPX / LANES; ++c) {
+        int32_t m = (int32_t)start;
+        for (int l = 0; l < LANES; ++l) m = std::max(m, end[c * LANES + l]);
+        chunk_end[c] = m;
+    }
     for (int64_t e = max_end - 1; e >= start; --e) {
         const int32_t g = f.ids[e];
         const F mx = f.means2d[2 * g], my = f.means2d[2 * g + 1];
@@ -179,8 +209,11 @@ void backward_tile(const Frame<F>& f, int64_t tile, const F* t_final, const int6
         alignas(64) F acc[GRADS][LANES] = {};
         for (int py = y_lo; py < y_hi; ++py) {
             const F dy = my - (F(ty * TILE + py) + half);
-            for (int c0 = (x_lo / LANES) * LANES; c0 < x_hi; c0 += LANES) {
+            int r_lo, r_hi;
+            row_span(mx, ca, cb, cc, dy, sig_max, double(tx * TILE), x_lo, x_hi, r_lo, r_hi);
+            for (int c0 = (r_lo / LANES) * LANES; c0 < r_hi; c0 += LANES) {
                 const int base = py * TILE + c0;
+                if (ei >= chunk_end[base / LANES]) continue;
 #pragma omp simd
                 for (int l = 0; l < LANES; ++l) {
                     const int px = c0 + l, p = base + l;
