@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit, prange
 
 WINDOW = 11
 SIGMA = 1.5
@@ -56,14 +58,101 @@ def _blur_hwc(x: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(out.reshape(a.shape))
 
 
+# -- SSIM's per-pixel algebra, fused (CPU) ----------------------------------------------
+# On the CPU the maps between the blurs are computed by these kernels in one pass over the
+# pixels each, instead of about twenty full-image torch operations forward and as many
+# backward (they cost as much as the blurs on a 960x720 view).
+
+
+@njit(cache=True, parallel=True, fastmath=False)
+def _moments(x, y, out):
+    """out (H, W, 15) = [x, y, x^2, y^2, x y] of (H, W, 3) images, the maps SSIM blurs."""
+    H, W, _ = x.shape
+    for i in prange(H):
+        for j in range(W):
+            for c in range(3):
+                a = x[i, j, c]
+                b = y[i, j, c]
+                out[i, j, c] = a
+                out[i, j, 3 + c] = b
+                out[i, j, 6 + c] = a * a
+                out[i, j, 9 + c] = b * b
+                out[i, j, 12 + c] = a * b
+
+
+@njit(cache=True, parallel=True, fastmath=False)
+def _ssim_map_sum(stats):
+    """Sum over pixels and channels of the SSIM map from the blurred moments (H, W, 15)."""
+    H, W, _ = stats.shape
+    rows = np.zeros(H)
+    for i in prange(H):
+        acc = 0.0
+        for j in range(W):
+            for c in range(3):
+                mx = stats[i, j, c]
+                my = stats[i, j, 3 + c]
+                A = 2 * mx * my + C1
+                B = 2 * (stats[i, j, 12 + c] - mx * my) + C2
+                C = mx * mx + my * my + C1
+                D = (stats[i, j, 6 + c] - mx * mx) + (stats[i, j, 9 + c] - my * my) + C2
+                acc += A * B / (C * D)
+        rows[i] = acc
+    return rows.sum()
+
+
+@njit(cache=True, parallel=True, fastmath=False)
+def _ssim_grad_maps(stats, g, out):
+    """out (H, W, 9) = g x [dS/dmx, dS/dexx, dS/dexy] per channel: the maps whose blurs
+    give SSIM's gradient (g: the upstream gradient over the number of map entries)."""
+    H, W, _ = stats.shape
+    for i in prange(H):
+        for j in range(W):
+            for c in range(3):
+                mx = stats[i, j, c]
+                my = stats[i, j, 3 + c]
+                A = 2 * mx * my + C1
+                B = 2 * (stats[i, j, 12 + c] - mx * my) + C2
+                C = mx * mx + my * my + C1
+                D = (stats[i, j, 6 + c] - mx * mx) + (stats[i, j, 9 + c] - my * my) + C2
+                CD = C * D
+                S = A * B / CD
+                out[i, j, c] = g * ((2 * my * (B - A)) / CD - 2 * mx * S / C + 2 * mx * S / D)
+                out[i, j, 3 + c] = g * (-S / D)
+                out[i, j, 6 + c] = g * (2 * A / CD)
+
+
+@njit(cache=True, parallel=True, fastmath=False)
+def _ssim_grad(blurred, x, y, out):
+    """out (H, W, 3) = d_mx + 2 x d_exx + y d_exy from the blurred gradient maps (H, W, 9)."""
+    H, W, _ = x.shape
+    for i in prange(H):
+        for j in range(W):
+            for c in range(3):
+                out[i, j, c] = blurred[i, j, c] + 2 * x[i, j, c] * blurred[i, j, 3 + c] + y[i, j, c] * blurred[i, j, 6 + c]
+
+
+def _fused(t: torch.Tensor) -> bool:
+    return t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+
+
 class _SSIM(torch.autograd.Function):
     """SSIM with a hand-written backward: one blur of 15 maps forward, one of 9 backward
     (autograd would blur the 15 maps' gradients and keep every intermediate). Maps are kept
-    (H, W, C), the layout of the rendered images."""
+    (H, W, C), the layout of the rendered images; on the CPU the algebra between the blurs
+    is fused (the kernels above), elsewhere it is torch's."""
 
     @staticmethod
     def forward(ctx, img, ref):
         x, y = img, ref
+        if _fused(x) and x.dtype == y.dtype:
+            xn, yn = x.detach().contiguous().numpy(), y.detach().contiguous().numpy()
+            moments = np.empty((*xn.shape[:2], 15), xn.dtype)
+            _moments(xn, yn, moments)
+            stats = _blur_hwc(torch.from_numpy(moments))
+            ctx.save_for_backward(x, y, stats)
+            ctx.fused = True
+            return torch.tensor(_ssim_map_sum(stats.numpy()) / x.numel(), dtype=x.dtype)
+        ctx.fused = False
         mx, my, exx, eyy, exy = _blur_hwc(torch.cat([x, y, x * x, y * y, x * y], dim=2)).split(3, dim=2)
         A = 2 * mx * my + C1
         B = 2 * (exy - mx * my) + C2
@@ -76,6 +165,15 @@ class _SSIM(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
+        if ctx.fused:
+            x, y, stats = ctx.saved_tensors
+            sn = stats.numpy()
+            maps = np.empty((*sn.shape[:2], 9), sn.dtype)
+            _ssim_grad_maps(sn, float(grad) / x.numel(), maps)
+            blurred = _blur_hwc(torch.from_numpy(maps)).numpy()
+            out = np.empty(x.shape, sn.dtype)
+            _ssim_grad(blurred, x.detach().contiguous().numpy(), y.detach().contiguous().numpy(), out)
+            return torch.from_numpy(out), None
         x, y, mx, my, A, B, C, D, S = ctx.saved_tensors
         g = grad / S.numel()
         CD = C * D
