@@ -1,6 +1,6 @@
 """A large capture end to end (issue 17): wall time, peak memory and held-out quality.
 
-    .venv/bin/python benchmarks/e2e_scale.py CAPTURE [--config fast] [--max-size 0,1600] [--work DIR]
+    .venv/bin/python benchmarks/e2e_scale.py CAPTURE [--config fast] [--method M] [--max-size 0,1600] [--work DIR]
 
 CAPTURE is a capture with novel views, e.g. `ibr sample BIG --views 100 --size 4000x3000`.
 For each --max-size (0: the photos as they are; else `ibr run --max-size M`, the same
@@ -43,6 +43,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("capture", type=Path)
     ap.add_argument("--config", default="fast")
+    ap.add_argument("--method", default=None, help="the method (default: the config's)")
     ap.add_argument("--max-size", default="0", help="comma-separated; 0 = the photos as they are")
     ap.add_argument("--work", type=Path, default=None, help="keep the workdirs here (default: a temporary folder)")
     args = ap.parse_args()
@@ -52,16 +53,19 @@ def main() -> None:
     entry = {"date": time.strftime("%Y-%m-%d"), "cpus": os.cpu_count(), "runs": []}
     history.append(entry)
     for size in (int(s) for s in args.max_size.split(",")):
-        wd = base / f"{args.config}_{size}"
+        name = f"{args.config}_{args.method}_{size}" if args.method else f"{args.config}_{size}"
+        wd = base / name
         shutil.rmtree(wd, ignore_errors=True)
         cmd = [*IBR, "run", str(args.capture.resolve()), "--workdir", str(wd), "--config", args.config, "--eval"]
+        if args.method:
+            cmd += ["--method", args.method]
         if size:
             cmd += ["--max-size", str(size)]
-        wall, rss = run_measured(cmd, base / f"{args.config}_{size}.log")
+        wall, rss = run_measured(cmd, base / f"{name}.log")
         doc = json.loads((wd / "out" / "run.json").read_text())
         metrics = json.loads((wd / "out" / "metrics.json").read_text())
         row = {
-            "capture": str(args.capture), "config": args.config, "max_size": size, "wall_s": round(wall, 1), "peak_rss_mb": round(rss),
+            "capture": str(args.capture), "config": args.config, "method": doc["config"]["method"], "max_size": size, "wall_s": round(wall, 1), "peak_rss_mb": round(rss),
             "stages_s": {s["stage"]: round(s["seconds"], 1) for s in doc["stages"]},
             "heldout_psnr": round(metrics["heldout"]["psnr"], 2), "novel_psnr": round(metrics["novel"]["psnr"], 2) if metrics.get("novel") else None,
         }

@@ -171,6 +171,7 @@ def test_cpp_kernel_draws_what_the_numba_kernel_draws(dx, dy, dz, seed, size):
 def test_without_the_cpp_kernel_the_numba_one_renders(monkeypatch, tmp_path, caplog):
     monkeypatch.setattr(render_cpp, "_compiler", lambda: None)
     monkeypatch.setenv("IBR_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.delenv("IBR_MPI_KERNELS", raising=False)
     render_cpp.library.cache_clear()
     try:
         with caplog.at_level("WARNING"):

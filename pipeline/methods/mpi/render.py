@@ -13,6 +13,8 @@ the reference).
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from numba import njit, prange
 
@@ -225,12 +227,13 @@ def finish_composite(rgb, cover, depth, background):
 
 
 def render_kernel(name: str = "auto"):
-    """The plane kernel: `cpp` (pipeline.methods.mpi.render_cpp, built on first use),
-    `numba` (render_planes here), or `auto`, the C++ one where it builds. Both take
-    (planes, occupancy, homographies, num, den_coeffs, weight, rgb, cover, depth) as
-    render_planes does; the C++ one wants the planes as render_cpp.packed_texels."""
+    """Which plane kernel draws: `cpp` (pipeline.methods.mpi.render_cpp, built on first
+    use), `numba` (render_planes here), or `auto` (`$IBR_MPI_KERNELS`, else the C++ one
+    where it builds)."""
     from . import render_cpp
 
+    if name == "auto":
+        name = os.environ.get("IBR_MPI_KERNELS", "auto")
     if name not in KERNELS:
         raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, not {name!r}")
     if name == "numba" or (name == "auto" and not render_cpp.available()):
