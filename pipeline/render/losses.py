@@ -80,6 +80,19 @@ def _moments(x, y, out):
                 out[i, j, 12 + c] = a * b
 
 
+@njit(cache=True, inline="always")
+def _ssim_terms(stats, i, j, c):
+    """SSIM = A B / (C D) at pixel (i, j), channel c, from the blurred moments (H, W, 15)
+    [x, y, x^2, y^2, x y]; returns (mx, my, A, B, C, D), as _SSIM's torch path."""
+    mx = stats[i, j, c]
+    my = stats[i, j, 3 + c]
+    A = 2 * mx * my + C1
+    B = 2 * (stats[i, j, 12 + c] - mx * my) + C2
+    C = mx * mx + my * my + C1
+    D = (stats[i, j, 6 + c] - mx * mx) + (stats[i, j, 9 + c] - my * my) + C2
+    return mx, my, A, B, C, D
+
+
 @njit(cache=True, parallel=True, fastmath=False)
 def _ssim_map_sum(stats):
     """Sum over pixels and channels of the SSIM map from the blurred moments (H, W, 15)."""
@@ -89,12 +102,7 @@ def _ssim_map_sum(stats):
         acc = 0.0
         for j in range(W):
             for c in range(3):
-                mx = stats[i, j, c]
-                my = stats[i, j, 3 + c]
-                A = 2 * mx * my + C1
-                B = 2 * (stats[i, j, 12 + c] - mx * my) + C2
-                C = mx * mx + my * my + C1
-                D = (stats[i, j, 6 + c] - mx * mx) + (stats[i, j, 9 + c] - my * my) + C2
+                _, _, A, B, C, D = _ssim_terms(stats, i, j, c)
                 acc += A * B / (C * D)
         rows[i] = acc
     return rows.sum()
@@ -108,12 +116,7 @@ def _ssim_grad_maps(stats, g, out):
     for i in prange(H):
         for j in range(W):
             for c in range(3):
-                mx = stats[i, j, c]
-                my = stats[i, j, 3 + c]
-                A = 2 * mx * my + C1
-                B = 2 * (stats[i, j, 12 + c] - mx * my) + C2
-                C = mx * mx + my * my + C1
-                D = (stats[i, j, 6 + c] - mx * mx) + (stats[i, j, 9 + c] - my * my) + C2
+                mx, my, A, B, C, D = _ssim_terms(stats, i, j, c)
                 CD = C * D
                 S = A * B / CD
                 out[i, j, c] = g * ((2 * my * (B - A)) / CD - 2 * mx * S / C + 2 * mx * S / D)
