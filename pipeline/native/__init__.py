@@ -19,6 +19,7 @@ import subprocess
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 NATIVE_DIR = Path(__file__).parent
 SHARED_HEADERS = ("parallel.h",)
@@ -106,6 +107,24 @@ def build(lib: Library, cxx: str | None) -> Path:
                 raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
         os.replace(so, path)
     return path
+
+
+KERNELS = ("auto", "cpp", "numba")
+
+
+def choose_kernel(name: str, env_var: str, cpp_available: Callable[[], bool], what: str) -> str:
+    """`cpp` or `numba` for a kernel choice `name` (KERNELS): `auto` is `$env_var` where set,
+    else the C++ kernel where it builds. Raises ValueError for an unknown name and
+    RuntimeError where `cpp` is asked for and `what` (the C++ kernels) could not be built."""
+    if name == "auto":
+        name = os.environ.get(env_var, "auto")
+    if name not in KERNELS:
+        raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, got {name!r}")
+    if name == "numba" or (name == "auto" and not cpp_available()):
+        return "numba"
+    if not cpp_available():
+        raise RuntimeError(f"{what} could not be built (see the warning above)")
+    return "cpp"
 
 
 def threads() -> int:

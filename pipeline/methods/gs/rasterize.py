@@ -13,13 +13,13 @@ goes to ``gsplat.rasterization`` instead, with the same conventions.
 
 from __future__ import annotations
 
-import os
 import time
 from functools import lru_cache
 
 import numpy as np
 import torch
 
+from ... import native
 from . import raster_cpp, raster_cpu
 from .config import BACKENDS
 from .projection import project_gaussians
@@ -51,7 +51,7 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
-KERNELS = ("auto", "cpp", "numba")
+KERNELS = native.KERNELS
 
 
 def cpu_kernels(name: str = "auto"):
@@ -59,15 +59,8 @@ def cpu_kernels(name: str = "auto"):
     pipeline.methods.gs.raster_cpp, built on first use), ``numba`` (pipeline.methods.gs.raster_cpu, the
     fallback where no C++ compiler works) or ``auto`` (``$IBR_RASTER_KERNELS``, else cpp
     where it builds)."""
-    if name == "auto":
-        name = os.environ.get("IBR_RASTER_KERNELS", "auto")
-    if name not in KERNELS:
-        raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, got {name!r}")
-    if name == "numba" or (name == "auto" and not raster_cpp.available()):
-        return raster_cpu
-    if not raster_cpp.available():
-        raise RuntimeError("the C++ rasterizer kernels could not be built (see the warning above)")
-    return raster_cpp
+    chosen = native.choose_kernel(name, "IBR_RASTER_KERNELS", raster_cpp.available, "the C++ rasterizer kernels")
+    return raster_cpp if chosen == "cpp" else raster_cpu
 
 
 def _np(t: torch.Tensor) -> np.ndarray:

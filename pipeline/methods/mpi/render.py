@@ -13,18 +13,17 @@ the reference).
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 from numba import njit, prange
 
+from ... import native
 from ...geometry.camera import Camera
 from ...render import BACKGROUND, RenderResult, view_costs
 from .planes import Mpi
 
 BLOCK = 4  # plane pixels per side of an occupancy block
 TILE = 16  # target pixels per side of a tile (the numba kernel's)
-KERNELS = ("auto", "cpp", "numba")
+KERNELS = native.KERNELS
 
 
 @njit(cache=True, parallel=True)
@@ -232,15 +231,7 @@ def render_kernel(name: str = "auto"):
     where it builds)."""
     from . import render_cpp
 
-    if name == "auto":
-        name = os.environ.get("IBR_MPI_KERNELS", "auto")
-    if name not in KERNELS:
-        raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, not {name!r}")
-    if name == "numba" or (name == "auto" and not render_cpp.available()):
-        return "numba"
-    if not render_cpp.available():
-        raise RuntimeError("the C++ MPI kernel could not be built (see the warning above)")
-    return "cpp"
+    return native.choose_kernel(name, "IBR_MPI_KERNELS", render_cpp.available, "the C++ MPI kernel")
 
 
 class _Planes:
