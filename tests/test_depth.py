@@ -5,6 +5,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -59,12 +60,17 @@ def _cam(x):
     return Camera(K, R, -R @ eye, W, H, f"c{x}")
 
 
-def test_plane_sweep_is_accurate_and_leaves_textureless_regions_empty():
+@pytest.mark.parametrize("levels", [0, 1])
+def test_plane_sweep_is_accurate_and_leaves_textureless_regions_empty(levels):
     tex = _texture()
     cams = [_cam(x) for x in (0.0, -0.6, 0.6, -1.2)]
     imgs = [_render_plane(c, tex) for c in cams]
     ref = cams[0]
-    depth, ncc = plane_sweep(ref, imgs[0], list(zip(cams[1:], imgs[1:])), (3.0, 9.0), SweepOptions(num_depths=96))
+    opt = SweepOptions(num_depths=96, levels=levels)
+    assert (opt.coarse(H, W) is None) == (levels == 0)
+    steps = []
+    depth, ncc = plane_sweep(ref, imgs[0], list(zip(cams[1:], imgs[1:])), (3.0, 9.0), opt, progress=steps.append)
+    assert sum(steps) == opt.hypotheses(H, W)
     true = PLANE_Z / ref.pixel_rays()[..., 2]  # z-depth of the plane along each ray
     true = (ref.pixel_rays() * true[..., None]) @ ref.R.T  # camera-frame points
     true_z = true[..., 2]
@@ -80,6 +86,28 @@ def test_plane_sweep_is_accurate_and_leaves_textureless_regions_empty():
     rel = np.abs(depth[textured] - true_z[textured]) / true_z[textured]
     assert textured.mean() > 0.5
     assert np.mean(rel < 0.01) > 0.9
+
+
+@given(st.floats(2.0, 20.0), st.floats(-1.5, 1.5), st.floats(-0.5, 0.5))
+@settings(max_examples=20, deadline=None)
+def test_the_per_pixel_warp_at_one_depth_is_the_plane_warp(depth, x, y):
+    """A finer level's per-pixel sampling, every pixel at the same inverse depth, gives the
+    plane sweep's cost on that plane (away from the image border, where the two
+    treat a window reaching outside the source differently)."""
+    from pipeline.stages.depth.mvs import _box, _Source
+
+    tex = _texture()
+    ref, src = _cam(0.0), _cam(x)
+    src = Camera(src.K, src.R, src.t + np.array([0.0, y, 0.0]), W, H, "s")
+    r, img = _render_plane(ref, tex), _render_plane(src, tex)
+    k = 7
+    mu_r = _box(r, k)
+    std_r = np.sqrt(np.maximum(_box(r * r, k) - mu_r * mu_r, 0))
+    s = _Source(ref, src, img)
+    plane = s.plane_cost(ref, r, mu_r, std_r, depth, k)
+    pixel = s.pixel_cost(r, mu_r, std_r, np.full((H, W), 1.0 / depth, np.float32), k)
+    inner = (slice(k, H - k), slice(k, W - k))
+    assert np.mean(np.abs(plane[inner] - pixel[inner]) < 1e-3) > 0.99
 
 
 def test_geometric_filter_drops_inconsistent_depths():

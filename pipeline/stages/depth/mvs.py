@@ -1,4 +1,4 @@
-"""Plane-sweep multi-view stereo on the CPU (OpenCV), with geometric-consistency filtering.
+"""Plane-sweep multi-view stereo on the CPU (OpenCV and numba), with geometric-consistency filtering.
 
 For a reference view: fronto-parallel planes at `num_depths` depths uniform in inverse
 depth over the range of the SfM points it sees; each source image is warped onto every
@@ -10,9 +10,16 @@ precision by a parabola through its neighbours in inverse depth. Pixels with wea
 get no depth. `geometric_filter` then keeps only depths that `min_consistent` other views
 agree with (reprojection error in pixels and relative depth error).
 
+Coarse to fine (`levels` > 0): the sweep of every plane runs only at the coarsest level
+(half the resolution and half the hypotheses per level); a finer level searches
+2 `refine_radius` + 1 hypotheses around the coarser answer with every pixel at its own
+inverse depth (the source sampled per pixel, `_sweep_kernels.warp_at_inverse_depths`),
+then again around the good matches near each poor one (`reseed_windows`), keeping per
+pixel the best minimum that lies inside its search.
+
 The sweep keeps a running minimum over the hypotheses (and the costs either side of it for
 the parabola), so its memory is a few images, not one cost volume; the hypotheses are
-scored a few at a time on a thread pool (OpenCV and numpy release the GIL).
+scored a few at a time on a thread pool (OpenCV and the numba kernels release the GIL).
 
 Shapes: images (H, W) float32 gray in [0, 1]; depth (H, W) float32 z-depth, 0 = none.
 """
@@ -21,25 +28,65 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from ...geometry.camera import Camera
+from ._sweep_kernels import mean_of_smallest_stack, ncc_cost, warp_at_inverse_depths
 
 
 @dataclass(frozen=True)
 class SweepOptions:
     num_depths: int = 160
+    """hypotheses at the finest level, uniform in inverse depth"""
     window: int = 7
+    """NCC window side in pixels (odd)"""
     min_ncc: float = 0.5
+    """lowest NCC kept (also what counts as a good match for the reseeding)"""
     min_texture_std: float = 0.015
+    """windows with less intensity spread (0..1) get no depth"""
+    levels: int = 0
+    """coarser levels: each sweeps half the hypotheses at half the resolution, and the
+    finer level searches only around the coarser answer (0 = one sweep of every plane)"""
+    refine_radius: int = 3
+    """hypotheses searched either side of a starting inverse depth at a finer level"""
+    reseed_windows: tuple[int, ...] = (15, 47, 143)
+    """at a finer level, the sides in pixels of the neighbourhoods whose good matches
+    start another search (where the coarse level matched wrongly, a blob of poor matches
+    amid good ones, its surroundings usually have the answer)"""
+
+    def hypotheses(self, height: int, width: int) -> int:
+        """How many hypotheses a sweep of an image this size scores (its progress units)."""
+        c = self.coarse(height, width)
+        if c is None:
+            return self.num_depths
+        return c[0].hypotheses(c[1], c[2]) + (1 + len(self.reseed_windows)) * (2 * self.refine_radius + 1)
+
+    def coarse(self, height: int, width: int):
+        """(options, height, width) of the next coarser level, or None for a plain sweep."""
+        if self.levels <= 0 or min(height, width) < 2 * _MIN_COARSE_SIDE or self.num_depths < 16:
+            return None
+        return replace(self, num_depths=self.num_depths // 2, levels=self.levels - 1), (height + 1) // 2, (width + 1) // 2
+
+
+_MIN_COARSE_SIDE = 32
 
 
 def _box(x: np.ndarray, k: int) -> np.ndarray:
     """Mean over a k x k window (the border pixels replicated)."""
     return cv2.boxFilter(x, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REPLICATE)
+
+
+def _ncc_against(warped: np.ndarray, outside: np.ndarray, r: np.ndarray, mu_r, std_r, k: int) -> np.ndarray:
+    """(H, W) float32 cost 1 - NCC of the warped source against the reference, 2 outside."""
+    mu_w = _box(warped, k)
+    sq_w = cv2.sqrBoxFilter(warped, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REPLICATE)
+    cross = _box(warped * r, k)
+    c = np.empty_like(mu_w)
+    ncc_cost(mu_w, sq_w, cross, mu_r, std_r, outside, c)
+    return c
 
 
 # COLMAP's pixel centres are at +0.5, OpenCV's at integers: a map between them
@@ -57,15 +104,19 @@ def plane_homography(ref: Camera, src: Camera, depth: float) -> np.ndarray:
 
 
 class _Source:
-    """A source image and the per-hypothesis NCC cost against the reference."""
+    """A source image and its cost against the reference, for one plane or per pixel."""
 
-    def __init__(self, cam: Camera, img: np.ndarray):
+    def __init__(self, ref: Camera, cam: Camera, img: np.ndarray):
         self.cam, self.img = cam, np.ascontiguousarray(img, np.float32)
         self.ones = np.ones(img.shape, np.uint8)
+        R = cam.R @ ref.R.T  # reference camera frame -> source camera frame
+        t = cam.t - R @ ref.t
+        self.A = cam.K @ R @ np.linalg.inv(ref.K)
+        self.e = cam.K @ t
 
-    def cost(self, ref: Camera, r: np.ndarray, mu_r, std_r, depth: float, k: int) -> np.ndarray:
-        """(H, W) float32 cost 1 - NCC in [0, 2]; 2 where the plane point falls outside the
-        source image or behind the source."""
+    def plane_cost(self, ref: Camera, r: np.ndarray, mu_r, std_r, depth: float, k: int) -> np.ndarray:
+        """(H, W) float32 cost 1 - NCC in [0, 2] on the plane z = depth; 2 where the plane
+        point falls outside the source image or behind the source."""
         H, W = r.shape
         M = plane_homography(ref, self.cam, depth)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
@@ -74,42 +125,121 @@ class _Source:
         warped = cv2.warpPerspective(self.img, M, (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
         outside = cv2.warpPerspective(self.ones, M, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                       borderMode=cv2.BORDER_CONSTANT, borderValue=0) == 0
-        mu_w = _box(warped, k)
-        var_w = cv2.sqrBoxFilter(warped, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REPLICATE)
-        var_w -= mu_w * mu_w
-        np.maximum(var_w, 0, out=var_w)
-        cov = _box(warped * r, k)
-        cov -= mu_w * mu_r
-        np.sqrt(var_w, out=var_w)
-        var_w *= std_r
-        var_w += 1e-6
-        cov /= var_w
-        c = np.subtract(1.0, cov, dtype=np.float32)
-        np.clip(c, 0.0, 2.0, out=c)
-        np.copyto(c, 2.0, where=outside)
         # the third row of M is the projective depth: the plane point is in front of the source where > 0
         corners = np.array([[0, 0, 1], [W - 1, 0, 1], [0, H - 1, 1], [W - 1, H - 1, 1]], float) @ M[2]
         if corners.min() <= 0:
             y, x = np.mgrid[0:H, 0:W]
-            c[(M[2, 0] * x + M[2, 1] * y + M[2, 2]) <= 0] = 2.0
-        return c
+            outside |= (M[2, 0] * x + M[2, 1] * y + M[2, 2]) <= 0
+        return _ncc_against(warped, outside.view(np.uint8), r, mu_r, std_r, k)
+
+    def pixel_cost(self, r: np.ndarray, mu_r, std_r, inv_depth: np.ndarray, k: int) -> np.ndarray:
+        """(H, W) float32 cost 1 - NCC with every reference pixel at its own inverse depth
+        inv_depth (H, W) (1/m); 2 where outside the source or behind it."""
+        warped = np.empty(r.shape, np.float32)
+        outside = np.empty(r.shape, np.uint8)
+        warp_at_inverse_depths(self.img, self.A, self.e, inv_depth, warped, outside)
+        return _ncc_against(warped, outside, r, mu_r, std_r, k)
 
 
 def mean_of_smallest(costs: list[np.ndarray], n: int) -> np.ndarray:
-    """Per pixel, the mean of the n smallest of S (H, W) arrays: the sum less the S - n
-    largest, which S - n bubble passes of elementwise max/min move to the end."""
-    a = [c.copy() for c in costs]
-    s = len(a)
-    for p in range(s - n):
-        for j in range(s - 1 - p):
-            hi = np.maximum(a[j], a[j + 1])
-            np.minimum(a[j], a[j + 1], out=a[j])
-            a[j + 1] = hi
-    total = a[0].copy()
-    for x in a[1:n]:
-        total += x
-    total /= n
-    return total
+    """Per pixel, the mean of the n smallest of S (H, W) arrays."""
+    out = np.empty(costs[0].shape, np.float32)
+    mean_of_smallest_stack(np.stack(costs).astype(np.float32, copy=False), n, out)
+    return out
+
+
+def _running_minimum(costs, count: int, shape, workers: int, progress=None):
+    """Feed the hypotheses 0..count-1 (`costs(i)` -> (H, W) cost), `workers` at a time on
+    threads, into a running minimum: (best cost, its index, the costs at index - 1 and
+    index + 1 for the parabola; 2 where there is none)."""
+    best = np.full(shape, np.inf, np.float32)
+    idx = np.zeros(shape, np.int32)
+    lo = np.full(shape, 2.0, np.float32)  # cost at idx - 1
+    hi = np.full(shape, 2.0, np.float32)  # cost at idx + 1
+    prev = np.full(shape, 2.0, np.float32)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for start in range(0, count, workers):
+            chunk = range(start, min(count, start + workers))
+            for i, c in zip(chunk, pool.map(costs, chunk)):
+                np.copyto(hi, c, where=idx == i - 1)
+                better = c < best
+                np.copyto(best, c, where=better)
+                np.copyto(idx, i, where=better)
+                np.copyto(lo, prev, where=better)
+                np.copyto(hi, 2.0, where=better)
+                prev = c
+            if progress is not None:
+                progress(len(chunk))
+    return best, idx, lo, hi
+
+
+def _parabola(best, lo, hi, interior) -> np.ndarray:
+    """Sub-hypothesis offset in [-0.5, 0.5] of the minimum through the three costs."""
+    denom = lo - 2 * best + hi
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where((denom > 1e-9) & interior, 0.5 * (lo - hi) / denom, 0.0)
+    return np.clip(offset, -0.5, 0.5)
+
+
+def _inverse_depth(ref, ref_img, sources, inv: np.ndarray, opt: SweepOptions, workers: int, progress=None):
+    """The best inverse depth (H, W) float32 of every pixel over the hypotheses `inv`
+    (1/m, uniform), its NCC, whether it is interior to the hypotheses searched (a minimum
+    at the edge of a search is no minimum), and the window's intensity spread."""
+    H, W = ref_img.shape
+    k = opt.window
+    r = np.ascontiguousarray(ref_img, np.float32)
+    mu_r = _box(r, k)
+    std_r = np.sqrt(np.maximum(_box(r * r, k) - mu_r * mu_r, 0))
+    n_best = max(1, (len(sources) + 1) // 2)
+    srcs = [_Source(ref, cam, img) for cam, img in sources]
+    step = inv[1] - inv[0] if len(inv) > 1 else 0.0
+    coarse = opt.coarse(H, W)
+    if coarse is None:
+        def cost(i: int) -> np.ndarray:
+            d = float(1.0 / inv[i])
+            return mean_of_smallest([s.plane_cost(ref, r, mu_r, std_r, d, k) for s in srcs], n_best)
+
+        best, idx, lo, hi = _running_minimum(cost, len(inv), (H, W), workers, progress)
+        interior = (idx > 0) & (idx < len(inv) - 1)
+        q = inv[idx] + _parabola(best, lo, hi, interior) * step
+        return q.astype(np.float32), 1.0 - best, interior, std_r
+    # the coarser level's answer (its inverse depth, bilinear: a slanted surface stays
+    # slanted), then searches around it and around the good matches near poor ones
+    copt, h, w = coarse
+    small = [(c.scaled(w, h), cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)) for c, img in sources]
+    q_coarse, _, _, _ = _inverse_depth(ref.scaled(w, h), cv2.resize(r, (w, h), interpolation=cv2.INTER_AREA), small,
+                                       np.linspace(inv[0], inv[-1], copt.num_depths), copt, workers, progress)
+    lo_q, hi_q = min(inv[0], inv[-1]), max(inv[0], inv[-1])
+    rad = opt.refine_radius
+
+    def search_around(start: np.ndarray) -> list[np.ndarray]:
+        """[rank, best cost, inverse depth, interior] of the 2 rad + 1 hypotheses start +
+        o * step, o = -rad..rad, every pixel at its own inverse depth."""
+        centre = (np.clip(start, lo_q, hi_q) - inv[0]) / step  # on this level's hypothesis grid
+        base = (inv[0] + (centre - rad) * step).astype(np.float32)
+
+        def cost(o: int) -> np.ndarray:
+            q = base + np.float32(o * step)
+            return mean_of_smallest([s.pixel_cost(r, mu_r, std_r, q, k) for s in srcs], n_best)
+
+        best, idx, lo, hi = _running_minimum(cost, 2 * rad + 1, (H, W), workers, progress)
+        grid = centre - rad + idx
+        interior = (idx > 0) & (idx < 2 * rad) & (grid > 0.5) & (grid < len(inv) - 1.5)
+        q = base + (idx + _parabola(best, lo, hi, interior)) * step
+        # a minimum inside its search beats one at an edge of it (no minimum), then the lower cost
+        return [np.where(interior, best, best + 4.0), best, q.astype(np.float32), interior]
+
+    found = search_around(cv2.resize(q_coarse, (W, H), interpolation=cv2.INTER_LINEAR))
+    for side in opt.reseed_windows:
+        good = ((1.0 - found[1] >= opt.min_ncc) & found[3]).astype(np.float32)
+        total = cv2.boxFilter(found[2] * good, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REPLICATE)
+        share = cv2.boxFilter(good, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REPLICATE)
+        other = search_around(np.where(share > 1e-3, total / np.maximum(share, 1e-3), found[2]))
+        better = other[0] < found[0]
+        for f, x in zip(found, other):
+            np.copyto(f, x, where=better)
+    _, best, q, interior = found
+    return q.astype(np.float32), 1.0 - best, interior, std_r
 
 
 def plane_sweep(
@@ -120,54 +250,21 @@ def plane_sweep(
     opt: SweepOptions,
     progress=None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Depth (H, W) and NCC score (H, W) of `ref`; depth 0 where filtered out."""
-    H, W = ref_img.shape
-    k = opt.window
-    r = np.ascontiguousarray(ref_img, np.float32)
-    mu_r = _box(r, k)
-    std_r = np.sqrt(np.maximum(_box(r * r, k) - mu_r * mu_r, 0))
-    inv = np.linspace(1.0 / depth_range[0], 1.0 / depth_range[1], opt.num_depths)
-    n_best = max(1, (len(sources) + 1) // 2)
-    srcs = [_Source(cam, img) for cam, img in sources]
-    best = np.full((H, W), np.inf, np.float32)
-    idx = np.zeros((H, W), np.int32)
-    lo = np.full((H, W), 2.0, np.float32)  # cost at idx - 1
-    hi = np.full((H, W), 2.0, np.float32)  # cost at idx + 1
-    prev = np.full((H, W), 2.0, np.float32)
-    def hypothesis_cost(d: float) -> np.ndarray:
-        return mean_of_smallest([s.cost(ref, r, mu_r, std_r, d, k) for s in srcs], n_best)
+    """Depth (H, W) and NCC score (H, W) of `ref`; depth 0 where filtered out.
 
+    With opt.levels > 0 the sweep runs coarse to fine: the full set of hypotheses only at
+    the coarsest level, each finer level searching around the coarser answer."""
+    inv = np.linspace(1.0 / depth_range[0], 1.0 / depth_range[1], opt.num_depths)
     workers = os.cpu_count() or 1
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # the hypotheses run in parallel already; OpenCV's own threads only add overhead
     try:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            depths = 1.0 / inv
-            for start in range(0, len(depths), workers):
-                chunk = depths[start : start + workers]
-                for i, c in enumerate(pool.map(hypothesis_cost, [float(d) for d in chunk]), start):
-                    np.copyto(hi, c, where=idx == i - 1)
-                    better = c < best
-                    np.copyto(best, c, where=better)
-                    np.copyto(idx, i, where=better)
-                    np.copyto(lo, prev, where=better)
-                    np.copyto(hi, 2.0, where=better)
-                    prev = c
-                if progress is not None:
-                    progress(len(chunk))
+        q, ncc, interior, std_r = _inverse_depth(ref, ref_img, sources, inv, opt, workers, progress)
     finally:
         cv2.setNumThreads(cv_threads)
-    denom = lo - 2 * best + hi
-    interior = (idx > 0) & (idx < opt.num_depths - 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        offset = np.where((denom > 1e-9) & interior, 0.5 * (lo - hi) / denom, 0.0)
-    offset = np.clip(offset, -0.5, 0.5)
-    step = inv[1] - inv[0] if opt.num_depths > 1 else 0.0
-    depth = 1.0 / (inv[idx] + offset * step)
-    ncc_best = 1.0 - best
-    keep = (ncc_best >= opt.min_ncc) & (std_r >= opt.min_texture_std) & interior
-    depth = np.where(keep, depth, 0.0)
-    return depth.astype(np.float32), ncc_best.astype(np.float32)
+    keep = (ncc >= opt.min_ncc) & (std_r >= opt.min_texture_std) & interior & (q > 0)
+    depth = np.where(keep, 1.0 / np.where(q > 0, q, 1.0), 0.0)
+    return depth.astype(np.float32), ncc.astype(np.float32)
 
 
 def geometric_filter(

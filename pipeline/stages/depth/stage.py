@@ -44,15 +44,17 @@ class DepthParams(Params):
     scale: float = param(1.0, "depth resolution as a fraction of the undistorted photos", gt=0, le=1)
     max_size: int = param(800, "and at most this many pixels on the longest side (0 = no limit)", ge=0)
     num_depths: int = param(160, "plane-sweep hypotheses, uniform in inverse depth", ge=8)
+    levels: int = param(1, "coarse-to-fine levels: each coarser level sweeps half the depths at half the resolution, each finer one searches only around its answer (0 = one sweep of every depth at full resolution)", ge=0, le=4)
+    refine_radius: int = param(3, "at a finer level, hypotheses searched either side of each starting depth (the coarser answer, the good matches nearby)", ge=1)
     window: int = param(7, "NCC window side in pixels (odd)", ge=3)
     num_sources: int = param(5, "source views per reference view", ge=1)
     min_triangulation_deg: float = param(2.0, "sources that see the shared SfM points at a smaller median angle are not used", ge=0)
     min_ncc: float = param(0.3, "photometric filter: lowest matching NCC kept", ge=-1, le=1)
     min_texture_std: float = param(0.004, "photometric filter: windows with less intensity spread (0..1) get no depth", ge=0)
-    max_reproj_px: float = param(1.0, "geometric consistency: largest reprojection error in pixels", gt=0)
+    max_reproj_px: float = param(1.5, "geometric consistency: largest reprojection error in pixels", gt=0)
     max_rel_depth: float = param(0.01, "geometric consistency: largest relative depth difference", gt=0)
     consistency_views: int = param(10, "consistency is checked against this many nearest views with a depth map", ge=1)
-    min_consistent: int = param(3, "views that must agree for a depth to be kept", ge=1)
+    min_consistent: int = param(2, "views that must agree for a depth to be kept", ge=1)
     fuse: bool = param(True, "run pycolmap.stereo_fusion of the filtered maps into fused.ply")
 
     def check(self) -> None:
@@ -171,17 +173,19 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
     depth maps and the consistent-view counts; records each view's depth range in `info`."""
     from .mvs import SweepOptions, geometric_filter, plane_sweep
 
-    opt = SweepOptions(num_depths=p.num_depths, window=p.window, min_ncc=p.min_ncc, min_texture_std=p.min_texture_std)
+    opt = SweepOptions(num_depths=p.num_depths, window=p.window, min_ncc=p.min_ncc, min_texture_std=p.min_texture_std,
+                       levels=p.levels, refine_radius=p.refine_radius)
     needed = set(names).union(*(sources[n] for n in names))
     grays = {n: _gray(ctx.out / "images" / n) for n in sorted(needed)}
     photometric = {}
-    task = ctx.progress.task("plane sweep", len(names) * p.num_depths)
+    per_view = {n: opt.hypotheses(cams[n].height, cams[n].width) for n in names}
+    task = ctx.progress.task("plane sweep", sum(per_view.values()))
     for n in names:
         rng = depth_range(full[n], points[visibility.get(n, np.zeros(0, int))])
         if rng is None:
             ctx.warn(f"{n}: too few SfM points to bound the depth range; no depth map")
             info[n] = {"sources": sources[n], "skipped": True}
-            task.advance(p.num_depths)
+            task.advance(per_view[n])
             continue
         d, _ = plane_sweep(cams[n], grays[n], [(cams[s], grays[s]) for s in sources[n]], rng, opt, progress=task.advance)
         photometric[n] = d
@@ -302,7 +306,7 @@ def space_needed(inputs, params: DepthParams, source) -> int:
 
 STAGE = Stage(
     name="depth",
-    version="2",
+    version="3",
     params=DepthParams,
     needs=("sfm", "split"),
     run=run,
