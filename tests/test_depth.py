@@ -185,3 +185,25 @@ def test_plane_homography_maps_a_plane_point_between_the_views():
     uv_src, _ = src.project(Xw[None])
     m = plane_homography(ref, src, 4.0) @ np.array([uv_ref[0], uv_ref[1], 1.0])
     assert np.allclose(m[:2] / m[2], uv_src[0] - 0.5, atol=1e-9)
+
+
+def test_depth_maps_say_how_many_views_confirm_each_depth(small_depth_run):
+    """read_depth carries the consistency counts; `confirmed` keeps the depths that at
+    least that many views confirm (what the LDI asks for), and every kept depth has the
+    stage's own minimum."""
+    from pipeline.core.cache import Cache
+    from pipeline.stages.depth import read_depth
+
+    _, wd = small_depth_run
+    cache = Cache(wd)
+    key = next(s["key"] for s in json.loads((wd / "out" / "run.json").read_text())["stages"] if s["stage"] == "depth")
+    maps = read_depth(cache.load("depth", key))
+    assert maps.consistent is not None and set(maps.consistent) == set(maps.depths)
+    for n, d in maps.depths.items():
+        count = maps.consistent[n]
+        assert count.shape == d.shape
+        assert np.all(count[d > 0] >= 2)  # depth.min_consistent
+        strict = maps.confirmed(n, 3)
+        assert np.array_equal(strict > 0, (d > 0) & (count >= 3))
+        assert np.array_equal(strict[strict > 0], d[strict > 0])
+    assert sum(np.count_nonzero(maps.confirmed(n, 3)) for n in maps.depths) < sum(np.count_nonzero(d) for d in maps.depths.values())

@@ -113,7 +113,9 @@ def test_ldi_end_to_end_and_layers_one(small_depth_run):
     from pipeline.core.run import run_pipeline
 
     photos, wd = small_depth_run
-    fast = SMALL_DEPTH + ("path.duration=1", "path.fps=10")
+    # 10 views at 80x60: a surface behind the front one is seen, and confirmed, by few of
+    # them, so the LDI takes every depth the depth stage kept (ldi.min_consistent 2)
+    fast = SMALL_DEPTH + ("path.duration=1", "path.fps=10", "ldi.min_consistent=2")
     scores = {}
     for layers in (1, 4):
         cfg = build_config(None, fast + (f"ldi.layers={layers}",), {("run", "method"): "ldi"})

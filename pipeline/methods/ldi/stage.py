@@ -52,6 +52,7 @@ class LdiParams(Params):
     layers: int = param(4, "layers kept per pixel; 1 = plain depth-image warping", ge=1)
     depth_tolerance: float = param(0.02, "relative depth gap that separates two surfaces", gt=0, lt=1)
     min_support: float = param(0.5, "cosine-weighted samples a layer needs to be kept", ge=0)
+    min_consistent: int = param(4, "depths fewer neighbouring views confirm are left out (every kept sample is warped into the new views, so a wrong one is a visible floater; the depth stage keeps what depth.min_consistent views confirm)", ge=1)
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
@@ -150,7 +151,7 @@ def run(ctx: StageContext) -> dict:
     if not names:
         raise InputError("ldi: the depth stage produced no depth maps for the training views")
     # photos at the depth maps' resolution
-    views = [(dmaps.cameras[n], dmaps.depths[n], read_rgb_float(dmaps.image_path(n))) for n in names]
+    views = [(dmaps.cameras[n], dmaps.confirmed(n, p.min_consistent), read_rgb_float(dmaps.image_path(n))) for n in names]
     cams = [v[0] for v in views]
     refs = choose_references(cams, p.references)
     info = {"references": []}
@@ -191,7 +192,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="3",
+    version="4",
     params=LdiParams,
     needs=("depth", "sfm", "split"),
     run=run,

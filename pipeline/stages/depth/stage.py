@@ -274,10 +274,21 @@ class DepthMaps:
     artifact: Artifact
     cameras: dict[str, Camera]
     depths: dict[str, np.ndarray]
+    consistent: dict[str, np.ndarray] | None
+    """per view, (H, W) uint8 how many neighbouring views confirm each depth; None where
+    the backend does not count them (COLMAP's maps are only kept or not)"""
 
     def image_path(self, name: str) -> Path:
         """The view's photo at the depth maps' resolution."""
         return self.artifact.file("images/" + name)
+
+    def confirmed(self, name: str, views: int) -> np.ndarray:
+        """The view's depth map with only the depths at least `views` views confirm (all
+        of its depths where the backend does not count them)."""
+        d = self.depths[name]
+        if self.consistent is None:
+            return d
+        return np.where(self.consistent[name] >= views, d, 0.0).astype(np.float32)
 
 
 def read_depth(artifact: Artifact) -> DepthMaps:
@@ -287,7 +298,9 @@ def read_depth(artifact: Artifact) -> DepthMaps:
         f = artifact.file(f"stereo/depth_maps/{n}.geometric.bin")
         if f.exists():
             depths[n] = read_colmap_array(f)
-    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths)
+    counted = json.loads(artifact.file("depth.json").read_text()).get("backend") == "cpu"
+    consistent = {n: np.load(artifact.file(f"stereo/confidence/{os.path.splitext(n)[0]}.npy")) for n in depths} if counted else None
+    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, consistent)
 
 
 def space_needed(inputs, params: DepthParams, source) -> int:
