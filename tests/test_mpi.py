@@ -279,7 +279,8 @@ def test_mpi_renderer_blends_the_nearest_references(kernels):
     red[3] = (255, 0, 0, 255)
     blue = red.copy()
     blue[3] = (0, 0, 255, 255)
-    r = MpiRenderer([Mpi(grid_a, red), Mpi(grid_b, blue)], radius=5.0, blend=2, kernels=kernels)
+    mpis = [Mpi(grid_a, red), Mpi(grid_b, blue)]
+    r = MpiRenderer(mpis, radius=5.0, blend=2, kernels=kernels)
     near_a = r.render(_camera((0.05, 0.0, 0.0), (0.05, 0.0, 10.0)))
     near_b = r.render(_camera((0.95, 0.0, 0.0), (0.95, 0.0, 10.0)))
     centre = (slice(H // 2 - 5, H // 2 + 5), slice(W // 2 - 5, W // 2 + 5))
@@ -290,9 +291,9 @@ def test_mpi_renderer_blends_the_nearest_references(kernels):
     from pipeline.render import view_costs
 
     between = _camera((0.4, 0.05, 0.0), (0.4, 0.0, 10.0))
-    w = 1.0 / view_costs([m.grid.camera for m in r.mpis], between, 5.0)
+    w = 1.0 / view_costs([m.grid.camera for m in mpis], between, 5.0)
     w = w / w.sum()
-    a, b = (render_mpi(m, between, r.background, kernels=kernels) for m in r.mpis)
+    a, b = (render_mpi(m, between, r.background, kernels=kernels) for m in mpis)
     both = r.render(between)
     np.testing.assert_allclose(both.rgb, w[0] * a.rgb + w[1] * b.rgb, atol=1e-5)
     np.testing.assert_allclose(both.alpha, w[0] * a.alpha + w[1] * b.alpha, atol=1e-5)

@@ -235,12 +235,14 @@ def render_kernel(name: str = "auto"):
 
 
 class _Planes:
-    """One MPI as the chosen kernel reads it: its texels and occupancy tables."""
+    """One MPI as the chosen kernel reads it: its grid, texels and occupancy tables (only
+    the kernel's copy of the planes is kept: the C++ kernel's bordered texels, or the
+    planes themselves for numba)."""
 
     def __init__(self, mpi: Mpi, kernel: str, occupancy: np.ndarray | None = None):
         from . import render_cpp
 
-        self.mpi = mpi
+        self.grid = mpi.grid
         self.kernel = kernel
         self.occupancy = occupancy_tables(mpi.planes) if occupancy is None else occupancy
         self.texels = render_cpp.packed_texels(mpi.planes) if kernel == "cpp" else mpi.planes
@@ -249,8 +251,8 @@ class _Planes:
         """Add `weight` times this MPI's composite seen from `target` to the accumulators."""
         from . import render_cpp
 
-        num, den_coeffs = self.mpi.grid.depth_in(target)
-        homographies = self.mpi.grid.homographies(target)
+        num, den_coeffs = self.grid.depth_in(target)
+        homographies = self.grid.homographies(target)
         if self.kernel == "cpp":
             render_cpp.render_planes(self.texels, self.occupancy, BLOCK, homographies, num, den_coeffs, weight, rgb, cover, depth)
         else:
@@ -284,14 +286,13 @@ class MpiRenderer:
 
     def __init__(self, mpis: list[Mpi], radius: float, blend: int = 2, background=BACKGROUND, kernels: str = "auto"):
         kernel = render_kernel(kernels)
-        self.mpis = mpis
         self.planes = [_Planes(m, kernel) for m in mpis]
         self.radius = radius
         self.blend = blend
         self.background = np.asarray(background, np.float32)
 
     def render(self, camera: Camera) -> RenderResult:
-        costs = view_costs([m.grid.camera for m in self.mpis], camera, self.radius)
+        costs = view_costs([p.grid.camera for p in self.planes], camera, self.radius)
         order = np.argsort(costs)[: self.blend]
         w = 1.0 / np.maximum(costs[order], 1e-6)
         return _composite([self.planes[i] for i in order], w / w.sum(), camera, self.background)
