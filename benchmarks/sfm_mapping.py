@@ -74,14 +74,13 @@ def main():
     db = a.db or a.workdir / "mapping_bench.db"
     with tempfile.TemporaryDirectory() as tmp:
         ctx = StageContext(stage="sfm", params=params, inputs={"ingest": ingest}, out=Path(tmp), progress=StageProgress("sfm", enabled=False))
-        reader, fixed = sfm._reader_options(params, manifest)
+        reader, fixed = sfm.reader_options(params, manifest)
         if not db.exists():
             t0 = time.perf_counter()
             pycolmap.set_random_seed(params.seed)
             work = Path(tmp) / "match"
             work.mkdir()
-            priors = sfm._extract(ctx, work / "database.db", manifest.images_dir, manifest, reader, fixed)
-            matcher = sfm._choose_and_match(ctx, work / "database.db", manifest, work)
+            priors, matcher = sfm.match_into_database(ctx, work / "database.db", manifest, work, reader, fixed)
             shutil.copy(work / "database.db", db)
             Path(f"{db}.json").write_text(json.dumps({"focal_priors": priors, "matcher": matcher, "seconds": time.perf_counter() - t0}))
             print(f"extraction and matching ({matcher}): {time.perf_counter() - t0:.0f} s", flush=True)
@@ -95,7 +94,7 @@ def main():
             for path, value in VARIANTS[name].items():
                 set_option(opts, path, value)
             t0 = time.perf_counter()
-            rec = sfm._map(ctx, run / "database.db", manifest.images_dir, run / "mapping", fixed, len(manifest.photos), options=opts)
+            rec = sfm.map_database(ctx, run / "database.db", manifest.images_dir, run / "mapping", fixed, len(manifest.photos), options=opts)
             t_map = time.perf_counter() - t0
             mapped = pose_errors(cameras_from_reconstruction(rec), truth)
             t0 = time.perf_counter()

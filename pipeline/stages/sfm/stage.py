@@ -177,7 +177,7 @@ def incremental_options(p: SfmParams, fixed_camera: bool):
     return opts
 
 
-def _map(ctx: StageContext, db: Path, images: Path, out: Path, fixed_camera: bool, num_photos: int, options=None):
+def map_database(ctx: StageContext, db: Path, images: Path, out: Path, fixed_camera: bool, num_photos: int, options=None):
     """Map the matched database into `out`; the model with the most registered images.
     options: the incremental mapper's options where not incremental_options' (benchmarks)."""
     import pycolmap
@@ -257,7 +257,7 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
     database.clear_two_view_geometries()
     database.close()
     _match(ctx, db, "sequential", MEND_OVERLAP)
-    retry = _map(ctx, db, images, work / "mapping_mended", fixed_camera, num_photos)
+    retry = map_database(ctx, db, images, work / "mapping_mended", fixed_camera, num_photos)
     retry_jumps = path_jumps(cameras_from_reconstruction(retry))
     if len(retry_jumps) < len(jumps) and retry.num_reg_images() >= rec.num_reg_images():
         if retry_jumps:
@@ -269,7 +269,7 @@ def _mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec,
     return rec, False
 
 
-def _reader_options(p: SfmParams, manifest: Manifest):
+def reader_options(p: SfmParams, manifest: Manifest):
     """pycolmap's image reader options: the camera model and, when the intrinsics are
     given, their values scaled to the ingested photos. Returns (options, fixed camera)."""
     import pycolmap
@@ -331,6 +331,14 @@ def _extract(ctx: StageContext, db: Path, images: Path, manifest: Manifest, read
     return {} if fixed_camera else _set_focal_priors(db, groups)
 
 
+
+def match_into_database(ctx: StageContext, db: Path, manifest: Manifest, work: Path, reader, fixed_camera: bool) -> tuple[dict, str]:
+    """The features of every photo and their verified matches into the database `db`, as
+    the stage makes them (reader, fixed_camera: reader_options). Returns the focal-length
+    priors ({camera_id: focal in pixels}) and a description of the matching used."""
+    priors = _extract(ctx, db, manifest.images_dir, manifest, reader, fixed_camera)
+    return priors, _choose_and_match(ctx, db, manifest, work)
+
 def _set_focal_priors(db: Path, groups: dict) -> dict:
     """Write each group's focal length into its database camera; returns {camera_id:
     EXIF focal length in px} of the cameras that have one."""
@@ -364,12 +372,11 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     p: SfmParams = ctx.params
     images = manifest.images_dir
     num = len(manifest.photos)
-    reader, fixed_camera = _reader_options(p, manifest)
+    reader, fixed_camera = reader_options(p, manifest)
     pycolmap.set_random_seed(p.seed)  # RANSAC in two-view verification
     db = work / "database.db"
-    focal_priors = _extract(ctx, db, images, manifest, reader, fixed_camera)
-    matcher = _choose_and_match(ctx, db, manifest, work)
-    rec = _map(ctx, db, images, work / "mapping", fixed_camera, num)
+    focal_priors, matcher = match_into_database(ctx, db, manifest, work, reader, fixed_camera)
+    rec = map_database(ctx, db, images, work / "mapping", fixed_camera, num)
     if matcher.startswith("sequential"):
         rec, mended = _mend_path_jumps(ctx, db, images, work, rec, fixed_camera, num)
         if mended:
