@@ -207,3 +207,16 @@ def test_depth_maps_say_how_many_views_confirm_each_depth(small_depth_run):
         assert np.array_equal(strict > 0, (d > 0) & (count >= 3))
         assert np.array_equal(strict[strict > 0], d[strict > 0])
     assert sum(np.count_nonzero(maps.confirmed(n, 3)) for n in maps.depths) < sum(np.count_nonzero(d) for d in maps.depths.values())
+
+
+def test_confirmed_asks_no_more_views_than_there_are():
+    """With 3 depth maps a depth can be confirmed by 2 other views at most: asking for 4
+    keeps what both confirm, not nothing."""
+    from pipeline.stages.depth.stage import DepthMaps
+
+    d = np.full((2, 3), 5.0, np.float32)
+    counts = np.array([[0, 1, 2], [2, 1, 0]], np.uint8)
+    maps = DepthMaps(None, {}, {"a": d, "b": d, "c": d}, {"a": counts, "b": counts, "c": counts})
+    assert np.array_equal(maps.confirmed("a", 4) > 0, counts >= 2)
+    assert np.array_equal(maps.confirmed("a", 1) > 0, counts >= 1)
+    assert np.array_equal(DepthMaps(None, {}, {"a": d}, None).confirmed("a", 4), d)

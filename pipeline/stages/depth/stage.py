@@ -283,12 +283,14 @@ class DepthMaps:
         return self.artifact.file("images/" + name)
 
     def confirmed(self, name: str, views: int) -> np.ndarray:
-        """The view's depth map with only the depths at least `views` views confirm (all
-        of its depths where the backend does not count them)."""
+        """The view's depth map with only the depths at least `views` other views confirm,
+        or all the others where there are fewer (as the depth stage's own filter does); all
+        of its depths where the backend does not count them."""
         d = self.depths[name]
         if self.consistent is None:
             return d
-        return np.where(self.consistent[name] >= views, d, 0.0).astype(np.float32)
+        need = min(views, max(1, len(self.depths) - 1))
+        return np.where(self.consistent[name] >= need, d, 0.0).astype(np.float32)
 
 
 def read_depth(artifact: Artifact) -> DepthMaps:
