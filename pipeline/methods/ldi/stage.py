@@ -192,7 +192,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="4",
+    version="5",
     params=LdiParams,
     needs=("depth", "sfm", "split"),
     run=run,
