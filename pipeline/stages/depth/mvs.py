@@ -173,6 +173,26 @@ def _running_minimum(costs, count: int, shape, workers: int, progress=None):
     return best, idx, lo, hi
 
 
+@dataclass
+class _Minimum:
+    """Per pixel (H, W), a search's lowest cost, its inverse depth (1/m, float32) and
+    whether it lies inside the search (a minimum at an edge of a search is no minimum)."""
+
+    best: np.ndarray
+    q: np.ndarray
+    interior: np.ndarray
+
+    def rank(self) -> np.ndarray:
+        """A minimum inside its search before one at an edge, then the lower cost."""
+        return np.where(self.interior, self.best, self.best + 4.0)
+
+    def take_better(self, other: "_Minimum") -> None:
+        """Keep, pixel by pixel, whichever of self and other ranks first."""
+        better = other.rank() < self.rank()
+        for mine, theirs in ((self.best, other.best), (self.q, other.q), (self.interior, other.interior)):
+            np.copyto(mine, theirs, where=better)
+
+
 def _parabola(best, lo, hi, interior) -> np.ndarray:
     """Sub-hypothesis offset in [-0.5, 0.5] of the minimum through the three costs."""
     denom = lo - 2 * best + hi
@@ -212,9 +232,9 @@ def _inverse_depth(ref, ref_img, sources, inv: np.ndarray, opt: SweepOptions, wo
     lo_q, hi_q = min(inv[0], inv[-1]), max(inv[0], inv[-1])
     rad = opt.refine_radius
 
-    def search_around(start: np.ndarray) -> list[np.ndarray]:
-        """[rank, best cost, inverse depth, interior] of the 2 rad + 1 hypotheses start +
-        o * step, o = -rad..rad, every pixel at its own inverse depth."""
+    def search_around(start: np.ndarray) -> _Minimum:
+        """The minimum over the 2 rad + 1 hypotheses start + o * step, o = -rad..rad,
+        every pixel at its own inverse depth."""
         centre = (np.clip(start, lo_q, hi_q) - inv[0]) / step  # on this level's hypothesis grid
         base = (inv[0] + (centre - rad) * step).astype(np.float32)
 
@@ -226,20 +246,15 @@ def _inverse_depth(ref, ref_img, sources, inv: np.ndarray, opt: SweepOptions, wo
         grid = centre - rad + idx
         interior = (idx > 0) & (idx < 2 * rad) & (grid > 0.5) & (grid < len(inv) - 1.5)
         q = base + (idx + _parabola(best, lo, hi, interior)) * step
-        # a minimum inside its search beats one at an edge of it (no minimum), then the lower cost
-        return [np.where(interior, best, best + 4.0), best, q.astype(np.float32), interior]
+        return _Minimum(best, q.astype(np.float32), interior)
 
     found = search_around(cv2.resize(q_coarse, (W, H), interpolation=cv2.INTER_LINEAR))
     for side in opt.reseed_windows:
-        good = ((1.0 - found[1] >= opt.min_ncc) & found[3]).astype(np.float32)
-        total = cv2.boxFilter(found[2] * good, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REPLICATE)
+        good = ((1.0 - found.best >= opt.min_ncc) & found.interior).astype(np.float32)
+        total = cv2.boxFilter(found.q * good, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REPLICATE)
         share = cv2.boxFilter(good, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REPLICATE)
-        other = search_around(np.where(share > 1e-3, total / np.maximum(share, 1e-3), found[2]))
-        better = other[0] < found[0]
-        for f, x in zip(found, other):
-            np.copyto(f, x, where=better)
-    _, best, q, interior = found
-    return q.astype(np.float32), 1.0 - best, interior, std_r
+        found.take_better(search_around(np.where(share > 1e-3, total / np.maximum(share, 1e-3), found.q)))
+    return found.q, 1.0 - found.best, found.interior, std_r
 
 
 def plane_sweep(
