@@ -282,6 +282,12 @@ def plane_sweep(
     return depth.astype(np.float32), ncc.astype(np.float32)
 
 
+def views_required(asked: int, others: int) -> int:
+    """How many other views must confirm a depth when `asked` are asked for and `others`
+    could: never more than there are (at least one)."""
+    return min(asked, max(1, others))
+
+
 def geometric_filter(
     cams: dict[str, Camera],
     depths: dict[str, np.ndarray],
@@ -314,7 +320,7 @@ def geometric_filter(
                 np.linalg.inv(ref.K), src.K, ref.K, np.linalg.inv(src.K), R, t, R.T, -R.T @ t,
                 float(max_reproj_px), float(max_rel_depth), count,
             )
-        need = min(min_consistent, max(1, len(others)))
+        need = views_required(min_consistent, len(others))
         out[name] = np.where(count >= need, d, 0.0).astype(np.float32)
         counts[name] = np.minimum(count, 255).astype(np.uint8)
     return out, counts

@@ -286,10 +286,12 @@ class DepthMaps:
         """The view's depth map with only the depths at least `views` other views confirm,
         or all the others where there are fewer (as the depth stage's own filter does); all
         of its depths where the backend does not count them."""
+        from .mvs import views_required
+
         d = self.depths[name]
         if self.consistent is None:
             return d
-        need = min(views, max(1, len(self.depths) - 1))
+        need = views_required(views, len(self.depths) - 1)
         return np.where(self.consistent[name] >= need, d, 0.0).astype(np.float32)
 
 
