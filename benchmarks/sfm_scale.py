@@ -11,7 +11,8 @@ seeds: the sample capture (`ibr sample --seed S`, 32 views, 480x360) for each se
 growth: synthetic captures of N views (`ibr sample --views N --novel 0 --size 640x480
 --path P`), ordered (the arc) and unordered (random viewpoints), through sfm with the
 default matcher and each mapper: registered share, median rotation error, seconds per photo.
-Each row is one fresh workdir; results are appended to benchmarks/results/sfm_scale.json.
+Each row is one fresh workdir (in a temporary folder, or kept under --keep DIR); results are
+appended to benchmarks/results/sfm_scale.json.
 """
 
 from __future__ import annotations
@@ -129,9 +130,15 @@ def main() -> None:
     s.add_argument("--views", type=_ints, default=[50, 100, 200, 400])
     s.add_argument("--paths", default="random,arc", type=lambda t: t.split(","))
     s.add_argument("--mappers", default="incremental,global", type=lambda t: t.split(","))
+    ap.add_argument("--keep", type=Path, default=None, help="keep the captures and workdirs in this folder")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory(prefix="ibr-sfm-scale-") as tmp:
-        rows = {"size": size, "seeds": seeds, "growth": growth}[args.bench](args, Path(tmp))
+    bench = {"size": size, "seeds": seeds, "growth": growth}[args.bench]
+    if args.keep:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        rows = bench(args, args.keep.resolve())
+    else:
+        with tempfile.TemporaryDirectory(prefix="ibr-sfm-scale-") as tmp:
+            rows = bench(args, Path(tmp))
     doc = json.loads(OUT.read_text()) if OUT.is_file() else {"rows": []}
     stamp = time.strftime("%Y-%m-%d %H:%M")
     doc["rows"] += [{**r, "when": stamp, "command": " ".join(["benchmarks/sfm_scale.py", *sys.argv[1:]])} for r in rows]
