@@ -44,6 +44,8 @@ AA_OFFSETS = ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75))  # 2x2 ant
 AA_MAX_PIXELS = 4_000_000  # larger photos: one sample a pixel
 TEXTURE_METRES = 12.0  # the texture spans 12 m, more than the room: no repetition
 TARGET = np.array([0.0, 0.4, 0.55])
+ROOM_HALF_WIDTH = 3.9  # the side walls' inner faces at x = -+3.9 m
+CAMERA_WALL_MARGIN = 0.5  # random viewpoints stay this far inside them
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -143,8 +145,11 @@ def _cameras(views: int, novel: int, width: int, height: int, path: str = "arc",
         rng = np.random.default_rng(1_000 + seed)
 
         def draw(name):
-            shift = (rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2))
-            return cam(rng.uniform(-60, 60), rng.uniform(3.2, 5.0), rng.uniform(0.9, 2.1), name, shift)
+            while True:  # far out to the side the eye would sit in or behind a side wall
+                shift = (rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2))
+                c = cam(rng.uniform(-60, 60), rng.uniform(3.2, 5.0), rng.uniform(0.9, 2.1), name, shift)
+                if abs(c.center[0]) <= ROOM_HALF_WIDTH - CAMERA_WALL_MARGIN:
+                    return c
 
         return [draw(f"view_{i:03d}.png") for i in range(views)], [draw(f"novel_{i:03d}.png") for i in range(novel)]
     if path == "forward":

@@ -24,6 +24,17 @@ def test_sample_is_deterministic_and_complete(tmp_path):
     assert (a / "images/view_000.png").read_bytes() != (c / "images/view_000.png").read_bytes()
 
 
+def test_random_viewpoints_stay_inside_the_room():
+    """Drawn far out to the side, a random viewpoint would sit in or behind a side wall and
+    see nothing of the scene (an unregistrable photo that is the generator's fault)."""
+    from sample_data_gen.scene import CAMERA_WALL_MARGIN, ROOM_HALF_WIDTH, _cameras
+
+    train, novel = _cameras(400, 20, 64, 48, path="random", seed=3)
+    xs = np.array([c.center[0] for c in train + novel])
+    assert len(xs) == 420 and np.all(np.abs(xs) <= ROOM_HALF_WIDTH - CAMERA_WALL_MARGIN)
+    assert np.abs(xs).max() > 2.5  # still spread out to the sides
+
+
 def test_rendering_in_bands_of_rows_gives_the_same_photo(monkeypatch):
     """Large photos are rendered a band of rows at a time (memory); the bands must not show."""
     from sample_data_gen import scene
