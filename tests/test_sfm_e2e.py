@@ -124,18 +124,21 @@ def test_kill_during_sfm_leaves_no_trusted_artifact(small_run, tmp_path):
     assert a.keys() == b.keys()
     # pycolmap is not bit-deterministic between two runs in one process (seeds fixed, even
     # with mapping on one thread): on this 12-view capture poses differ by up to ~0.1 deg,
-    # within its 0.4 deg error against the truth. The resumed run must be as good a
-    # reconstruction as the uninterrupted one, and agree with it to that jitter.
-    from pipeline.geometry.transforms import rotation_angle_deg
+    # within its 0.4 deg error against the truth, and a run can come out in a frame turned
+    # by a degree or more (the gauge). The resumed run must be as good a reconstruction as
+    # the uninterrupted one, and agree with it to that jitter once aligned onto it.
+    from pipeline.geometry.transforms import rotation_angle_deg, umeyama
 
     gt = load_gt_cameras(photos / "ground_truth_cameras.json")
     err_a, err_b = pose_errors(list(a.values()), gt), pose_errors(list(b.values()), gt)
     assert err_a["registered"] == err_b["registered"] == 12
     assert abs(err_a["median_rotation_deg"] - err_b["median_rotation_deg"]) < 0.1
+    names = sorted(a)
+    sim = umeyama(np.array([a[n].center for n in names]), np.array([b[n].center for n in names]))
     extent = np.ptp(np.array([c.center for c in b.values()]), axis=0).max()
-    for n in a:
-        assert rotation_angle_deg(a[n].R, b[n].R) < 0.25
-        assert np.linalg.norm(a[n].center - b[n].center) < 5e-3 * extent
+    for n in names:
+        assert rotation_angle_deg(a[n].R @ sim.R.T, b[n].R) < 0.25
+        assert np.linalg.norm(sim.apply(a[n].center[None])[0] - b[n].center) < 5e-3 * extent
 
 
 def test_colmap_project_is_imported(small_run, tmp_path):
