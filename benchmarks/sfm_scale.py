@@ -44,14 +44,18 @@ def run_measured(args: list[str]) -> tuple[float, float]:
 
 def run_sfm(photos: Path, workdir: Path, *sets: str) -> dict:
     """`ibr run --until sfm` in its own process: seconds, peak resident memory, and from the
-    stage's report the matcher and the final adjustment's principal-point decision."""
+    stage's report the matcher, the final adjustment's principal-point decision, and how
+    long each of the stage's tasks and the final adjustment's steps took."""
     wall, rss = run_measured([*IBR, "run", str(photos), "--workdir", str(workdir), "--until", "sfm", *sum((["--set", s] for s in sets), [])])
     doc = json.loads((workdir / "out" / "run.json").read_text())
     sfm_seconds = next(s["seconds"] for s in doc["stages"] if s["stage"] == "sfm")
-    report = json.loads(next((workdir / "cache" / "sfm").glob("*/report.json")).read_text())
+    entry = next(p for p in (workdir / "cache" / "sfm").iterdir() if not p.name.startswith("."))
+    report = json.loads((entry / "report.json").read_text())
+    tasks = json.loads((entry / "artifact.json").read_text()).get("tasks", [])
     adjustment = report.get("final_adjustment", {})
     return {"wall_s": round(wall, 1), "sfm_s": round(sfm_seconds, 1), "peak_rss_mb": round(rss), "matcher": report["matcher"],
-            "principal_point": adjustment.get("principal_point"), "principal_point_sigma": adjustment.get("principal_point_sigma")}
+            "principal_point": adjustment.get("principal_point"), "principal_point_sigma": adjustment.get("principal_point_sigma"),
+            "tasks_s": {t["task"]: t["seconds"] for t in tasks}, "final_adjustment_s": adjustment.get("seconds")}
 
 
 def pose_errors(workdir: Path, gt: Path) -> dict:

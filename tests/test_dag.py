@@ -124,6 +124,25 @@ def test_execute_computes_once_then_takes_from_the_cache(tmp_path):
     assert [r.stage for r in third if r.computed] == ["b"]
 
 
+def test_the_artifact_records_how_long_each_task_of_its_stage_took(tmp_path):
+    import time
+
+    def timed(ctx):
+        t = ctx.progress.task("waiting", 2)
+        time.sleep(0.05)
+        t.advance(2)
+        t.done()
+        for _ in ctx.progress.track(range(3), "counting"):
+            pass
+        (ctx.out / "out.json").write_text(json.dumps({"value": "t"}))
+
+    stages, m1, _ = toy_world(a=Stage("a", "1", P, (), timed, "timed"))
+    _, arts = execute(plan(stages, ["a"], {}, None, m1), Cache(tmp_path), None, m1, show_progress=False)
+    tasks = arts["a"].meta["tasks"]
+    assert [t["task"] for t in tasks] == ["waiting", "counting"]
+    assert tasks[0]["seconds"] >= 0.05 and 0 <= tasks[1]["seconds"] < tasks[0]["seconds"]
+
+
 def test_a_failing_stage_publishes_nothing(tmp_path):
     def boom(ctx):
         (ctx.out / "half.json").write_text("{}")

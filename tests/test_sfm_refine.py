@@ -100,7 +100,9 @@ def test_fixed_intrinsics_stay_fixed():
     outcome = {}
     rec = refine(_reconstruction(cams, points, 0.1, 0.02), RefineOptions(refine_intrinsics=False), outcome=outcome)
     assert list(next(iter(rec.cameras.values())).params) == [F, W / 2, H / 2, 0.0]
+    seconds = outcome.pop("seconds")
     assert outcome == {"focal_held": [], "principal_point": "given"}
+    assert set(seconds) == {"robust_adjustment", "focal_check"} and all(s >= 0 for s in seconds.values())
 
 
 def test_relative_rotation_error_needs_no_alignment():

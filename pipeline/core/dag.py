@@ -229,6 +229,7 @@ def run_stage(
         "source": fp if fp is None or len(json.dumps(fp)) < 100_000 else "(large)",
         "seconds": round(seconds, 3),
         "warnings": progress.warnings,
+        "tasks": progress.timings,
         "libraries": library_versions(),
         "data": data,
     }

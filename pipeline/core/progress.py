@@ -28,7 +28,8 @@ class StageProgress:
 
     `task(description, total)` returns a handle with `advance(n)`; `track(iterable, ...)`
     wraps an iterable. A bar appears only once the stage has run for `delay_s` seconds,
-    so fast stages stay quiet.
+    so fast stages stay quiet. `timings` lists each finished task's description and wall
+    seconds, in the order they finished (the stage's artifact records them).
     """
 
     def __init__(self, stage: str, enabled: bool = True, delay_s: float = 1.0):
@@ -36,6 +37,7 @@ class StageProgress:
         self.enabled = enabled and console.is_terminal
         self.delay_s = delay_s
         self.warnings: list[str] = []
+        self.timings: list[dict] = []
         self._progress: Progress | None = None
         self._started = time.monotonic()
 
@@ -81,6 +83,8 @@ class _Task:
         self.total = total
         self.completed = 0.0
         self._id = None
+        self._t0 = time.monotonic()
+        self._finished = False
 
     def _sync(self) -> None:
         if time.monotonic() - self.owner._started < self.owner.delay_s:
@@ -99,6 +103,9 @@ class _Task:
         self._sync()
 
     def done(self) -> None:
+        if not self._finished:
+            self._finished = True
+            self.owner.timings.append({"task": self.description, "seconds": round(time.monotonic() - self._t0, 3)})
         if self.total is not None:
             self.completed = self.total
         self._sync()

@@ -10,6 +10,7 @@ adjustment under a Cauchy loss (scale 1 px) discounts it (BENCHMARKS.md, SfM).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -152,15 +153,29 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     `outcome`, where given, receives what was decided: "focal_held" (camera ids held at their
     EXIF focal length), "principal_point" ("centre", "refined", or "given" with the
     intrinsics fixed) and, where judged, "principal_point_sigma" (the smallest offset from
-    the centre over the cameras, in standard deviations)."""
+    the centre over the cameras, in standard deviations), and "seconds" (wall seconds of its
+    steps: the robust adjustment, the focal check, the principal point's adjustment and its
+    covariance)."""
     import pycolmap
 
     outcome = {} if outcome is None else outcome
+    seconds = outcome["seconds"] = {}
+    t = time.perf_counter()
+
+    def lap(step: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        seconds[step] = round(seconds.get(step, 0.0) + now - t, 3)
+        t = now
+
     bundle_adjust(rec, ba_options(opts, refine_pp=False))
+    lap("robust_adjustment")
     held = hold_undetermined_focals(rec, opts, info) if opts.refine_intrinsics else []
+    lap("focal_check")
     outcome["focal_held"] = held
     if held:
         bundle_adjust(rec, ba_options(opts, refine_pp=False, refine_focal=False))
+        lap("robust_adjustment")
     if not opts.refine_intrinsics:
         outcome["principal_point"] = "given"
         return rec
@@ -170,11 +185,13 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     with_pp = pycolmap.Reconstruction(rec)
     ba = ba_options(opts, refine_pp=True, refine_focal=not held)
     bundle_adjust(with_pp, ba)
+    lap("principal_point_adjustment")
     if opts.principal_point == "on":
         info("principal point refined")
         outcome["principal_point"] = "refined"
         return with_pp
     covs = principal_point_covariance(with_pp, ba)
+    lap("principal_point_covariance")
     if covs is None:
         info("principal point kept at the image centre (its uncertainty could not be estimated)")
         return rec
