@@ -122,7 +122,7 @@ def test_geometric_filter_drops_inconsistent_depths():
     noisy[40:60, 40:60] *= 1.2  # wrong by 20 %
     depths["a"] = noisy
     nb = {n: [o for o in cams if o != n] for n in cams}
-    out, counts = geometric_filter(cams, depths, nb, 1.0, 0.01, 2)
+    out, counts, _ = geometric_filter(cams, depths, nb, 1.0, 0.01, 2)
     assert np.all(out["a"][42:58, 42:58] == 0)
     assert np.mean(out["a"][80:, 100:] > 0) > 0.9
     n = normals_from_depth(cams["a"], out["a"])
@@ -199,7 +199,9 @@ def test_depth_maps_say_how_many_views_confirm_each_depth(small_depth_run):
     key = next(s["key"] for s in json.loads((wd / "out" / "run.json").read_text())["stages"] if s["stage"] == "depth")
     maps = read_depth(cache.load("depth", key))
     assert maps.consistent is not None and set(maps.consistent) == set(maps.depths)
+    assert maps.seen_through is not None and set(maps.seen_through) == set(maps.depths)
     for n, d in maps.depths.items():
+        assert maps.seen_through[n].shape == d.shape and not np.any(maps.seen_through[n][d == 0])
         count = maps.consistent[n]
         assert count.shape == d.shape
         assert np.all(count[d > 0] >= 2)  # depth.min_consistent
@@ -207,6 +209,42 @@ def test_depth_maps_say_how_many_views_confirm_each_depth(small_depth_run):
         assert np.array_equal(strict > 0, (d > 0) & (count >= 3))
         assert np.array_equal(strict[strict > 0], d[strict > 0])
     assert sum(np.count_nonzero(maps.confirmed(n, 3)) for n in maps.depths) < sum(np.count_nonzero(d) for d in maps.depths.values())
+
+
+def test_neighbours_see_through_a_depth_in_front_of_the_surface_only():
+    """A patch of camera a's depths pulled 20 % towards it floats in front of the plane the
+    other cameras see beyond it: both see through it. Pushed 20 % behind the plane, the
+    others' plane hides it (no evidence either way): none does."""
+    from pipeline.stages.depth.mvs import _compare_with_neighbours
+
+    cams = {n: _cam(x) for n, x in (("a", 0.0), ("b", 0.6), ("c", -0.6))}
+    depths = {}
+    for n, c in cams.items():
+        rays = c.pixel_rays()
+        t = (PLANE_Z - c.center[2]) / rays[..., 2]
+        depths[n] = ((rays * t[..., None]) @ c.R.T)[..., 2].astype(np.float32)
+    nb = {n: [o for o in cams if o != n] for n in cams}
+    for factor, expected in ((0.8, 2), (1.2, 0)):
+        moved = dict(depths)
+        moved["a"] = depths["a"].copy()
+        moved["a"][40:60, 40:60] *= factor
+        consistent, through = _compare_with_neighbours(cams, moved, nb, 1.0, 0.01)
+        assert np.all(through["a"][42:58, 42:58] == expected)
+        assert np.all(consistent["a"][42:58, 42:58] == 0)
+        assert np.mean(through["a"][80:, 100:] == 0) > 0.99  # the plane itself: nobody sees through
+        assert np.mean(consistent["a"][80:, 100:] == 2) > 0.9
+
+
+def test_confirmed_leaves_out_depths_seen_through():
+    from pipeline.stages.depth.stage import DepthMaps
+
+    d = np.full((1, 3), 5.0, np.float32)
+    counts = np.full((1, 3), 4, np.uint8)
+    through = np.array([[0, 1, 2]], np.uint8)
+    maps = DepthMaps(None, {}, {"a": d, "b": d, "c": d, "d": d, "e": d}, {k: counts for k in "abcde"}, {k: through for k in "abcde"})
+    assert np.array_equal(maps.confirmed("a", 2, 0) > 0, through == 0)
+    assert np.array_equal(maps.confirmed("a", 2, 1) > 0, through <= 1)
+    assert np.all(maps.confirmed("a", 2) > 0)  # not asked: seen-through depths stay
 
 
 def test_confirmed_asks_no_more_views_than_there_are():

@@ -1,8 +1,9 @@
 """ldi: layered depth images (Shade et al. 1998) built from the filtered depth maps.
 
 A few reference cameras are chosen among the training views, spread over the capture
-(farthest-point sampling of their centres). Every training view's depth map is
-unprojected with its colours and projected into each reference; per reference pixel the
+(farthest-point sampling of their centres). Every training view's depth map (the depths
+that `min_consistent` neighbouring views confirm and no more than `max_seen_through` see
+through) is unprojected with its colours and projected into each reference; per reference pixel the
 samples are sorted by depth and merged into layers: a sample within `depth_tolerance`
 (relative) of the current layer's front joins it (colour and depth averaged, weighted by
 the cosine between the sample's and the reference's viewing rays), a farther one starts
@@ -53,6 +54,7 @@ class LdiParams(Params):
     depth_tolerance: float = param(0.02, "relative depth gap that separates two surfaces", gt=0, lt=1)
     min_support: float = param(0.5, "cosine-weighted samples a layer needs to be kept", ge=0)
     min_consistent: int = param(4, "depths fewer neighbouring views confirm are left out (every kept sample is warped into the new views, so a wrong one is a visible floater; the depth stage keeps what depth.min_consistent views confirm)", ge=1)
+    max_seen_through: int = param(0, "depths that more neighbouring views see through (each sees a surface beyond the point: it floats in space they see empty) are left out", ge=0)
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
@@ -151,7 +153,7 @@ def run(ctx: StageContext) -> dict:
     if not names:
         raise InputError("ldi: the depth stage produced no depth maps for the training views")
     # photos at the depth maps' resolution
-    views = [(dmaps.cameras[n], dmaps.confirmed(n, p.min_consistent), read_rgb_float(dmaps.image_path(n))) for n in names]
+    views = [(dmaps.cameras[n], dmaps.confirmed(n, p.min_consistent, p.max_seen_through), read_rgb_float(dmaps.image_path(n))) for n in names]
     cams = [v[0] for v in views]
     refs = choose_references(cams, p.references)
     info = {"references": []}

@@ -8,11 +8,14 @@ from numba import njit, prange
 
 
 @njit(cache=True, parallel=True)
-def count_consistent(d_ref, d_src, Kr_inv, Ks, Kr, Ks_inv, R, t, Rb, tb, max_px, max_rel, count):
-    """Add 1 to count[i, j] where ref pixel (i, j) agrees with the source view.
+def count_consistent(d_ref, d_src, Kr_inv, Ks, Kr, Ks_inv, R, t, Rb, tb, max_px, max_rel, count, seen_through):
+    """Add 1 to count[i, j] where ref pixel (i, j) agrees with the source view, and to
+    seen_through[i, j] where the source sees farther than the pixel's point along its ray
+    (by more than max_rel): the point lies in space the source sees as empty.
 
     d_ref (H, W), d_src (Hs, Ws) float32 z-depth (0 = none); intrinsics (3, 3); R, t take
-    ref camera coordinates to the source's, Rb, tb back. Pixel centres at +0.5 (COLMAP).
+    ref camera coordinates to the source's, Rb, tb back; count, seen_through (H, W) int32.
+    Pixel centres at +0.5 (COLMAP).
     """
     H, W = d_ref.shape
     Hs, Ws = d_src.shape
@@ -42,6 +45,8 @@ def count_consistent(d_ref, d_src, Kr_inv, Ks, Kr, Ks_inv, R, t, Rb, tb, max_px,
             back = d_src[iy, ix]
             if back <= 0:
                 continue
+            if back > zs * (1.0 + max_rel):
+                seen_through[i, j] += 1
             # the source pixel's point at its own depth, back into the reference
             uc = ix + 0.5
             vc = iy + 0.5

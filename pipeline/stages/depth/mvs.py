@@ -8,7 +8,8 @@ mean of the best half (robust to occlusion). The winner is refined to sub-hypoth
 precision by a parabola through its neighbours in inverse depth. Pixels with weak texture
 (window standard deviation below `min_texture_std`) or a poor match (NCC below `min_ncc`)
 get no depth. `geometric_filter` then keeps only depths that `min_consistent` other views
-agree with (reprojection error in pixels and relative depth error).
+agree with (reprojection error in pixels and relative depth error), and counts for each
+kept depth the views that see through it (a surface beyond the point along their ray to it).
 
 Coarse to fine (`levels` > 0): the sweep of every plane runs only at the coarsest level
 (half the resolution and half the hypotheses per level); a finer level searches
@@ -295,35 +296,50 @@ def geometric_filter(
     max_reproj_px: float = 1.0,
     max_rel_depth: float = 0.01,
     min_consistent: int = 2,
-) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Keep a depth where >= min_consistent neighbouring views agree (forward-backward check:
     the reference pixel's point, projected into the neighbour, read back at the neighbour's
     depth and projected into the reference again, lands within max_reproj_px of the pixel
     and within max_rel_depth of its depth).
 
-    Returns filtered depths and per-pixel counts of consistent views (H, W) uint8.
+    Returns the filtered depths and, per view, (H, W) uint8 counts: the neighbours that
+    agree, and the neighbours whose filtered depth lies beyond the kept point (they see
+    through it: evidence that it floats in empty space).
     """
+    consistent, _ = _compare_with_neighbours(cams, depths, neighbours, max_reproj_px, max_rel_depth)
+    out = {}
+    for name, d in depths.items():
+        others = [o for o in neighbours.get(name, []) if o in depths]
+        need = views_required(min_consistent, len(others))
+        out[name] = np.where(consistent[name] >= need, d, 0.0).astype(np.float32)
+    # free space is judged against the filtered maps: a neighbour's own wrong depths would
+    # otherwise count against right points
+    _, seen_through = _compare_with_neighbours(cams, out, neighbours, max_reproj_px, max_rel_depth)
+    return out, consistent, seen_through
+
+
+def _compare_with_neighbours(cams, depths, neighbours, max_reproj_px, max_rel_depth):
+    """Per view, (H, W) uint8: the neighbours consistent with each depth, the neighbours
+    that see through it (_consistency_kernel.count_consistent)."""
     from ._consistency_kernel import count_consistent
 
-    out, counts = {}, {}
+    consistent, seen_through = {}, {}
     for name, d in depths.items():
         ref = cams[name]
-        H, W = d.shape
-        count = np.zeros((H, W), np.int32)
-        others = [o for o in neighbours.get(name, []) if o in depths]
-        for other in others:
+        count = np.zeros(d.shape, np.int32)
+        through = np.zeros(d.shape, np.int32)
+        for other in (o for o in neighbours.get(name, []) if o in depths):
             src = cams[other]
             R = src.R @ ref.R.T  # ref camera frame -> src camera frame
             t = src.t - R @ ref.t
             count_consistent(
                 np.ascontiguousarray(d, np.float32), np.ascontiguousarray(depths[other], np.float32),
                 np.linalg.inv(ref.K), src.K, ref.K, np.linalg.inv(src.K), R, t, R.T, -R.T @ t,
-                float(max_reproj_px), float(max_rel_depth), count,
+                float(max_reproj_px), float(max_rel_depth), count, through,
             )
-        need = views_required(min_consistent, len(others))
-        out[name] = np.where(count >= need, d, 0.0).astype(np.float32)
-        counts[name] = np.minimum(count, 255).astype(np.uint8)
-    return out, counts
+        consistent[name] = np.minimum(count, 255).astype(np.uint8)
+        seen_through[name] = np.minimum(through, 255).astype(np.uint8)
+    return consistent, seen_through
 
 
 def normals_from_depth(cam: Camera, depth: np.ndarray) -> np.ndarray:

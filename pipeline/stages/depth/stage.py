@@ -11,7 +11,8 @@ Output (a COLMAP dense workspace, so pycolmap.stereo_fusion and COLMAP's tools r
     stereo/depth_maps/<name>.geometric.bin    filtered z-depth (0 = none), W&H&C& header
     stereo/depth_maps/<name>.photometric.bin  before the consistency filter
     stereo/normal_maps/<name>.geometric.bin   camera-frame normals
-    stereo/confidence/<name>.npy          (H, W) uint8 count of consistent views
+    stereo/confidence/<stem>.npy          (H, W) uint8 count of consistent views (cpu backend)
+    stereo/seen_through/<stem>.npy        (H, W) uint8 count of views that see past the depth (cpu)
     preview/<stem>.png                    coloured depth for people
     fused.ply                             pycolmap.stereo_fusion of the geometric maps
     depth.json                            per view: sources, depth range, kept share
@@ -145,7 +146,8 @@ def _write_workspace(ctx: StageContext, rec, names: list[str], p: DepthParams) -
 
 def _colmap_depth(ctx: StageContext, names: list[str], sources: dict[str, list[str]], p: DepthParams):
     """COLMAP's patch match stereo (CUDA) into stereo/. Returns photometric and filtered
-    depth maps and the per-pixel consistent-view counts (1 where kept)."""
+    depth maps and the per-pixel consistent-view counts (1 where kept); COLMAP counts no
+    views that see through a depth (None)."""
     import pycolmap
 
     stereo = ctx.out / "stereo"
@@ -164,13 +166,14 @@ def _colmap_depth(ctx: StageContext, names: list[str], sources: dict[str, list[s
     maps = stereo / "depth_maps"
     photometric = {n: read_colmap_array(maps / f"{n}.photometric.bin") for n in names if (maps / f"{n}.photometric.bin").exists()}
     filtered = {n: read_colmap_array(maps / f"{n}.geometric.bin") for n in names if (maps / f"{n}.geometric.bin").exists()}
-    return photometric, filtered, {n: (filtered[n] > 0).astype(np.uint8) for n in filtered}
+    return photometric, filtered, {n: (filtered[n] > 0).astype(np.uint8) for n in filtered}, None
 
 
 def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: DepthParams):
     """The plane sweep of every view with sources, then the geometric-consistency
     filter against the nearest views with a depth map. Returns photometric and filtered
-    depth maps and the consistent-view counts; records each view's depth range in `info`."""
+    depth maps, the consistent-view and seen-through counts; records each view's depth
+    range in `info`."""
     from .mvs import SweepOptions, geometric_filter, plane_sweep
 
     opt = SweepOptions(num_depths=p.num_depths, window=p.window, min_ncc=p.min_ncc, min_texture_std=p.min_texture_std,
@@ -195,11 +198,10 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
         n: sorted((o for o in photometric if o != n), key=lambda o: np.linalg.norm(full[o].center - full[n].center))[: p.consistency_views]
         for n in photometric
     }
-    filtered, counts = geometric_filter(cams, photometric, neighbours, p.max_reproj_px, p.max_rel_depth, p.min_consistent)
-    return photometric, filtered, counts
+    return (photometric, *geometric_filter(cams, photometric, neighbours, p.max_reproj_px, p.max_rel_depth, p.min_consistent))
 
 
-def _write_maps(ctx: StageContext, cams, photometric, filtered, counts, info) -> float:
+def _write_maps(ctx: StageContext, cams, photometric, filtered, counts, seen_through, info) -> float:
     """The depth, normal and confidence maps and previews in COLMAP's layout; returns
     the share of pixels that kept a depth."""
     from .mvs import normals_from_depth
@@ -214,6 +216,8 @@ def _write_maps(ctx: StageContext, cams, photometric, filtered, counts, info) ->
             write_colmap_array(stereo / "depth_maps" / f"{n}.photometric.bin", photometric[n])
         write_colmap_array(stereo / "normal_maps" / f"{n}.geometric.bin", normals_from_depth(cams[n], d))
         np.save(stereo / "confidence" / f"{stem}.npy", counts[n])
+        if seen_through is not None:
+            np.save(stereo / "seen_through" / f"{stem}.npy", seen_through[n])
         cv2.imwrite(str(ctx.out / "preview" / f"{stem}.png"), colorize(d))
         info.setdefault(n, {})["kept_share"] = float(np.mean(d > 0))
         kept_total += int(np.count_nonzero(d > 0))
@@ -246,7 +250,7 @@ def run(ctx: StageContext) -> dict:
     cams = _write_workspace(ctx, rec, names, p)
     sources = select_sources(rec, names, full, p)
     backend = p.backend if p.backend != "auto" else ("colmap" if pycolmap.has_cuda else "cpu")
-    for sub in ("depth_maps", "normal_maps", "confidence"):
+    for sub in ("depth_maps", "normal_maps", "confidence", "seen_through"):
         (ctx.out / "stereo" / sub).mkdir(parents=True, exist_ok=True)
     info: dict[str, dict] = {}
     for n in names:
@@ -255,11 +259,11 @@ def run(ctx: StageContext) -> dict:
             info[n] = {"sources": [], "skipped": True}
     with_sources = [n for n in names if sources[n]]
     if backend == "colmap":
-        photometric, filtered, counts = _colmap_depth(ctx, with_sources, sources, p)
+        photometric, filtered, counts, seen_through = _colmap_depth(ctx, with_sources, sources, p)
     else:
         xyz, _, _ = sfm.points
-        photometric, filtered, counts = _cpu_depth(ctx, with_sources, sources, cams, full, xyz, sfm.visibility, info, p)
-    share = _write_maps(ctx, cams, photometric, filtered, counts, info)
+        photometric, filtered, counts, seen_through = _cpu_depth(ctx, with_sources, sources, cams, full, xyz, sfm.visibility, info, p)
+    share = _write_maps(ctx, cams, photometric, filtered, counts, seen_through, info)
     fused_points = _fuse(ctx, p) if p.fuse and filtered else 0
     (ctx.out / "depth.json").write_text(json.dumps({"backend": backend, "views": info, "kept_share": share, "fused_points": fused_points}, indent=1))
     ctx.info(f"{len(filtered)} depth maps ({backend}), {share:.0%} of pixels kept, {fused_points} fused points")
@@ -277,22 +281,28 @@ class DepthMaps:
     consistent: dict[str, np.ndarray] | None
     """per view, (H, W) uint8 how many neighbouring views confirm each depth; None where
     the backend does not count them (COLMAP's maps are only kept or not)"""
+    seen_through: dict[str, np.ndarray] | None = None
+    """per view, (H, W) uint8 how many neighbouring views see farther than each depth along
+    their ray to it (it floats in space they see as empty); None where not counted"""
 
     def image_path(self, name: str) -> Path:
         """The view's photo at the depth maps' resolution."""
         return self.artifact.file("images/" + name)
 
-    def confirmed(self, name: str, views: int) -> np.ndarray:
+    def confirmed(self, name: str, views: int, max_seen_through: int | None = None) -> np.ndarray:
         """The view's depth map with only the depths at least `views` other views confirm,
-        or all the others where there are fewer (as the depth stage's own filter does); all
-        of its depths where the backend does not count them."""
+        or all the others where there are fewer (as the depth stage's own filter does), and,
+        with `max_seen_through`, that no more views than that see through; all of its
+        depths where the backend does not count them."""
         from .mvs import views_required
 
         d = self.depths[name]
         if self.consistent is None:
             return d
-        need = views_required(views, len(self.depths) - 1)
-        return np.where(self.consistent[name] >= need, d, 0.0).astype(np.float32)
+        keep = self.consistent[name] >= views_required(views, len(self.depths) - 1)
+        if max_seen_through is not None and self.seen_through is not None:
+            keep &= self.seen_through[name] <= max_seen_through
+        return np.where(keep, d, 0.0).astype(np.float32)
 
 
 def read_depth(artifact: Artifact) -> DepthMaps:
@@ -304,7 +314,9 @@ def read_depth(artifact: Artifact) -> DepthMaps:
             depths[n] = read_colmap_array(f)
     counted = json.loads(artifact.file("depth.json").read_text()).get("backend") == "cpu"
     consistent = {n: np.load(artifact.file(f"stereo/confidence/{os.path.splitext(n)[0]}.npy")) for n in depths} if counted else None
-    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, consistent)
+    through = {n: artifact.file(f"stereo/seen_through/{os.path.splitext(n)[0]}.npy") for n in depths}
+    seen_through = {n: np.load(f) for n, f in through.items()} if counted and all(f.exists() for f in through.values()) else None
+    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, consistent, seen_through)
 
 
 def space_needed(inputs, params: DepthParams, source) -> int:
@@ -323,7 +335,7 @@ def space_needed(inputs, params: DepthParams, source) -> int:
 
 STAGE = Stage(
     name="depth",
-    version="3",
+    version="4",
     params=DepthParams,
     needs=("sfm", "split"),
     run=run,
