@@ -34,6 +34,9 @@ VARIANTS = {
     "ignore_redundant+ratio_1.4": {
         "mapper.ba_global_ignore_redundant_points3D": True, "ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4,
     },
+    # COLMAP runs its adjustments with Ceres' function tolerance at 0 (to the iteration cap)
+    "global_ftol_1e-6": {"ba_global_function_tolerance": 1e-6},
+    "ftol_1e-6": {"ba_global_function_tolerance": 1e-6, "ba_local_function_tolerance": 1e-6},
 }
 
 
