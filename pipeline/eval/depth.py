@@ -38,12 +38,11 @@ def relative_errors(est: Camera, depth: np.ndarray, gt: Camera, true: np.ndarray
     uv_t, z_t = gt.project(pts)
     ix, iy = np.floor(uv_t[:, 0]).astype(int), np.floor(uv_t[:, 1]).astype(int)
     ok = (ix >= 0) & (ix < true.shape[1]) & (iy >= 0) & (iy < true.shape[0]) & (z_t > 0)
-    rel = np.full(len(z_t), np.nan)
-    zt = true[iy[ok], ix[ok]]
+    zt = np.full(len(z_t), np.nan)
+    zt[ok] = true[iy[ok], ix[ok]]
     fin = np.isfinite(zt) & (zt > 0)
-    rel_ok = np.full(len(zt), np.nan)
-    rel_ok[fin] = np.abs(z_t[ok][fin] - zt[fin]) / zt[fin]
-    rel[ok] = rel_ok
+    rel = np.full(len(z_t), np.nan)
+    rel[fin] = np.abs(z_t[fin] - zt[fin]) / zt[fin]
     out[has] = rel
     return out
 
