@@ -29,6 +29,7 @@ from pipeline.core.cache import Cache  # noqa: E402
 from pipeline.eval.depth import pixel_errors  # noqa: E402
 from pipeline.eval.poses import load_gt_cameras  # noqa: E402
 from pipeline.stages.depth import read_depth  # noqa: E402
+from pipeline.stages.depth.mvs import consistency_neighbours  # noqa: E402
 
 
 def could_test(cams, depths, name, neighbours) -> np.ndarray:
@@ -66,9 +67,10 @@ def main() -> None:
     cams, depths = maps.cameras, maps.depths
     errors = pixel_errors(cams, depths, load_gt_cameras(args.sample / "ground_truth_cameras.json"), args.sample / "depth")
     C, T, V, E = [], [], [], []
+    neighbours = consistency_neighbours(cams, k)  # those the depth stage checked each view against
     for n in sorted(errors):
         has = depths[n] > 0
-        nb = sorted((o for o in depths if o != n), key=lambda o: np.linalg.norm(cams[o].center - cams[n].center))[:k]
+        nb = neighbours[n]
         C.append(maps.consistent[n][has].astype(int))
         T.append(maps.seen_through[n][has].astype(int))
         V.append(could_test(cams, depths, n, nb)[has])

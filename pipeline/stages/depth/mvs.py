@@ -289,6 +289,12 @@ def views_required(asked: int, others: int) -> int:
     return min(asked, max(1, others))
 
 
+def consistency_neighbours(cams: dict[str, Camera], k: int) -> dict[str, list[str]]:
+    """Per view, the k other views whose centres are nearest its own: those it is checked
+    against."""
+    return {n: sorted((o for o in cams if o != n), key=lambda o: np.linalg.norm(cams[o].center - cams[n].center))[:k] for n in cams}
+
+
 def geometric_filter(
     cams: dict[str, Camera],
     depths: dict[str, np.ndarray],

@@ -174,7 +174,7 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
     filter against the nearest views with a depth map. Returns photometric and filtered
     depth maps, the consistent-view and seen-through counts; records each view's depth
     range in `info`."""
-    from .mvs import SweepOptions, geometric_filter, plane_sweep
+    from .mvs import SweepOptions, consistency_neighbours, geometric_filter, plane_sweep
 
     opt = SweepOptions(num_depths=p.num_depths, window=p.window, min_ncc=p.min_ncc, min_texture_std=p.min_texture_std,
                        levels=p.levels, refine_radius=p.refine_radius)
@@ -194,10 +194,7 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
         photometric[n] = d
         info[n] = {"sources": sources[n], "depth_range": list(rng)}
     task.done()
-    neighbours = {
-        n: sorted((o for o in photometric if o != n), key=lambda o: np.linalg.norm(full[o].center - full[n].center))[: p.consistency_views]
-        for n in photometric
-    }
+    neighbours = consistency_neighbours({n: full[n] for n in photometric}, p.consistency_views)
     return (photometric, *geometric_filter(cams, photometric, neighbours, p.max_reproj_px, p.max_rel_depth, p.min_consistent))
 
 
@@ -312,11 +309,13 @@ def read_depth(artifact: Artifact) -> DepthMaps:
         f = artifact.file(f"stereo/depth_maps/{n}.geometric.bin")
         if f.exists():
             depths[n] = read_colmap_array(f)
-    counted = json.loads(artifact.file("depth.json").read_text()).get("backend") == "cpu"
-    consistent = {n: np.load(artifact.file(f"stereo/confidence/{os.path.splitext(n)[0]}.npy")) for n in depths} if counted else None
-    through = {n: artifact.file(f"stereo/seen_through/{os.path.splitext(n)[0]}.npy") for n in depths}
-    seen_through = {n: np.load(f) for n, f in through.items()} if counted and all(f.exists() for f in through.values()) else None
-    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, consistent, seen_through)
+    if json.loads(artifact.file("depth.json").read_text()).get("backend") != "cpu":  # COLMAP counts nothing
+        return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, None, None)
+
+    def counts(folder: str) -> dict[str, np.ndarray]:
+        return {n: np.load(artifact.file(f"stereo/{folder}/{os.path.splitext(n)[0]}.npy")) for n in depths}
+
+    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, counts("confidence"), counts("seen_through"))
 
 
 def space_needed(inputs, params: DepthParams, source) -> int:
