@@ -44,7 +44,7 @@ AA_OFFSETS = ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75))  # 2x2 ant
 AA_MAX_PIXELS = 4_000_000  # larger photos: one sample a pixel
 TEXTURE_METRES = 12.0  # the texture spans 12 m, more than the room: no repetition
 TARGET = np.array([0.0, 0.4, 0.55])
-ROOM_HALF_WIDTH = 3.9  # the side walls' inner faces at x = -+3.9 m
+ROOM_HALF_WIDTH = 3.9  # the side walls' inner faces at x = -+3.9 m (walls 0.2 m thick)
 CAMERA_WALL_MARGIN = 0.5  # random viewpoints stay this far inside them
 
 
@@ -97,8 +97,8 @@ def _scene(rng: np.random.Generator) -> list[Surface]:
         # room: floor, back wall, side walls
         (box(10.0, 12.0, 0.1, 0, -1.0, -0.1), (0.55, 0.50, 0.45)),
         (box(10.0, 0.2, 6.0, 0, 3.6, 0), (0.62, 0.60, 0.55)),
-        (box(0.2, 12.0, 6.0, -4.0, -1.0, 0), (0.45, 0.55, 0.62)),
-        (box(0.2, 12.0, 6.0, 4.0, -1.0, 0), (0.60, 0.48, 0.42)),
+        (box(0.2, 12.0, 6.0, -(ROOM_HALF_WIDTH + 0.1), -1.0, 0), (0.45, 0.55, 0.62)),
+        (box(0.2, 12.0, 6.0, ROOM_HALF_WIDTH + 0.1, -1.0, 0), (0.60, 0.48, 0.42)),
         # objects
         (box(0.7, 0.7, 0.7, -1.1, 0.2, 0.0, 0.35), (0.75, 0.35, 0.25)),
         (box(0.45, 0.45, 1.5, 1.2, 1.0, 0.0, -0.5), (0.30, 0.45, 0.70)),
