@@ -25,10 +25,11 @@ def _truth(pp_offset=(0.0, 0.0), n_cams=10, n_points=500, seed=0):
     return cams, points
 
 
-def _reconstruction(cams, points, noise_px, outlier_fraction, seed=1):
+def _reconstruction(cams, points, noise_px, outlier_fraction, seed=1, track_length=None):
     """A pycolmap Reconstruction (SIMPLE_RADIAL, principal point at the image centre) of
     `cams`/`points`, observed with Gaussian noise and a fraction of 1.5-3.5 px outliers
-    (the size that passes the mapper's 4 px filter), started from slightly wrong poses."""
+    (the size that passes the mapper's 4 px filter), started from slightly wrong poses.
+    Each point is observed in every image, or in `track_length` consecutive ones."""
     import pycolmap
     from scipy.spatial.transform import Rotation
 
@@ -50,7 +51,8 @@ def _reconstruction(cams, points, noise_px, outlier_fraction, seed=1):
         obs.append(image_id)
     for k, X in enumerate(points):
         pid = rec.add_point3D(X + rng.normal(0, 0.01, 3), pycolmap.Track())
-        for image_id in obs:
+        start = k % (len(obs) - track_length + 1) if track_length else 0
+        for image_id in obs[start:start + track_length] if track_length else obs:
             rec.add_observation(pid, pycolmap.TrackElement(image_id, k))
     return rec
 
@@ -101,8 +103,48 @@ def test_fixed_intrinsics_stay_fixed():
     rec = refine(_reconstruction(cams, points, 0.1, 0.02), RefineOptions(refine_intrinsics=False), outcome=outcome)
     assert list(next(iter(rec.cameras.values())).params) == [F, W / 2, H / 2, 0.0]
     seconds = outcome.pop("seconds")
-    assert outcome == {"focal_held": [], "principal_point": "given"}
+    assert outcome == {"focal_held": [], "principal_point": "given", "observed_track_length": 10.0, "linear_solver": "direct"}
     assert set(seconds) == {"robust_adjustment", "focal_check"} and all(s >= 0 for s in seconds.values())
+
+
+def _linear_solver(rec, ba):
+    """The linear solver Ceres used adjusting a copy of all of `rec` under `ba`."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(rec)
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.images:
+        config.add_image(image_id)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)
+    return adjuster.solve().ceres_summary.linear_solver_type_used
+
+
+def test_long_tracks_are_adjusted_iteratively_to_the_same_poses(monkeypatch):
+    from pycolmap.pyceres import LinearSolverType as solvers
+
+    from pipeline.stages.sfm import refine as refine_module
+    from pipeline.stages.sfm.refine import ITERATIVE_MIN_TRACK_LENGTH, observed_track_length
+
+    n = 60  # more photos than pycolmap solves densely (50), so its own choice is SPARSE_SCHUR
+    assert 20 < ITERATIVE_MIN_TRACK_LENGTH < n
+    cams, points = _truth(n_cams=n, n_points=150)
+    short = _reconstruction(cams, points, 0.1, 0.02, track_length=20)
+    assert observed_track_length(short) == pytest.approx(20.0)
+    outcome = {}
+    refine(short, RefineOptions(principal_point="off"), outcome=outcome)
+    assert outcome["linear_solver"] == "direct"
+
+    full = _reconstruction(cams, points, 0.1, 0.02)  # every point in every photo
+    assert observed_track_length(full) == pytest.approx(n)
+    iterative = refine(full, RefineOptions(principal_point="off"), outcome=outcome)
+    assert outcome["linear_solver"] == "iterative"
+    iterative = _errors(iterative, cams)
+    assert _linear_solver(full, refine_module.ba_options(RefineOptions(), False, iterative=True)) == solvers.ITERATIVE_SCHUR
+    assert _linear_solver(full, refine_module.ba_options(RefineOptions(), False)) == solvers.SPARSE_SCHUR
+    monkeypatch.setattr(refine_module, "ITERATIVE_MIN_TRACK_LENGTH", 1e9)
+    factorized = _errors(refine(_reconstruction(cams, points, 0.1, 0.02), RefineOptions(principal_point="off")), cams)
+    assert iterative["registered"] == factorized["registered"] == n
+    assert iterative["median_rotation_deg"] == pytest.approx(factorized["median_rotation_deg"], rel=0.01)
 
 
 def test_relative_rotation_error_needs_no_alignment():

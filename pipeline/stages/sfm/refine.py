@@ -30,6 +30,15 @@ PP_MIN_MAHALANOBIS2 = 49.0
 # direction trade focal length against depth). Where EXIF gave one, it is used instead.
 FOCAL_MAX_REL_SIGMA = 0.01
 
+# Where an observation's point is seen, on average over the observations, in more photos than
+# this, the final adjustment solves its reduced camera system iteratively (Ceres'
+# ITERATIVE_SCHUR, Schur-Jacobi preconditioner) instead of factorizing it (SPARSE_SCHUR,
+# COLMAP's choice up to 1000 photos). Forming the system costs the sum over the points of
+# their track length squared, the iterative solve a multiple of the observations: the
+# factorization wins on short tracks (a video), the iterative solve on long ones (hundreds of
+# photos of one room), both reaching the same optimum (BENCHMARKS.md, "SfM at scale").
+ITERATIVE_MIN_TRACK_LENGTH = 30.0
+
 
 @dataclass(frozen=True)
 class RefineOptions:
@@ -49,9 +58,18 @@ class RefineOptions:
     focal_priors: dict | None = None
 
 
-def ba_options(opts: RefineOptions, refine_pp: bool, refine_focal: bool = True):
-    """pycolmap.BundleAdjustmentOptions of the final adjustment under `opts`."""
+def observed_track_length(rec) -> float:
+    """The track length of an observation's point, averaged over the observations of `rec`:
+    sum(L^2) / sum(L) over its points' track lengths L (0 without points)."""
+    lengths = np.array([p.track.length() for p in rec.points3D.values()], dtype=float)
+    return float((lengths**2).sum() / lengths.sum()) if lengths.size else 0.0
+
+
+def ba_options(opts: RefineOptions, refine_pp: bool, refine_focal: bool = True, iterative: bool = False):
+    """pycolmap.BundleAdjustmentOptions of the final adjustment under `opts`; `iterative`:
+    the linear solver ITERATIVE_SCHUR (else pycolmap's choice by the number of photos)."""
     import pycolmap
+    from pycolmap.pyceres import LinearSolverType, PreconditionerType
 
     ba = pycolmap.BundleAdjustmentOptions()
     ba.print_summary = False
@@ -63,6 +81,10 @@ def ba_options(opts: RefineOptions, refine_pp: bool, refine_focal: bool = True):
     # pycolmap's default (function tolerance 0) runs a robust problem to 100 iterations;
     # 1e-6 stops at the same poses, sooner.
     ba.ceres.solver_options.function_tolerance = 1e-6
+    if iterative:
+        ba.ceres.auto_select_solver_type = False
+        ba.ceres.solver_options.linear_solver_type = LinearSolverType.ITERATIVE_SCHUR
+        ba.ceres.solver_options.preconditioner_type = PreconditionerType.SCHUR_JACOBI
     return ba
 
 
@@ -155,7 +177,7 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     intrinsics fixed) and, where judged, "principal_point_sigma" (the smallest offset from
     the centre over the cameras, in standard deviations), and "seconds" (wall seconds of its
     steps: the robust adjustment, the focal check, the principal point's adjustment and its
-    covariance)."""
+    covariance), "observed_track_length" and "linear_solver" ("iterative" or "direct")."""
     import pycolmap
 
     outcome = {} if outcome is None else outcome
@@ -168,13 +190,16 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
         seconds[step] = round(seconds.get(step, 0.0) + now - t, 3)
         t = now
 
-    bundle_adjust(rec, ba_options(opts, refine_pp=False))
+    outcome["observed_track_length"] = round(observed_track_length(rec), 1)
+    iterative = outcome["observed_track_length"] > ITERATIVE_MIN_TRACK_LENGTH
+    outcome["linear_solver"] = "iterative" if iterative else "direct"
+    bundle_adjust(rec, ba_options(opts, refine_pp=False, iterative=iterative))
     lap("robust_adjustment")
     held = hold_undetermined_focals(rec, opts, info) if opts.refine_intrinsics else []
     lap("focal_check")
     outcome["focal_held"] = held
     if held:
-        bundle_adjust(rec, ba_options(opts, refine_pp=False, refine_focal=False))
+        bundle_adjust(rec, ba_options(opts, refine_pp=False, refine_focal=False, iterative=iterative))
         lap("robust_adjustment")
     if not opts.refine_intrinsics:
         outcome["principal_point"] = "given"
@@ -183,7 +208,7 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
     if opts.principal_point == "off":
         return rec
     with_pp = pycolmap.Reconstruction(rec)
-    ba = ba_options(opts, refine_pp=True, refine_focal=not held)
+    ba = ba_options(opts, refine_pp=True, refine_focal=not held, iterative=iterative)
     bundle_adjust(with_pp, ba)
     lap("principal_point_adjustment")
     if opts.principal_point == "on":
