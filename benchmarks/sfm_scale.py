@@ -11,8 +11,9 @@ seeds: the sample capture (`ibr sample --seed S`, 32 views, 480x360) for each se
 growth: synthetic captures of N views (`ibr sample --views N --novel 0 --size 640x480
 --path P`), ordered (the arc) and unordered (random viewpoints), through sfm with the
 default matcher and each mapper: registered share, median rotation error, seconds per photo.
-Each row is one fresh workdir (in a temporary folder, or kept under --keep DIR); results are
-appended to benchmarks/results/sfm_scale.json.
+Each row is one fresh workdir (in a temporary folder, or kept under --keep DIR, where a
+growth capture already there, P_N/, is used as it is instead of generated again); results
+are appended to benchmarks/results/sfm_scale.json.
 """
 
 from __future__ import annotations
@@ -44,8 +45,8 @@ def run_measured(args: list[str]) -> tuple[float, float]:
 
 def run_sfm(photos: Path, workdir: Path, *sets: str) -> dict:
     """`ibr run --until sfm` in its own process: seconds, peak resident memory, and from the
-    stage's report the matcher, the final adjustment's principal-point decision, and how
-    long each of the stage's tasks and the final adjustment's steps took."""
+    stage's report the matcher, the final adjustment's principal-point decision and linear
+    solver, and how long each of the stage's tasks and the final adjustment's steps took."""
     wall, rss = run_measured([*IBR, "run", str(photos), "--workdir", str(workdir), "--until", "sfm", *sum((["--set", s] for s in sets), [])])
     doc = json.loads((workdir / "out" / "run.json").read_text())
     sfm_seconds = next(s["seconds"] for s in doc["stages"] if s["stage"] == "sfm")
@@ -55,7 +56,8 @@ def run_sfm(photos: Path, workdir: Path, *sets: str) -> dict:
     adjustment = report.get("final_adjustment", {})
     return {"wall_s": round(wall, 1), "sfm_s": round(sfm_seconds, 1), "peak_rss_mb": round(rss), "matcher": report["matcher"],
             "principal_point": adjustment.get("principal_point"), "principal_point_sigma": adjustment.get("principal_point_sigma"),
-            "tasks_s": {t["task"]: t["seconds"] for t in tasks}, "final_adjustment_s": adjustment.get("seconds")}
+            "tasks_s": {t["task"]: t["seconds"] for t in tasks}, "final_adjustment_s": adjustment.get("seconds"),
+            "observed_track_length": adjustment.get("observed_track_length"), "linear_solver": adjustment.get("linear_solver")}
 
 
 def pose_errors(workdir: Path, gt: Path) -> dict:
@@ -102,8 +104,9 @@ def growth(args, tmp: Path) -> list[dict]:
         for n in args.views:
             cap = tmp / f"{path}_{n}"
             t0 = time.perf_counter()
-            subprocess.run([*IBR, "sample", str(cap), "--views", str(n), "--novel", "0", "--size", "640x480", "--path", path],
-                           check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+            if not (cap / "ground_truth_cameras.json").exists():
+                subprocess.run([*IBR, "sample", str(cap), "--views", str(n), "--novel", "0", "--size", "640x480", "--path", path],
+                               check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
             gen_s = time.perf_counter() - t0
             for mapper in args.mappers:
                 wd = tmp / f"w_{path}_{n}_{mapper}"
