@@ -36,6 +36,9 @@ VARIANTS = {
     # COLMAP runs its adjustments with Ceres' function tolerance at 0 (to the iteration cap)
     "global_ftol_1e-6": {"ba_global_function_tolerance": 1e-6},
     "ftol_1e-6": {"ba_global_function_tolerance": 1e-6, "ba_local_function_tolerance": 1e-6},
+    # each global refinement one adjustment instead of up to 5 (retriangulating between them)
+    "global_refinements_1": {"ba_global_max_refinements": 1},
+    "global_refinements_2": {"ba_global_max_refinements": 2},
 }
 
 

@@ -235,16 +235,19 @@ def test_refine_prints_no_glog_info(capfd):
 
 
 def test_incremental_mapping_options_follow_the_parameters():
-    """The mapper's global adjustments at sfm.global_ba_ratio, over the points that add
-    coverage; a given camera stays fixed through mapping."""
+    """The mapper's global adjustments at sfm.global_ba_ratio, in sfm.global_ba_refinements
+    rounds, over the points that add coverage; a given camera stays fixed through mapping."""
     from pipeline.core.params import ParamError
     from pipeline.stages.sfm.stage import SfmParams, incremental_options
 
-    opts = incremental_options(SfmParams(global_ba_ratio=1.25, seed=3), fixed_camera=False)
+    opts = incremental_options(SfmParams(global_ba_ratio=1.25, global_ba_refinements=3, seed=3), fixed_camera=False)
     assert opts.ba_global_frames_ratio == pytest.approx(1.25) and opts.ba_global_points_ratio == pytest.approx(1.25)
+    assert opts.ba_global_max_refinements == 3 and incremental_options(SfmParams(), False).ba_global_max_refinements == 1
     assert opts.mapper.ba_global_ignore_redundant_points3D and opts.random_seed == 3
     assert opts.ba_refine_focal_length and opts.mapper.abs_pose_refine_focal_length
     fixed = incremental_options(SfmParams(), fixed_camera=True)
     assert not (fixed.ba_refine_focal_length or fixed.ba_refine_extra_params or fixed.mapper.abs_pose_refine_focal_length)
     with pytest.raises(ParamError):
         SfmParams(global_ba_ratio=1.0)
+    with pytest.raises(ParamError):
+        SfmParams(global_ba_refinements=0)

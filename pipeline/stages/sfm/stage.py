@@ -62,6 +62,7 @@ class SfmParams(Params):
     retrieval_neighbors: int = param(25, "retrieval matching: each photo is matched with this many most similar ones (a vocabulary built from the capture)", ge=2)
     mapper: Mapper = param("incremental", "incremental (COLMAP) or global (GLOMAP) mapping")
     global_ba_ratio: float = param(1.4, "incremental mapping adjusts the whole model each time it has grown by this factor in photos or points (COLMAP's default: 1.1); the final robust adjustment follows either way", gt=1.0)
+    global_ba_refinements: int = param(1, "rounds of each of incremental mapping's whole-model adjustments, retriangulating and filtering between them (COLMAP's default: up to 5)", ge=1)
     refine_principal_point: Literal["auto", "on", "off"] = param("auto", "refine the principal point in the final bundle adjustment: auto keeps it when well determined")
     refine_loss: Loss = param("cauchy", "robust loss of the final bundle adjustment; trivial is plain least squares")
     refine_loss_scale: float = param(1.0, "residual in pixels where the robust loss starts to discount", gt=0)
@@ -163,10 +164,11 @@ def incremental_options(p: SfmParams, fixed_camera: bool):
     opts.random_seed = p.seed
     # Mapping's global adjustments are only a guide for registering more photos: the final
     # robust adjustment (refine) settles the poses. Rarer ones, each first over the points
-    # that add coverage, leave the final poses as they were and halve mapping time
-    # (BENCHMARKS.md, "SfM at scale").
+    # that add coverage and in one round, leave the final poses as they were and take a
+    # fraction of COLMAP's time (BENCHMARKS.md, "SfM at scale").
     opts.ba_global_frames_ratio = p.global_ba_ratio
     opts.ba_global_points_ratio = p.global_ba_ratio
+    opts.ba_global_max_refinements = p.global_ba_refinements
     opts.mapper.ba_global_ignore_redundant_points3D = True
     if fixed_camera:
         opts.ba_refine_focal_length = False
