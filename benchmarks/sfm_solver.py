@@ -21,7 +21,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -29,15 +28,13 @@ OUT = ROOT / "benchmarks" / "results" / "sfm_solver.json"
 
 
 def adjust(rec, ba) -> dict:
-    """Adjust every registered image of `rec` in place under `ba`, the gauge fixed as
-    pycolmap.bundle_adjustment fixes it; Ceres' figures."""
+    """Adjust every posed image of `rec` in place under `ba`, two cameras' poses fixing the
+    gauge; Ceres' figures."""
     import pycolmap
 
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id, image in rec.images.items():
-        if image.has_pose:
-            config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    from pipeline.stages.sfm.refine import whole_model_config
+
+    config = whole_model_config(rec)
     t0 = time.perf_counter()
     summary = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec).solve().ceres_summary
     return {"seconds": round(time.perf_counter() - t0, 1), "linear_solver_s": round(summary.linear_solver_time_in_seconds, 1),
@@ -47,11 +44,10 @@ def adjust(rec, ba) -> dict:
 
 def max_rotation_deg(a, b) -> float:
     """The largest angle between the two models' orientations of one image, in degrees."""
-    worst = 0.0
-    for image_id, image in a.images.items():
-        R = image.cam_from_world().rotation.matrix() @ b.images[image_id].cam_from_world().rotation.matrix().T
-        worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
-    return worst
+    from pipeline.geometry.transforms import rotation_angle_deg
+
+    return max(rotation_angle_deg(image.cam_from_world().rotation.matrix(), b.images[image_id].cam_from_world().rotation.matrix())
+               for image_id, image in a.images.items())
 
 
 def main() -> None:

@@ -111,11 +111,10 @@ def _linear_solver(rec, ba):
     """The linear solver Ceres used adjusting a copy of all of `rec` under `ba`."""
     import pycolmap
 
+    from pipeline.stages.sfm.refine import whole_model_config
+
     rec = pycolmap.Reconstruction(rec)
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.images:
-        config.add_image(image_id)
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, whole_model_config(rec), rec)
     return adjuster.solve().ceres_summary.linear_solver_type_used
 
 

@@ -96,18 +96,27 @@ def bundle_adjust(rec, ba) -> None:
         pycolmap.bundle_adjustment(rec, ba)
 
 
-def _intrinsics_covariance(rec, ba):
-    """pycolmap's BA covariance estimate of `rec` under `ba` with the gauge fixed, and the
-    scale (mean reprojection error squared) it takes; (None, 0) where it fails."""
+def whole_model_config(rec):
+    """pycolmap.BundleAdjustmentConfig over every posed image of `rec`, the gauge fixed by
+    two cameras' poses."""
     import pycolmap
 
     config = pycolmap.BundleAdjustmentConfig()
     for image_id, image in rec.images.items():
         if image.has_pose:
             config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    return config
+
+
+def _intrinsics_covariance(rec, ba):
+    """pycolmap's BA covariance estimate of `rec` under `ba` with the gauge fixed, and the
+    scale (mean reprojection error squared) it takes; (None, 0) where it fails."""
+    import pycolmap
+
     # the intrinsics' covariance does not depend on the gauge, but the estimate needs one
     # fixed: without it a reconstruction can come out rank-deficient by one
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    config = whole_model_config(rec)
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)
     cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
     return cov, rec.compute_mean_reprojection_error() ** 2
@@ -190,8 +199,9 @@ def refine(rec, opts: RefineOptions, info=lambda msg: None, outcome: dict | None
         seconds[step] = round(seconds.get(step, 0.0) + now - t, 3)
         t = now
 
-    outcome["observed_track_length"] = round(observed_track_length(rec), 1)
-    iterative = outcome["observed_track_length"] > ITERATIVE_MIN_TRACK_LENGTH
+    track_length = observed_track_length(rec)
+    outcome["observed_track_length"] = round(track_length, 1)
+    iterative = track_length > ITERATIVE_MIN_TRACK_LENGTH
     outcome["linear_solver"] = "iterative" if iterative else "direct"
     bundle_adjust(rec, ba_options(opts, refine_pp=False, iterative=iterative))
     lap("robust_adjustment")
