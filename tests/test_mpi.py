@@ -9,14 +9,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.mpi.fit import DEAD_LOGIT, FitOptions, MpiModel, composite, fit, plane_sweep_init, prune
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
 from pipeline.methods.mpi import render_cpp
-from pipeline.methods.mpi.render import MpiRenderer, occupancy_tables, render_kernel, render_mpi
+from pipeline.methods.mpi.render import T_MIN, MpiRenderer, occupancy_tables, render_kernel, render_mpi
 from pipeline.geometry.view_selection import spread_cameras
 from pipeline.methods.mpi.stage import direction_spread_deg
 
@@ -149,10 +149,17 @@ def test_skipping_empty_blocks_changes_no_pixel(dx, dy, dz, seed, kernels):
 @pytest.mark.skipif(not render_cpp.available(), reason="the C++ MPI kernel does not build on this machine")
 @settings(max_examples=15, deadline=None)
 @given(st.floats(-0.5, 0.5), st.floats(-0.5, 0.5), st.floats(-0.4, 0.4), st.integers(0, 1000), st.integers(1, 3))
+@example(0.0, 0.0, 0.0, 831, 3)  # a pixel 0.3 % covered, where the expected depth is a ratio of two tiny sums
 def test_cpp_kernel_draws_what_the_numba_kernel_draws(dx, dy, dz, seed, size):
     """Sparse planes seen from targets all round, at sizes that are not multiples of a
-    tile, some looking past the planes' edges: the two kernels agree to float32 rounding
-    (a pixel may stop compositing one plane apart at the 1e-3 transmittance cut)."""
+    tile, some looking past the planes' edges: the two kernels agree to float32 rounding,
+    but for a pixel that stops compositing one plane apart at the transmittance cut (it
+    differs by at most T_MIN of that plane's colour and depth).
+
+    Depth is compared as the kernels accumulate it, coverage x expected depth: the expected
+    depth alone is that sum over the coverage, and where a pixel is barely covered the
+    C++ kernel's float32 sample positions move its few thousandths of alpha enough to shift
+    the ratio by more than a rounding error."""
     grid = PlaneGrid.around(REF, 2.0, 20.0, 7, pad=12)
     rng = np.random.default_rng(seed)
     planes = _sparse_planes(grid, 7, rng)
@@ -164,8 +171,9 @@ def test_cpp_kernel_draws_what_the_numba_kernel_draws(dx, dy, dz, seed, size):
     b = render_mpi(Mpi(grid, planes), target, bg, kernels="cpp")
     np.testing.assert_allclose(b.rgb, a.rgb, atol=2e-3)
     np.testing.assert_allclose(b.alpha, a.alpha, atol=2e-3)
-    np.testing.assert_allclose(b.depth, a.depth, rtol=2e-3, atol=1e-3)
+    np.testing.assert_allclose(b.alpha * b.depth, a.alpha * a.depth, rtol=2e-3, atol=T_MIN * grid.depths.max())
     assert np.abs(b.rgb - a.rgb).mean() < 1e-4
+    assert np.abs(b.alpha * b.depth - a.alpha * a.depth).mean() < 1e-4
 
 
 def test_without_the_cpp_kernel_the_numba_one_renders(monkeypatch, tmp_path, caplog):

@@ -23,6 +23,7 @@ from .planes import Mpi
 
 BLOCK = 4  # plane pixels per side of an occupancy block
 TILE = 16  # target pixels per side of a tile (the numba kernel's)
+T_MIN = 1e-3  # a pixel stops compositing where its transmittance falls below this (both kernels)
 KERNELS = native.KERNELS
 
 
@@ -141,7 +142,7 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb,
                     qy += h10
                     qz += h20
                     t = T[k]
-                    if t < 1e-3 or ez <= 0.0:
+                    if t < T_MIN or ez <= 0.0:
                         continue
                     inv = 1.0 / ez
                     px = ex * inv - 0.5
@@ -196,7 +197,7 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb,
                     Z[k] += t * a * num[i]
                     t *= 1.0 - a
                     T[k] = t
-                    if t < 1e-3:
+                    if t < T_MIN:
                         active -= 1
         for k in range(n):
             y = ya + k // tw
