@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import shutil
 import sys
@@ -61,6 +60,7 @@ def main() -> None:
     import pycolmap
 
     from benchmarks._sfm_database import matched_capture
+    from pipeline.io import glog
     from pipeline.stages.sfm import stage as sfm
 
     ap = argparse.ArgumentParser()
@@ -74,9 +74,7 @@ def main() -> None:
         run.mkdir()
         shutil.copy(c.db, run / "database.db")
         log = a.log or Path(tmp) / "mapping.log"
-        saved = os.dup(2)
-        with open(log, "wb") as f:
-            os.dup2(f.fileno(), 2)  # glog writes to fd 2
+        with open(log, "wb") as f, glog.stderr_to(f):
             pycolmap.logging.minloglevel = 0
             pycolmap.logging.verbose_level = 1  # the adjustments' reports
             t0 = time.perf_counter()
@@ -85,8 +83,6 @@ def main() -> None:
                                        len(c.manifest.photos), options=sfm.incremental_options(c.params, c.fixed_camera))
             finally:
                 wall = time.perf_counter() - t0
-                os.dup2(saved, 2)
-                os.close(saved)
         result = {"capture": str(a.workdir), "photos": len(c.manifest.photos), "registered": rec.num_reg_images(),
                   "mapping_s": round(wall, 1), **adjustment_seconds(log.read_text(errors="replace"))}
         result["outside_adjustments_s"] = round(wall - sum(s for s, _ in result["adjustments"].values()), 1)

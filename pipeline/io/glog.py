@@ -27,18 +27,29 @@ def quiet() -> None:
 
 
 @contextmanager
+def stderr_to(file):
+    """Within the block, file descriptor 2 (where glog writes) goes to the open binary
+    `file`."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    os.dup2(file.fileno(), 2)
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+@contextmanager
 def info_dropped():
     """Within the block, glog INFO lines written to stderr (fd 2) are dropped; warnings,
     errors and anything else still reach stderr, after the block. quiet() again at its end."""
-    sys.stderr.flush()
-    saved = os.dup(2)
     with tempfile.TemporaryFile() as captured:
-        os.dup2(captured.fileno(), 2)
         try:
-            yield
+            with stderr_to(captured):
+                yield
         finally:
-            os.dup2(saved, 2)
-            os.close(saved)
             quiet()
             captured.seek(0)
             kept = b"".join(line for line in captured.read().splitlines(keepends=True) if not INFO_LINE.match(line))
