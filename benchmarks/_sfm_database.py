@@ -1,5 +1,5 @@
 """What benchmarks/sfm_mapping.py and sfm_refine.py share: a capture's matched database
-built once with the sfm stage's own extraction and matching, and options set by path."""
+built once with the sfm stage's own extraction and matching, and the stage's final-adjustment options."""
 
 from __future__ import annotations
 
@@ -9,15 +9,6 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-
-
-def set_option(opts, path: str, value) -> None:
-    """Set `opts.a.b.c = value` for path "a.b.c" (pycolmap option objects)."""
-    *parents, leaf = path.split(".")
-    target = opts
-    for name in parents:
-        target = getattr(target, name)
-    setattr(target, leaf, value)
 
 
 @dataclass
@@ -79,10 +70,12 @@ def parse_arguments(variants: dict) -> argparse.Namespace:
     return ap.parse_args()
 
 
-def stage_refine_options(c: MatchedCapture):
-    """The RefineOptions the sfm stage's final adjustment runs under for this capture."""
+def stage_refine_options(c: MatchedCapture, solver_settings: dict | None = None):
+    """The RefineOptions the sfm stage's final adjustment runs under for this capture, with
+    `solver_settings` {option path: value} on its bundle adjustments where given."""
     from pipeline.stages.sfm.refine import RefineOptions
 
     p = c.params
     return RefineOptions(loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not c.fixed_camera,
-                         principal_point=p.refine_principal_point, focal_priors=c.focal_priors)
+                         principal_point=p.refine_principal_point, focal_priors=c.focal_priors,
+                         solver_settings=tuple((solver_settings or {}).items()))

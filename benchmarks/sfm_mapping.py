@@ -43,11 +43,11 @@ VARIANTS = {
 
 
 def main():
-    from benchmarks._sfm_database import matched_capture, parse_arguments, set_option, stage_refine_options
+    from benchmarks._sfm_database import matched_capture, parse_arguments, stage_refine_options
     from pipeline.eval.poses import load_gt_cameras, pose_errors
     from pipeline.geometry.camera import cameras_from_reconstruction
     from pipeline.stages.sfm import stage as sfm
-    from pipeline.stages.sfm.refine import refine
+    from pipeline.stages.sfm.refine import refine, set_option
 
     a = parse_arguments(VARIANTS)
     truth = load_gt_cameras(a.truth)

@@ -37,16 +37,14 @@ VARIANTS = {
 def main():
     import pycolmap
 
-    from benchmarks._sfm_database import matched_capture, parse_arguments, set_option, stage_refine_options
+    from benchmarks._sfm_database import matched_capture, parse_arguments, stage_refine_options
     from pipeline.eval.poses import load_gt_cameras, pose_errors
     from pipeline.geometry.camera import cameras_from_reconstruction
-    from pipeline.stages.sfm import refine as refine_module
     from pipeline.stages.sfm import stage as sfm
     from pipeline.stages.sfm.refine import refine
 
     a = parse_arguments(VARIANTS)
     truth = load_gt_cameras(a.truth)
-    stage_ba_options = refine_module.ba_options
     with tempfile.TemporaryDirectory() as tmp:
         c = matched_capture(a.workdir, a.db, Path(tmp))
         run = Path(tmp) / "map"
@@ -56,17 +54,9 @@ def main():
         mapped = sfm.map_database(c.ctx, run / "database.db", c.manifest.images_dir, run / "mapping", c.fixed_camera, len(c.manifest.photos))
         print(f"mapping: {time.perf_counter() - t0:.0f} s, {mapped.num_reg_images()} registered", flush=True)
         for name in a.variants.split(","):
-
-            def ba_options(*args, _changes=VARIANTS[name], **kwargs):
-                ba = stage_ba_options(*args, **kwargs)
-                for path, value in _changes.items():
-                    set_option(ba, path, value)
-                return ba
-
-            refine_module.ba_options = ba_options  # refine looks it up when it runs
             outcome = {}
             t0 = time.perf_counter()
-            rec = refine(pycolmap.Reconstruction(mapped), stage_refine_options(c), outcome=outcome)
+            rec = refine(pycolmap.Reconstruction(mapped), stage_refine_options(c, VARIANTS[name]), outcome=outcome)
             t_refine = time.perf_counter() - t0
             errs = pose_errors(cameras_from_reconstruction(rec), truth)
             row = {
@@ -79,7 +69,6 @@ def main():
             print(json.dumps(row), flush=True)
             rows = json.loads(OUT.read_text()) if OUT.exists() else []
             OUT.write_text(json.dumps([*rows, row], indent=1))
-        refine_module.ba_options = stage_ba_options
 
 
 if __name__ == "__main__":

@@ -146,6 +146,19 @@ def test_long_tracks_are_adjusted_iteratively_to_the_same_poses(monkeypatch):
     assert iterative["median_rotation_deg"] == pytest.approx(factorized["median_rotation_deg"], rel=0.01)
 
 
+def test_solver_settings_reach_every_adjustment_and_unknown_names_fail():
+    from pipeline.stages.sfm.refine import ba_options
+
+    opts = RefineOptions(solver_settings=(("ceres.solver_options.max_num_iterations", 7), ("ceres.loss_function_scale", 2.5)))
+    for pp, focal, iterative in ((False, True, False), (True, False, True)):
+        ba = ba_options(opts, pp, focal, iterative)
+        assert ba.ceres.solver_options.max_num_iterations == 7
+        assert ba.ceres.loss_function_scale == 2.5
+    assert ba_options(RefineOptions(), False).ceres.solver_options.max_num_iterations != 7
+    with pytest.raises(AttributeError):
+        ba_options(RefineOptions(solver_settings=(("ceres.solver_options.max_iterations", 7),)), False)
+
+
 def test_relative_rotation_error_needs_no_alignment():
     cams, _ = _truth()
     # the truth seen in another similarity frame: rotated, scaled, moved

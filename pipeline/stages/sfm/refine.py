@@ -49,6 +49,9 @@ class RefineOptions:
     principal_point: "auto" (refine, keep only when well determined), "on", "off".
     focal_priors: {camera_id: focal length in pixels} from EXIF; a camera whose refined focal
         length the photos do not determine (FOCAL_MAX_REL_SIGMA) is held at its prior.
+    solver_settings: ((attribute path, value), ...) set on every adjustment's
+        pycolmap.BundleAdjustmentOptions after the rest, e.g.
+        ("ceres.solver_options.max_num_iterations", 50) (benchmarks compare solver options).
     """
 
     loss: str = "cauchy"
@@ -56,6 +59,7 @@ class RefineOptions:
     refine_intrinsics: bool = True
     principal_point: str = "auto"
     focal_priors: dict | None = None
+    solver_settings: tuple = ()
 
 
 def observed_track_length(rec) -> float:
@@ -85,7 +89,20 @@ def ba_options(opts: RefineOptions, refine_pp: bool, refine_focal: bool = True, 
         ba.ceres.auto_select_solver_type = False
         ba.ceres.solver_options.linear_solver_type = LinearSolverType.ITERATIVE_SCHUR
         ba.ceres.solver_options.preconditioner_type = PreconditionerType.SCHUR_JACOBI
+    for path, value in opts.solver_settings:
+        set_option(ba, path, value)
     return ba
+
+
+def set_option(opts, path: str, value) -> None:
+    """Set `opts.a.b.c = value` for path "a.b.c" (pycolmap option objects); an unknown name
+    raises AttributeError instead of adding an attribute that nothing reads."""
+    *parents, leaf = path.split(".")
+    target = opts
+    for name in parents:
+        target = getattr(target, name)
+    getattr(target, leaf)
+    setattr(target, leaf, value)
 
 
 def bundle_adjust(rec, ba) -> None:
