@@ -6,7 +6,10 @@ WORKDIR is a workdir where `ibr run` has computed sfm and split (any method). Ea
 configuration is the stage's parameters (MpiParams defaults) with its overrides; the MPIs
 are fitted as the stage fits them (pipeline.methods.mpi.stage.fit_mpi), rendered into the
 held-out views with the method's renderer and scored (PSNR, SSIM), and timed over 20
-cameras of the workdir's fly-through at 640x360 (frames per second). Without configurations:
+cameras of the workdir's fly-through at 640x360 (frames per second). Beside the held-out
+PSNR, the training PSNR: each MPI alone on the views it was fitted to, their mean (a fit
+that cannot reproduce its own photos underfits; one far above the held-out figure
+overfits). Without configurations:
 the default, one MPI, no alpha priors, 64 planes, and the plane sweep alone. Appends to
 benchmarks/results/mpi_ablation.json with the fit time of each.
 """
@@ -81,17 +84,25 @@ def main() -> None:
         name, p = parse(config)
         t0 = time.perf_counter()
         mpis = []
+        fitted_views = []
         for k, r in enumerate(spread_cameras(cams, p.references)):
             fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k)
             if fitted is not None:
                 mpis.append(fitted[0])
+                fitted_views.append(fitted[2]["views"])
         fit_s = time.perf_counter() - t0
+        train_psnr = []
+        for mpi, names in zip(mpis, fitted_views):
+            alone = MpiRenderer([mpi], sfm.radius, blend=1, background=background)
+            train_psnr += [score(np.clip(alone.render(cam).rgb, 0, 1).astype(np.float64), img.astype(np.float64))[0]
+                           for cam, img in sfm.iter_views(names)]
         renderer = MpiRenderer(mpis, sfm.radius, background=background)
         scores = [score(np.clip(renderer.render(cam).rgb, 0, 1).astype(np.float64), img.astype(np.float64)) for cam, img in heldout]
         fps = frames_per_second(renderer, path)
         row = {"config": name, "overrides": config.partition(":")[2], "mpis": len(mpis), "fit_s": round(fit_s, 1),
                "heldout_psnr": float(np.mean([s[0] for s in scores])), "heldout_ssim": float(np.mean([s[1] for s in scores])),
-               "per_view_psnr": [round(s[0], 2) for s in scores], "fps_640x360": round(fps, 1), "workdir": str(a.workdir)}
+               "per_view_psnr": [round(s[0], 2) for s in scores],
+               "train_psnr": round(float(np.mean(train_psnr)), 2), "fps_640x360": round(fps, 1), "workdir": str(a.workdir)}
         print(json.dumps(row), flush=True)
         rows.append(row)
     out = ROOT / "benchmarks" / "results" / "mpi_ablation.json"
