@@ -35,23 +35,24 @@ def matched_capture(workdir: Path, db: Path | None, tmp: Path) -> MatchedCapture
     from pipeline.core.stage import StageContext
     from pipeline.io import glog
     from pipeline.stages.ingest import read_manifest
-    from pipeline.stages.sfm import stage as sfm
+    from pipeline.stages.sfm.matching import match_into_database, reader_options
+    from pipeline.stages.sfm.params import SfmParams
 
     glog.quiet()
     doc = json.loads((workdir / "out" / "run.json").read_text())
     cache = Cache(workdir)
     ingest = next(cache.load(s["stage"], s["key"]) for s in doc["stages"] if s["stage"] == "ingest")
     manifest = read_manifest(ingest)
-    params = sfm.SfmParams()
+    params = SfmParams()
     db = db or workdir / "mapping_bench.db"
     ctx = StageContext(stage="sfm", params=params, inputs={"ingest": ingest}, out=tmp, progress=StageProgress("sfm", enabled=False))
-    reader, fixed = sfm.reader_options(params, manifest)
+    reader, fixed = reader_options(params, manifest)
     if not db.exists():
         t0 = time.perf_counter()
         pycolmap.set_random_seed(params.seed)
         work = tmp / "match"
         work.mkdir()
-        priors, matcher = sfm.match_into_database(ctx, work / "database.db", manifest, work, reader, fixed)
+        priors, matcher = match_into_database(ctx, work / "database.db", manifest, work, reader, fixed)
         shutil.copy(work / "database.db", db)
         Path(f"{db}.json").write_text(json.dumps({"focal_priors": priors, "matcher": matcher, "seconds": time.perf_counter() - t0}))
         print(f"extraction and matching ({matcher}): {time.perf_counter() - t0:.0f} s", flush=True)

@@ -46,8 +46,9 @@ def main():
     from benchmarks._sfm_database import matched_capture, parse_arguments, stage_refine_options
     from pipeline.eval.poses import load_gt_cameras, pose_errors
     from pipeline.geometry.camera import cameras_from_reconstruction
-    from pipeline.stages.sfm import stage as sfm
-    from pipeline.stages.sfm.refine import refine, set_option
+    from pipeline.io.colmap import set_option
+    from pipeline.stages.sfm.mapping import incremental_options, map_database
+    from pipeline.stages.sfm.refine import refine
 
     a = parse_arguments(VARIANTS)
     truth = load_gt_cameras(a.truth)
@@ -57,11 +58,11 @@ def main():
             run = Path(tmp) / name
             run.mkdir()
             shutil.copy(c.db, run / "database.db")
-            opts = sfm.incremental_options(c.params, c.fixed_camera)
+            opts = incremental_options(c.params, c.fixed_camera)
             for path, value in VARIANTS[name].items():
                 set_option(opts, path, value)
             t0 = time.perf_counter()
-            rec = sfm.map_database(c.ctx, run / "database.db", c.manifest.images_dir, run / "mapping", c.fixed_camera, len(c.manifest.photos), options=opts)
+            rec = map_database(c.ctx, run / "database.db", c.manifest.images_dir, run / "mapping", c.fixed_camera, len(c.manifest.photos), options=opts)
             t_map = time.perf_counter() - t0
             mapped = pose_errors(cameras_from_reconstruction(rec), truth)
             t0 = time.perf_counter()

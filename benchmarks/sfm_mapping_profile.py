@@ -61,7 +61,7 @@ def main() -> None:
 
     from benchmarks._sfm_database import matched_capture
     from pipeline.io import glog
-    from pipeline.stages.sfm import stage as sfm
+    from pipeline.stages.sfm.mapping import incremental_options, map_database
 
     ap = argparse.ArgumentParser()
     ap.add_argument("workdir", type=Path)
@@ -79,8 +79,8 @@ def main() -> None:
             pycolmap.logging.verbose_level = 1  # the adjustments' reports
             t0 = time.perf_counter()
             try:
-                rec = sfm.map_database(c.ctx, run / "database.db", c.manifest.images_dir, run / "mapping", c.fixed_camera,
-                                       len(c.manifest.photos), options=sfm.incremental_options(c.params, c.fixed_camera))
+                rec = map_database(c.ctx, run / "database.db", c.manifest.images_dir, run / "mapping", c.fixed_camera,
+                                       len(c.manifest.photos), options=incremental_options(c.params, c.fixed_camera))
             finally:
                 wall = time.perf_counter() - t0
         result = {"capture": str(a.workdir), "photos": len(c.manifest.photos), "registered": rec.num_reg_images(),

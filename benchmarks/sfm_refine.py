@@ -40,7 +40,7 @@ def main():
     from benchmarks._sfm_database import matched_capture, parse_arguments, stage_refine_options
     from pipeline.eval.poses import load_gt_cameras, pose_errors
     from pipeline.geometry.camera import cameras_from_reconstruction
-    from pipeline.stages.sfm import stage as sfm
+    from pipeline.stages.sfm.mapping import map_database
     from pipeline.stages.sfm.refine import refine
 
     a = parse_arguments(VARIANTS)
@@ -51,7 +51,7 @@ def main():
         run.mkdir()
         shutil.copy(c.db, run / "database.db")
         t0 = time.perf_counter()
-        mapped = sfm.map_database(c.ctx, run / "database.db", c.manifest.images_dir, run / "mapping", c.fixed_camera, len(c.manifest.photos))
+        mapped = map_database(c.ctx, run / "database.db", c.manifest.images_dir, run / "mapping", c.fixed_camera, len(c.manifest.photos))
         print(f"mapping: {time.perf_counter() - t0:.0f} s, {mapped.num_reg_images()} registered", flush=True)
         for name in a.variants.split(","):
             outcome = {}

@@ -3,7 +3,7 @@
 import numpy as np
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.stages.sfm.stage import path_jumps
+from pipeline.stages.sfm.mapping import path_jumps
 
 K = intrinsics(500.0, 500.0, 320.0, 240.0)
 

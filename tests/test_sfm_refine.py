@@ -250,7 +250,8 @@ def test_incremental_mapping_options_follow_the_parameters():
     """The mapper's global adjustments at sfm.global_ba_ratio, in sfm.global_ba_refinements
     rounds, over the points that add coverage; a given camera stays fixed through mapping."""
     from pipeline.core.params import ParamError
-    from pipeline.stages.sfm.stage import SfmParams, incremental_options
+    from pipeline.stages.sfm.mapping import incremental_options
+    from pipeline.stages.sfm.params import SfmParams
 
     opts = incremental_options(SfmParams(global_ba_ratio=1.25, global_ba_refinements=3, seed=3), fixed_camera=False)
     assert opts.ba_global_frames_ratio == pytest.approx(1.25) and opts.ba_global_points_ratio == pytest.approx(1.25)

@@ -1,4 +1,4 @@
-"""Small helpers around pycolmap models: reading, renaming, summaries."""
+"""Small helpers around pycolmap: reading models, their points and visibility, setting options."""
 
 from __future__ import annotations
 
@@ -45,3 +45,14 @@ def point_visibility(rec) -> dict[str, np.ndarray]:
         seen = [index[p.point3D_id] for p in image.points2D if p.has_point3D()]
         out[image.name] = np.array(sorted(set(seen)), int)
     return out
+
+
+def set_option(opts, path: str, value) -> None:
+    """Set `opts.a.b.c = value` for path "a.b.c" (pycolmap option objects); an unknown name
+    raises AttributeError instead of adding an attribute that nothing reads."""
+    *parents, leaf = path.split(".")
+    target = opts
+    for name in parents:
+        target = getattr(target, name)
+    getattr(target, leaf)
+    setattr(target, leaf, value)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...io.colmap import set_option
 from ...io.glog import info_dropped
 
 LOSSES = ("cauchy", "soft_l1", "huber", "trivial")
@@ -92,17 +93,6 @@ def ba_options(opts: RefineOptions, refine_pp: bool, refine_focal: bool = True, 
     for path, value in opts.solver_settings:
         set_option(ba, path, value)
     return ba
-
-
-def set_option(opts, path: str, value) -> None:
-    """Set `opts.a.b.c = value` for path "a.b.c" (pycolmap option objects); an unknown name
-    raises AttributeError instead of adding an attribute that nothing reads."""
-    *parents, leaf = path.split(".")
-    target = opts
-    for name in parents:
-        target = getattr(target, name)
-    getattr(target, leaf)
-    setattr(target, leaf, value)
 
 
 def bundle_adjust(rec, ba) -> None:
