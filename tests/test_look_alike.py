@@ -88,3 +88,15 @@ def test_the_report_names_conflicting_pairs():
     assert _look_alike_note(None) == "" and _look_alike_note({"pairs_checked": 3, "conflicts": []}) == ""
     note = _look_alike_note({"pairs_checked": 3, "conflicts": [{"photos": ["a.jpg", "<b>.jpg"], "disagreement": 0.42}]})
     assert 'class="warn"' in note and "a.jpg / &lt;b&gt;.jpg (42%)" in note
+
+
+def test_the_report_says_which_photos_were_put_on_the_other_side():
+    from pipeline.report.html import _look_alike_note
+
+    mend = {"conflicts_before": 20, "rounds": [{"photos_moved": ["b.jpg", "a.jpg"], "pairs_dropped": 9, "kept": True}]}
+    note = _look_alike_note({"pairs_checked": 3, "conflicts": [], "mend": mend})
+    assert 'class="note"' in note and "2 photos were put on the other side" in note and "a.jpg, b.jpg" in note
+    assert 'class="warn"' not in note
+    tried = {"conflicts_before": 20, "rounds": [{"photos_moved": ["a.jpg"], "pairs_dropped": 9, "kept": False}]}
+    note = _look_alike_note({"pairs_checked": 3, "conflicts": [{"photos": ["a.jpg", "b.jpg"], "disagreement": 0.4}], "mend": tried})
+    assert 'class="warn"' in note and 'class="note"' not in note

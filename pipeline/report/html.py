@@ -35,6 +35,7 @@ img.view { max-width: 400px; height: auto; border: 1px solid #ccc; }
 video { max-width: 100%; border: 1px solid #ccc; background: #000; }
 pre { background: #f8f8f8; padding: 8px; font-size: 12px; overflow: auto; max-height: 400px; }
 .warn { color: #a05000; }
+.note { color: #555; }
 """
 
 # Records whether each video can play and any script error, for the browser test.
@@ -220,15 +221,24 @@ def _camera_section(run: MethodRun) -> str:
 
 
 def _look_alike_note(check: dict | None) -> str:
-    """A warning naming the nearby photos that disagree (sfm's look-alike check), if any."""
-    if not check or not check.get("conflicts"):
+    """A warning naming the nearby photos that disagree (sfm's look-alike check), if any;
+    a note where the stage put photos on the other side and mapped them again."""
+    if not check:
         return ""
+    moved = sorted({n for r in (check.get("mend") or {}).get("rounds", []) if r.get("kept") for n in r["photos_moved"]})
+    mended = (
+        f'<p class="note">{len(moved)} photos were put on the other side of a scene that looks alike from several sides '
+        f"({escape(', '.join(moved[:8]))}{' ...' if len(moved) > 8 else ''}) and mapped again without the matches across the sides.</p>"
+        if moved else ""
+    )
+    if not check.get("conflicts"):
+        return mended
     pairs = ", ".join(f'{escape(c["photos"][0])} / {escape(c["photos"][1])} ({c["disagreement"]:.0%})' for c in check["conflicts"][:8])
     more = " ..." if len(check["conflicts"]) > 8 else ""
     return (
         f'<p class="warn">Suspect poses: {len(check["conflicts"])} pairs of nearby photos look different where the model says they '
         f"see the same surface ({pairs}{more}); the scene may look alike from several sides and some photos be placed on the wrong side.</p>"
-    )
+    ) + mended
 
 
 def _page(title: str, body: str) -> str:

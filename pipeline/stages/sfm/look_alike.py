@@ -116,10 +116,12 @@ class PairCheck:
 
 @dataclass
 class LookAlikeCheck:
-    """The outcome: every pair judged, and those that conflict (most disagreeing first)."""
+    """The outcome: every pair judged, and those that conflict (most disagreeing first).
+    mend: what the sfm stage did about conflicts (sides.py; stage._mend_sides), if it tried."""
 
     pairs: list[PairCheck] = field(default_factory=list)
     options: LookAlikeOptions = field(default_factory=LookAlikeOptions)
+    mend: dict | None = None
 
     @property
     def conflicts(self) -> list[PairCheck]:
@@ -131,6 +133,7 @@ class LookAlikeCheck:
             "pairs_checked": len(self.pairs),
             "max_disagreement": round(max((p.disagreement for p in self.pairs), default=0.0), 3),
             "conflicts": [p.to_json() for p in self.conflicts],
+            **({"mend": self.mend} if self.mend is not None else {}),
         }
 
 
@@ -220,18 +223,31 @@ def compare_one_way(a: View, b: View, xyz: np.ndarray, opts: LookAlikeOptions) -
         chosen = np.flatnonzero(ok)[np.linspace(0, ok.sum() - 1, opts.max_points).astype(int)]
         ok[:] = False
         ok[chosen] = True
-    r = opts.patch_radius
     # Each patch is carried from a to b through the plane of the model points around its
     # point, so that a slanted surface seen from two directions compares like with like.
     centres = xyz[a.point_ids[only][ok]]
     normals, offsets = _local_planes(xyz[a.point_ids], centres, opts.plane_points)
-    pa, uv_b = _warped_patches(a, b, a.xy[only][ok], normals, offsets, r)
+    return disagreements(a, b, a.xy[only][ok], normals, offsets, opts)
+
+
+def disagreements(a: View, b: View, xy_a: np.ndarray, normals: np.ndarray, offsets: np.ndarray, opts: LookAlikeOptions) -> tuple[int, int]:
+    """(patches compared, patches that disagree): a's patches around xy_a (N, 2) (COLMAP
+    pixels of a's photo) carried into b through their points' planes (normals (N, 3),
+    offsets (N,)), those inside b and textured, correlated with b's photo."""
+    pa, uv_b = _warped_patches(a, b, xy_a, normals, offsets, opts.patch_radius)
     h, w = b.image.shape
     inside = np.all((uv_b[..., 0] >= 1) & (uv_b[..., 0] < w - 2) & (uv_b[..., 1] >= 1) & (uv_b[..., 1] < h - 2), axis=1)
     keep = inside & (pa.std(1) > opts.min_texture)
     if not keep.any():
         return 0, 0
-    pa, uv_b = pa[keep], uv_b[keep]
+    return int(keep.sum()), int((_best_correlation(pa[keep], uv_b[keep], b, opts) < opts.min_correlation).sum())
+
+
+def _best_correlation(pa: np.ndarray, uv_b: np.ndarray, b: View, opts: LookAlikeOptions) -> np.ndarray:
+    """(N,) the best normalized cross-correlation of a's patches pa (N, P) with b's photo
+    sampled at uv_b (N, P, 2) (cv2 pixels at b's working size), over one-pixel shifts."""
+    from ...io.images import sample_bilinear
+
     image_b = b.image.astype(np.float32)
     best = np.full(len(pa), -1.0)
     for dx in (-1, 0, 1):
@@ -241,27 +257,39 @@ def compare_one_way(a: View, b: View, xyz: np.ndarray, opts: LookAlikeOptions) -
             # so that only texture that differs raises the share.
             flat = pb.std(1) <= opts.min_texture
             best = np.maximum(best, np.where(flat, 1.0, _ncc(pa, pb)))
-    return len(pa), int((best < opts.min_correlation).sum())
+    return best
 
 
 def check_views(views: list[View], xyz: np.ndarray, opts: LookAlikeOptions = LookAlikeOptions()) -> LookAlikeCheck:
     """Compare each view with its nearest neighbours by viewing direction (views carry
     their images)."""
+    return LookAlikeCheck(compare_nearby(views, lambda a, b: compare_one_way(a, b, xyz, opts), opts), opts)
+
+
+def nearby_pairs(views: list[View], opts: LookAlikeOptions) -> list[tuple[int, int, float]]:
+    """(i, j, angle in degrees), i < j: each view with its `neighbors` nearest others by
+    viewing direction, those within max_angle_deg."""
     if len(views) < 2:
-        return LookAlikeCheck([], opts)
+        return []
     dirs = np.array([v.direction for v in views])
     angles = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0)))
     seen: set[tuple[int, int]] = set()
     for i in range(len(views)):
         order = [j for j in np.argsort(angles[i]) if j != i and angles[i, j] <= opts.max_angle_deg]
         seen.update((min(i, j), max(i, j)) for j in order[: opts.neighbors])
+    return [(i, j, float(angles[i, j])) for i, j in sorted(seen)]
+
+
+def compare_nearby(views: list[View], one_way: Callable[[View, View], tuple[int, int]], opts: LookAlikeOptions) -> list[PairCheck]:
+    """Each nearby pair (nearby_pairs) compared both ways by one_way(a, b) -> (points
+    compared, points disagreeing); the pairs with at least min_points compared."""
     out = []
-    for i, j in sorted(seen):
-        n1, bad1 = compare_one_way(views[i], views[j], xyz, opts)
-        n2, bad2 = compare_one_way(views[j], views[i], xyz, opts)
+    for i, j, angle in nearby_pairs(views, opts):
+        n1, bad1 = one_way(views[i], views[j])
+        n2, bad2 = one_way(views[j], views[i])
         if n1 + n2 >= opts.min_points:
-            out.append(PairCheck(views[i].name, views[j].name, float(angles[i, j]), n1 + n2, (bad1 + bad2) / (n1 + n2)))
-    return LookAlikeCheck(out, opts)
+            out.append(PairCheck(views[i].name, views[j].name, angle, n1 + n2, (bad1 + bad2) / (n1 + n2)))
+    return out
 
 
 def read_grey(path, working_size: int) -> tuple[np.ndarray, float]:
@@ -279,6 +307,13 @@ def read_grey(path, working_size: int) -> tuple[np.ndarray, float]:
 def check_reconstruction(rec, image_path: Callable[[str], object], opts: LookAlikeOptions = LookAlikeOptions()) -> LookAlikeCheck:
     """check_views over a pycolmap Reconstruction's registered images, the photos read
     from image_path(name)."""
+    return check_views(*views_of_reconstruction(rec, image_path, opts), opts)
+
+
+def views_of_reconstruction(rec, image_path: Callable[[str], object], opts: LookAlikeOptions) -> tuple[list[View], np.ndarray]:
+    """The registered images of a pycolmap Reconstruction as Views (sorted by name, their
+    photos read from image_path(name) at the working size), and (P, 3) the model points
+    indexed by point id (rows of ids the model lacks are 0)."""
     ids = list(rec.points3D.keys())
     xyz = np.zeros((max(ids, default=0) + 1, 3))
     if ids:
@@ -295,4 +330,4 @@ def check_reconstruction(rec, image_path: Callable[[str], object], opts: LookAli
                 np.array([o[0] for o in obs], int), np.array([o[1] for o in obs], float).reshape(-1, 2), image, scale,
             )
         )
-    return check_views(views, xyz, opts)
+    return views, xyz

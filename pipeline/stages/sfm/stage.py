@@ -11,7 +11,9 @@ The stage in order, each step in its module:
                     are given it also refines the principal point when that is well
                     determined (pycolmap keeps it at the image centre; DESIGN-NOTES.md says
                     why that matters)
-    look_alike.py   nearby photos compared where the model says they see one surface
+    look_alike.py   nearby photos compared where the model says they see one surface; where
+                    they conflict, sides.py chooses each photo's side, the pairs matched
+                    across the sides are dropped and the database is mapped again
     undistort.py    the photos warped into PINHOLE cameras at the working size
     scene.py        the scene frame, transforms.json, and SfmScene, the artifact's reader
     params.py       SfmParams
@@ -29,7 +31,7 @@ Output::
     transforms.json    nerfstudio-style cameras (OpenGL camera axes)
     report.json        registered / unregistered images, reprojection error, matcher, the final
                        adjustment's decisions (focal lengths held, principal point), the
-                       look-alike check (nearby photos that disagree: look_alike.py), timings
+                       look-alike check (nearby photos that disagree: look_alike.py) and its mending, timings
 """
 
 from __future__ import annotations
@@ -56,9 +58,10 @@ from .scene import scene_frame, transforms_json
 
 
 def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
-    """Features, matching, mapping and the final robust bundle adjustment. Returns the
-    reconstruction, a description of the matching used and what the final adjustment
-    decided (refine's outcome)."""
+    """Features, matching, mapping and the final robust bundle adjustment, then the
+    look-alike check, mending the model where it finds conflicts. Returns the
+    reconstruction, a description of the matching used, what the final adjustment decided
+    (refine's outcome) and the check."""
     import pycolmap
 
     p: SfmParams = ctx.params
@@ -81,7 +84,60 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     outcome = {}
     rec = refine(rec, opts, info=ctx.info, outcome=outcome)
     task.done()
-    return rec, matcher, outcome
+    check = _look_alike(ctx, rec, images)
+    if check.conflicts and p.mend_look_alike:
+        rec, check, outcome = _mend_sides(ctx, db, images, work, rec, check, outcome, fixed_camera, num, opts)
+    return rec, matcher, outcome, check
+
+
+MEND_SIDES_ROUNDS = 2
+
+
+def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, check: LookAlikeCheck, outcome: dict,
+                fixed_camera: bool, num_photos: int, opts: RefineOptions):
+    """Where the look-alike check finds conflicts: each photo's side chosen from how
+    nearby photos compare (sides.py), the verified pairs that contradict the sides dropped,
+    the database mapped again and adjusted, up to MEND_SIDES_ROUNDS times. A model is kept
+    when it registers as many photos and the check finds fewer conflicts in it. Returns
+    (reconstruction, its check, its final adjustment's outcome); check.mend records what
+    was done."""
+    from .sides import SideOptions, drop_pairs, pairs_across_sides, sides_of_reconstruction
+
+    side_opts = SideOptions()
+    mend = {"conflicts_before": len(check.conflicts), "rounds": []}
+    current_db = db
+    for round_ in range(1, MEND_SIDES_ROUNDS + 1):
+        task = ctx.progress.task("choosing each photo's side of the look-alike scene", None)
+        sides, _ = sides_of_reconstruction(rec, lambda name: images / name, check.options, side_opts)
+        task.done()
+        moved = sorted(n for n, s in sides.items() if s)
+        if not moved:
+            break
+        across = pairs_across_sides(rec, current_db, sides, side_opts.explained_px)
+        next_db = work / f"database_sides_{round_}.db"
+        shutil.copy(current_db, next_db)
+        drop_pairs(next_db, across)
+        ctx.info(
+            f"look-alike sides: {len(moved)} photos put on the other side ({', '.join(moved[:5])}{' ...' if len(moved) > 5 else ''}); "
+            f"mapping again without the {len(across)} pairs that contradict the sides"
+        )
+        retry = map_database(ctx, next_db, images, work / f"mapping_sides_{round_}", fixed_camera, num_photos)
+        task = ctx.progress.task("final bundle adjustment of the mended model", None)
+        retry_outcome = {}
+        retry = refine(retry, opts, info=ctx.info, outcome=retry_outcome)
+        task.done()
+        retry_check = _look_alike(ctx, retry, images)
+        kept = retry.num_reg_images() >= rec.num_reg_images() and len(retry_check.conflicts) < len(check.conflicts)
+        mend["rounds"].append({"photos_moved": moved, "pairs_dropped": len(across), "registered": retry.num_reg_images(),
+                               "conflicts": len(retry_check.conflicts), "kept": kept})
+        if not kept:
+            break
+        rec, check, outcome, current_db = retry, retry_check, retry_outcome, next_db
+        if not check.conflicts:
+            ctx.info(f"look-alike sides mended: the check finds no conflict in the model mapped again ({retry.num_reg_images()} photos registered)")
+            break
+    check.mend = mend
+    return rec, check, outcome
 
 
 def check_imported_model(rec, where: Path) -> None:
@@ -155,24 +211,29 @@ def _check_registered(ctx: StageContext, names: list[str], rec) -> tuple[list[st
     return registered, unregistered
 
 
-def _check_look_alike(ctx: StageContext, rec, images: Path) -> LookAlikeCheck:
-    """Compare nearby photos where the model says they see the same surface; warn, naming
-    the pairs, where they disagree (a scene that looks alike from several sides,
-    registered with photos on the wrong side)."""
+def _look_alike(ctx: StageContext, rec, images: Path) -> LookAlikeCheck:
+    """Compare nearby photos where the model says they see the same surface (look_alike.py)."""
     task = ctx.progress.task("checking nearby photos against each other", None)
     check = check_reconstruction(rec, lambda name: images / name)
     task.done()
-    bad = check.conflicts
-    if bad:
-        pairs = ", ".join(f"{p.a} / {p.b} ({p.disagreement:.0%} of {p.points} points)" for p in bad[:5])
-        ctx.warn(
-            f"{len(bad)} pairs of nearby photos look different where the model says they see the same surface: {pairs}"
-            + (" ..." if len(bad) > 5 else "")
-            + ". The scene probably looks alike from several sides (a box, a can, a symmetric building) and some photos"
-            " are registered on the wrong side; the poses, and every method's views, are then wrong. Photos that show"
-            " what tells the sides apart (a label, the top, the surroundings) help; so does removing the photos named."
-        )
     return check
+
+
+def _warn_look_alike(ctx: StageContext, check: LookAlikeCheck) -> None:
+    """Warn, naming the pairs, where nearby photos disagree (a scene that looks alike from
+    several sides, registered with photos on the wrong side)."""
+    bad = check.conflicts
+    if not bad:
+        return
+    pairs = ", ".join(f"{p.a} / {p.b} ({p.disagreement:.0%} of {p.points} points)" for p in bad[:5])
+    tried = " Putting photos on the other side and mapping again did not remove the conflicts." if check.mend else ""
+    ctx.warn(
+        f"{len(bad)} pairs of nearby photos look different where the model says they see the same surface: {pairs}"
+        + (" ..." if len(bad) > 5 else "")
+        + ". The scene probably looks alike from several sides (a box, a can, a symmetric building) and some photos"
+        " are registered on the wrong side; the poses, and every method's views, are then wrong." + tried + " Photos that show"
+        " what tells the sides apart (a label, the top, the surroundings) help; so does removing the photos named."
+    )
 
 
 def _undistort(ctx: StageContext, rec, images: Path, registered: list[str], work: Path, masks: Path | None):
@@ -217,12 +278,13 @@ def run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     if manifest.source_kind == "colmap":
         rec, matcher, adjustment = _import_model(ctx, manifest), "imported", {}
+        look_alike = _look_alike(ctx, rec, manifest.images_dir)
     else:
-        rec, matcher, adjustment = _reconstruct(ctx, manifest, work)
+        rec, matcher, adjustment, look_alike = _reconstruct(ctx, manifest, work)
     t_map = time.perf_counter() - t0
     names = [e.name for e in manifest.photos]
     registered, unregistered = _check_registered(ctx, names, rec)
-    look_alike = _check_look_alike(ctx, rec, manifest.images_dir)
+    _warn_look_alike(ctx, look_alike)
     und_rec = _undistort(ctx, rec, manifest.images_dir, registered, work, manifest.masks_dir)
     shutil.rmtree(work)
 
@@ -260,7 +322,7 @@ def space_needed(inputs, params: SfmParams, source) -> int:
 
 STAGE = Stage(
     name="sfm",
-    version="10",
+    version="11",
     params=SfmParams,
     needs=("ingest",),
     run=run,

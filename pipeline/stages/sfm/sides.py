@@ -1,0 +1,226 @@
+"""Which side of a look-alike scene each photo is on, and the matches across the sides.
+
+A scene that looks alike from several sides (a box with one print on opposite faces) can
+map with part of the photos on the wrong side (look_alike.py warns). To put them back,
+each photo's side is chosen from how nearby photos compare, and the verified pairs that
+contradict the sides are dropped from the database before it is mapped again.
+
+The comparison differs from the look-alike check's in one way: it is made at every model
+point that both photos face and see unoccluded, not only at points one of them observes.
+A photo on the wrong side observes little of what tells the sides apart (the box's top,
+seen obliquely from low down, does not match across the sides, so it is not triangulated
+for that photo), while the points other photos triangulated there are in its view all the
+same. Points both photos observe are left out: they are matches, alike by construction.
+Right pairs of the object sample disagree at up to 0.08, pairs across the sides at 0.16
+and more; on real captures with lighting changes and sparse points in the background
+right pairs reach 0.4 (BENCHMARKS.md, "Look-alike check"), which is why this comparison
+chooses sides only once the check has found conflicts, and why a mended model is kept
+only when the check then finds none.
+
+A side is 0 or 1 per photo; 0 is the side most photos are on. Conventions as in
+look_alike.py (COLMAP pixels, world-to-camera R, t).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .look_alike import LookAlikeOptions, PairCheck, View, _local_planes, compare_nearby, disagreements, views_of_reconstruction
+
+
+@dataclass(frozen=True)
+class SideOptions:
+    """
+    same_side_below: pairs disagreeing at a smaller share are taken to be on one side,
+        those above it on opposite sides (weighted by how far, and by points compared).
+    facing: a point is seen from a camera whose ray meets its surface at more than this
+        cosine (about 84 deg from the normal at most).
+    occlusion_px: a point is hidden where a model point within this radius (working-size
+        pixels) is nearer by more than three depth tolerances (LookAlikeOptions).
+    max_points: at most this many points compared each way (an even subset).
+    explained_px: a verified pair is explained by the model where its inlier matches lie
+        within this median Sampson distance (pixels) of the model's epipolar geometry.
+    """
+
+    same_side_below: float = 0.12
+    facing: float = 0.1
+    occlusion_px: float = 6.0
+    max_points: int = 300
+    explained_px: float = 3.0
+
+
+@dataclass(frozen=True)
+class Surface:
+    """The model's points as surface samples: xyz (P, 3) indexed like the views' point
+    ids, normals (P, 3) unit, turned towards the cameras that observe each point, offsets
+    (P,) (n . X = d), observed (P,) whether any view observes the point."""
+
+    xyz: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+    observed: np.ndarray
+
+
+def model_surface(views: list[View], xyz: np.ndarray, plane_points: int) -> Surface:
+    """Each observed point's plane, fitted to its `plane_points` nearest observed points
+    and turned towards the mean centre of the views observing it."""
+    toward = np.zeros_like(xyz)
+    count = np.zeros(len(xyz))
+    for v in views:
+        np.add.at(toward, v.point_ids, -v.R.T @ v.t)
+        np.add.at(count, v.point_ids, 1)
+    observed = count > 0
+    normals = np.zeros_like(xyz)
+    offsets = np.zeros(len(xyz))
+    if observed.sum() >= 3:
+        n, d = _local_planes(xyz[observed], xyz[observed], plane_points)
+        side = np.sign(np.einsum("ij,ij->i", n, toward[observed] / count[observed, None] - xyz[observed]))
+        side[side == 0] = 1.0
+        normals[observed], offsets[observed] = n * side[:, None], d * side
+    return Surface(xyz, normals, offsets, observed)
+
+
+def visible_points(v: View, surface: Surface, opts: SideOptions, depth_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) whether each observed point is in v's photo, faces v's camera and has no point
+    nearer in front of it; (P, 2) its COLMAP pixels in v's photo."""
+    from scipy.spatial import cKDTree
+
+    cam = surface.xyz @ v.R.T + v.t
+    uv = np.full((len(cam), 2), -1e9)
+    ahead = surface.observed & (cam[:, 2] > 1e-9)
+    if ahead.any():
+        uv[ahead] = np.asarray(v.camera.img_from_cam(cam[ahead]), float).reshape(-1, 2)
+    ray = -v.R.T @ v.t - surface.xyz
+    facing = np.einsum("ij,ij->i", surface.normals, ray) > opts.facing * np.linalg.norm(ray, axis=1)
+    ok = ahead & facing & (uv[:, 0] >= 0) & (uv[:, 0] < v.width) & (uv[:, 1] >= 0) & (uv[:, 1] < v.height)
+    idx = np.flatnonzero(ok)
+    if len(idx) > 1:
+        px = uv[idx] * v.scale
+        dist, nb = cKDTree(px).query(px, k=min(16, len(idx)), distance_upper_bound=opts.occlusion_px)
+        z = cam[idx, 2]
+        near = np.isfinite(dist)
+        z_nb = np.where(near, z[np.minimum(nb, len(idx) - 1)], np.inf)
+        ok[idx] = ~(z_nb < z[:, None] * (1 - 3 * depth_tolerance)).any(axis=1)
+    return ok, uv
+
+
+def side_pairs(views: list[View], xyz: np.ndarray, look: LookAlikeOptions = LookAlikeOptions(), opts: SideOptions = SideOptions()) -> list[PairCheck]:
+    """Nearby pairs (as the look-alike check chooses them) compared at the points both
+    photos see and not both observe: the share of those that disagree."""
+    surface = model_surface(views, xyz, look.plane_points)
+    seen = {v.name: visible_points(v, surface, opts, look.depth_tolerance) for v in views}
+    observed = {}
+    for v in views:
+        mask = np.zeros(len(xyz), bool)
+        mask[v.point_ids] = True
+        observed[v.name] = mask
+
+    def one_way(a: View, b: View) -> tuple[int, int]:
+        both = seen[a.name][0] & seen[b.name][0] & ~(observed[a.name] & observed[b.name])
+        chosen = np.flatnonzero(both)
+        if len(chosen) < 4:
+            return 0, 0
+        if len(chosen) > opts.max_points:  # an even subset: a share, not a count, is judged
+            chosen = chosen[np.linspace(0, len(chosen) - 1, opts.max_points).astype(int)]
+        return disagreements(a, b, seen[a.name][1][chosen], surface.normals[chosen], surface.offsets[chosen], look)
+
+    return compare_nearby(views, one_way, look)
+
+
+def choose_sides(names: list[str], pairs: list[PairCheck], same_side_below: float, seed: int = 0) -> dict[str, int]:
+    """A side (0 or 1) per photo that keeps pairs under `same_side_below` on one side and
+    pairs over it across: the sides maximizing the sum over pairs of points x (threshold -
+    share) where they share a side and points x (share - threshold) where they do not, by
+    single-photo moves from random starts. Photos in no pair stay on side 0; side 0 holds
+    most photos."""
+    index = {n: i for i, n in enumerate(names)}
+    weights = np.zeros((len(names), len(names)))  # > 0: the pair wants one side
+    for p in pairs:
+        i, j = index[p.a], index[p.b]
+        weights[i, j] = weights[j, i] = p.points * (same_side_below - p.disagreement)
+    if not weights.any():
+        return {n: 0 for n in names}
+    rng = np.random.default_rng(seed)
+    best, best_sides = -np.inf, np.zeros(len(names), int)
+    for start in range(20):
+        sides = np.zeros(len(names), int) if start == 0 else rng.integers(0, 2, len(names))
+        signs = 1 - 2 * sides
+        gain = -2 * signs * (weights @ signs)  # what moving each photo adds
+        while gain.max() > 1e-9:
+            k = int(np.argmax(gain))
+            signs[k] = -signs[k]
+            gain = -2 * signs * (weights @ signs)
+        score = signs @ weights @ signs
+        if score > best + 1e-9:
+            best, best_sides = score, (1 - signs) // 2
+    if best_sides.sum() * 2 > len(names):
+        best_sides = 1 - best_sides
+    return {n: int(best_sides[index[n]]) for n in names}
+
+
+def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float) -> list[tuple[int, int]]:
+    """The database's verified pairs (image id pairs) that contradict `sides`: those the
+    model explains between photos on different sides (matched across the symmetry), and
+    those it does not explain between photos on one side."""
+    import pycolmap
+
+    images = {im.name: im for im in rec.images.values() if im.has_pose}
+    database = pycolmap.Database.open(str(db))
+    try:
+        names = {im.image_id: im.name for im in database.read_all_images()}
+        pair_ids, geometries = database.read_two_view_geometries()
+        out = []
+        for pair_id, geometry in zip(pair_ids, geometries):
+            matches = geometry.inlier_matches
+            i, j = pycolmap.pair_id_to_image_pair(int(pair_id))
+            a, b = images.get(names[i]), images.get(names[j])
+            if len(matches) == 0 or a is None or b is None:
+                continue
+            xa = database.read_keypoints(i)[matches[:, 0], :2]
+            xb = database.read_keypoints(j)[matches[:, 1], :2]
+            explained = _median_sampson_px(rec, a, b, xa, xb) <= explained_px
+            if explained != (sides[a.name] == sides[b.name]):
+                out.append((i, j))
+        return out
+    finally:
+        database.close()
+
+
+def _median_sampson_px(rec, a, b, xa: np.ndarray, xb: np.ndarray) -> float:
+    """Median Sampson distance, in pixels, of matches xa <-> xb (N, 2) (COLMAP pixels of
+    images a, b) under the model's relative pose of a and b."""
+    ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
+    ra = np.c_[ca.cam_from_img(xa), np.ones(len(xa))]
+    rb = np.c_[cb.cam_from_img(xb), np.ones(len(xb))]
+    Ta, Tb = a.cam_from_world().matrix(), b.cam_from_world().matrix()
+    R = Tb[:, :3] @ Ta[:, :3].T
+    t = Tb[:, 3] - R @ Ta[:, 3]
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+    lb, la = ra @ E.T, rb @ E
+    d = np.abs(np.sum(rb * lb, 1)) / np.sqrt(lb[:, 0] ** 2 + lb[:, 1] ** 2 + la[:, 0] ** 2 + la[:, 1] ** 2 + 1e-18)
+    return float(np.median(d)) * 0.5 * (ca.mean_focal_length() + cb.mean_focal_length())
+
+
+def drop_pairs(db: Path, pairs: list[tuple[int, int]]) -> None:
+    """Delete the matches and verified geometry of these image pairs from the database."""
+    import pycolmap
+
+    database = pycolmap.Database.open(str(db))
+    try:
+        for i, j in pairs:
+            database.delete_inlier_matches(i, j)
+            database.delete_matches(i, j)
+    finally:
+        database.close()
+
+
+def sides_of_reconstruction(rec, image_path: Callable[[str], object], look: LookAlikeOptions = LookAlikeOptions(),
+                            opts: SideOptions = SideOptions()) -> tuple[dict[str, int], list[PairCheck]]:
+    """Each registered photo's side (choose_sides) and the pair comparisons it rests on."""
+    views, xyz = views_of_reconstruction(rec, image_path, look)
+    pairs = side_pairs(views, xyz, look, opts)
+    return choose_sides([v.name for v in views], pairs, opts.same_side_below), pairs
