@@ -5,9 +5,11 @@
 Each WORKDIR holds a finished `ibr run --until sfm` (any sfm version: the check is run
 again on its raw model, with the photos from its ingest artifact). Prints, per workdir,
 the pairs compared, the largest share of disagreeing points, the conflicting pairs and the
-seconds the check took. With `--truth WORKDIR_NAME=ground_truth_cameras.json`, also the
-largest share among pairs whose photos the model orients consistently with the truth
-(both right, or both wrong by the same turn) and among the others. Appends the figures
+seconds the check took; then the side comparison of the mending (sides.py: every point
+both photos see): its largest share, the photos it puts on side 1. With `--truth
+WORKDIR_NAME=ground_truth_cameras.json`, for both: the largest share among pairs whose
+photos the model orients consistently with the truth (both right, or both wrong by the
+same turn) and the smallest and largest among the others. Appends the figures
 to benchmarks/results/look_alike.json.
 """
 
@@ -26,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from pipeline.core.cache import Cache  # noqa: E402
 from pipeline.geometry.transforms import rotation_angle_deg  # noqa: E402
 from pipeline.stages.sfm.look_alike import check_reconstruction  # noqa: E402
+from pipeline.stages.sfm.sides import sides_of_reconstruction  # noqa: E402
 
 
 def _latest(workdir: Path, stage: str) -> Path:
@@ -56,19 +59,31 @@ def main() -> None:
         t0 = time.perf_counter()
         check = check_reconstruction(rec, lambda name: images / name)
         row = {"workdir": str(wd), **check.to_json(), "seconds": round(time.perf_counter() - t0, 2)}
+        t0 = time.perf_counter()
+        sides, side_checks = sides_of_reconstruction(rec, lambda name: images / name)
+        row["sides"] = {"photos_on_side_1": sorted(n for n, s in sides.items() if s), "max_share": round(max((p.disagreement for p in side_checks), default=0.0), 3),
+                        "seconds": round(time.perf_counter() - t0, 2)}
         if wd.name in truths:
-            ok = _consistent(rec, json.loads(Path(truths[wd.name]).read_text()), check.pairs)
-            same = [p.disagreement for p, k in zip(check.pairs, ok) if k]
-            cross = [p.disagreement for p, k in zip(check.pairs, ok) if not k]
-            row["max_disagreement_consistent_pairs"] = round(max(same, default=0.0), 3)
-            row["max_disagreement_inconsistent_pairs"] = round(max(cross, default=0.0), 3)
-            row["inconsistent_pairs"] = len(cross)
+            gt = json.loads(Path(truths[wd.name]).read_text())
+            for key, pairs in (("check", check.pairs), ("sides", side_checks)):
+                ok = _consistent(rec, gt, pairs)
+                same = [p.disagreement for p, k in zip(pairs, ok) if k]
+                cross = [p.disagreement for p, k in zip(pairs, ok) if not k]
+                row[f"{key}_consistent_max"] = round(max(same, default=0.0), 3)
+                row[f"{key}_inconsistent_min"] = round(min(cross, default=0.0), 3)
+                row[f"{key}_inconsistent_max"] = round(max(cross, default=0.0), 3)
+                row[f"{key}_inconsistent_pairs"] = len(cross)
         rows.append(row)
         print(
             f"{wd}: {row['pairs_checked']} pairs, largest disagreement {row['max_disagreement']:.3f}, "
             f"{len(row['conflicts'])} conflicting, {row['seconds']:.1f} s"
-            + (f"; consistent pairs up to {row['max_disagreement_consistent_pairs']:.3f}, "
-               f"{row['inconsistent_pairs']} inconsistent up to {row['max_disagreement_inconsistent_pairs']:.3f}" if "inconsistent_pairs" in row else "")
+            + (f"; consistent pairs up to {row['check_consistent_max']:.3f}, "
+               f"{row['check_inconsistent_pairs']} inconsistent {row['check_inconsistent_min']:.3f}-{row['check_inconsistent_max']:.3f}" if "check_consistent_max" in row else "")
+        )
+        print(
+            f"    sides: largest share {row['sides']['max_share']:.3f}, {len(row['sides']['photos_on_side_1'])} photos on side 1, {row['sides']['seconds']:.1f} s"
+            + (f"; consistent pairs up to {row['sides_consistent_max']:.3f}, "
+               f"{row['sides_inconsistent_pairs']} inconsistent {row['sides_inconsistent_min']:.3f}-{row['sides_inconsistent_max']:.3f}" if "sides_consistent_max" in row else "")
         )
     out = Path(__file__).resolve().parent / "results" / "look_alike.json"
     history = json.loads(out.read_text()) if out.is_file() else []
