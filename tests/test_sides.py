@@ -122,3 +122,64 @@ def test_the_object_sample_is_mended(tmp_path):
     err = pose_errors(model_cameras(sfm / "sparse" / "0"), load_gt_cameras(photos / "ground_truth_cameras.json"))
     assert err["registered"] == err["total"] == 32
     assert err["median_rotation_deg"] <= 0.1 and err["max_rotation_deg"] < 1.0
+
+
+class _Model:
+    def __init__(self, registered):
+        self.registered = registered
+
+    def num_reg_images(self):
+        return self.registered
+
+
+def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts):
+    """stage._mend_sides with its collaborators replaced: one photo on the other side, the
+    mapping again returning map_result (or raising it), the check of the retry finding
+    retry_conflicts conflicts."""
+    from pipeline.core.progress import StageProgress
+    from pipeline.core.stage import StageContext
+    from pipeline.stages.sfm import sides, stage
+    from pipeline.stages.sfm.look_alike import LookAlikeCheck
+    from pipeline.stages.sfm.params import SfmParams
+    from pipeline.stages.sfm.refine import RefineOptions
+
+    conflict = PairCheck("a", "b", 5.0, 100, 0.5)
+    monkeypatch.setattr(sides, "sides_of_reconstruction", lambda *a, **k: ({"a": 0, "b": 1}, []))
+    monkeypatch.setattr(sides, "pairs_across_sides", lambda *a, **k: [(1, 2)])
+    monkeypatch.setattr(sides, "drop_pairs", lambda *a, **k: None)
+
+    def fake_map(*a, **k):
+        if isinstance(map_result, Exception):
+            raise map_result
+        return map_result
+
+    monkeypatch.setattr(stage, "map_database", fake_map)
+    monkeypatch.setattr(stage, "refine", lambda rec, *a, **k: rec)
+    monkeypatch.setattr(stage, "_look_alike", lambda ctx, rec, images: LookAlikeCheck([conflict] * retry_conflicts))
+    (tmp_path / "database.db").write_bytes(b"")
+    ctx = StageContext(stage="sfm", params=SfmParams(), inputs={}, out=tmp_path, progress=StageProgress("sfm", enabled=False))
+    first, check = _Model(32), LookAlikeCheck([conflict] * 3)
+    rec, out_check, _ = stage._mend_sides(ctx, tmp_path / "database.db", tmp_path, tmp_path, first, check, {}, False, 32, RefineOptions())
+    return first, rec, out_check
+
+
+def test_a_mend_that_maps_nothing_keeps_the_first_model(monkeypatch, tmp_path):
+    from pipeline.core.errors import InputError
+
+    first, rec, check = _mend_with(monkeypatch, tmp_path, InputError("no model"), 0)
+    assert rec is first and len(check.conflicts) == 3
+    assert check.mend["rounds"] == [{"photos_moved": ["b"], "pairs_dropped": 1, "registered": 0, "kept": False}]
+
+
+def test_a_mend_that_registers_fewer_photos_or_conflicts_as_much_is_not_kept(monkeypatch, tmp_path):
+    first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(30), 0)
+    assert rec is first and not check.mend["rounds"][-1]["kept"]
+    first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(32), 3)
+    assert rec is first and not check.mend["rounds"][-1]["kept"] and len(check.conflicts) == 3
+
+
+def test_a_mend_with_no_conflict_left_is_kept(monkeypatch, tmp_path):
+    retry = _Model(32)
+    first, rec, check = _mend_with(monkeypatch, tmp_path, retry, 0)
+    assert rec is retry and check.conflicts == [] and check.mend["rounds"][-1]["kept"]
+    assert check.mend["conflicts_before"] == 3 and len(check.mend["rounds"]) == 1

@@ -173,6 +173,7 @@ def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float
     try:
         names = {im.image_id: im.name for im in database.read_all_images()}
         pair_ids, geometries = database.read_two_view_geometries()
+        keypoints: dict[int, np.ndarray] = {}
         out = []
         for pair_id, geometry in zip(pair_ids, geometries):
             matches = geometry.inlier_matches
@@ -180,8 +181,10 @@ def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float
             a, b = images.get(names[i]), images.get(names[j])
             if len(matches) == 0 or a is None or b is None:
                 continue
-            xa = database.read_keypoints(i)[matches[:, 0], :2]
-            xb = database.read_keypoints(j)[matches[:, 1], :2]
+            for k in (i, j):
+                if k not in keypoints:
+                    keypoints[k] = database.read_keypoints(k)[:, :2]
+            xa, xb = keypoints[i][matches[:, 0]], keypoints[j][matches[:, 1]]
             explained = _median_sampson_px(rec, a, b, xa, xb) <= explained_px
             if explained != (sides[a.name] == sides[b.name]):
                 out.append((i, j))

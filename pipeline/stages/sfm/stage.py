@@ -121,7 +121,11 @@ def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, chec
             f"look-alike sides: {len(moved)} photos put on the other side ({', '.join(moved[:5])}{' ...' if len(moved) > 5 else ''}); "
             f"mapping again without the {len(across)} pairs that contradict the sides"
         )
-        retry = map_database(ctx, next_db, images, work / f"mapping_sides_{round_}", fixed_camera, num_photos)
+        try:
+            retry = map_database(ctx, next_db, images, work / f"mapping_sides_{round_}", fixed_camera, num_photos)
+        except InputError:  # nothing mapped without the dropped pairs
+            mend["rounds"].append({"photos_moved": moved, "pairs_dropped": len(across), "registered": 0, "kept": False})
+            break
         task = ctx.progress.task("final bundle adjustment of the mended model", None)
         retry_outcome = {}
         retry = refine(retry, opts, info=ctx.info, outcome=retry_outcome)
