@@ -17,8 +17,6 @@ Loss = Literal["cauchy", "soft_l1", "huber", "trivial"]
 
 
 @dataclass(frozen=True)
-
-
 class SfmParams(Params):
     camera_model: str = param("auto", "COLMAP camera model, or auto: PINHOLE when intrinsics are given, else SIMPLE_RADIAL")
     intrinsics: str = param("", "known intrinsics 'fx,fy,cx,cy' in pixels of the original photos, or a K.txt path; fixes the camera; empty: estimated")

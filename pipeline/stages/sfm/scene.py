@@ -51,29 +51,14 @@ def scene_frame(cameras: list[Camera], points: np.ndarray) -> dict:
 
 def transforms_json(cameras: list[Camera]) -> dict:
     """nerfstudio-style transforms.json (OpenGL camera axes, per-frame intrinsics)."""
-    frames = []
-    for c in cameras:
-        frames.append(
-            {
-                "file_path": f"images/{c.name}",
-                "transform_matrix": opengl_c2w(c).tolist(),
-                "fl_x": c.K[0, 0],
-                "fl_y": c.K[1, 1],
-                "cx": c.K[0, 2],
-                "cy": c.K[1, 2],
-                "w": c.width,
-                "h": c.height,
-            }
-        )
-    c0 = cameras[0]
+
+    def intrinsics(c: Camera) -> dict:
+        return {"fl_x": c.K[0, 0], "fl_y": c.K[1, 1], "cx": c.K[0, 2], "cy": c.K[1, 2], "w": c.width, "h": c.height}
+
+    frames = [{"file_path": f"images/{c.name}", "transform_matrix": opengl_c2w(c).tolist(), **intrinsics(c)} for c in cameras]
     return {
         "camera_model": "OPENCV",
-        "fl_x": c0.K[0, 0],
-        "fl_y": c0.K[1, 1],
-        "cx": c0.K[0, 2],
-        "cy": c0.K[1, 2],
-        "w": c0.width,
-        "h": c0.height,
+        **intrinsics(cameras[0]),
         "k1": 0.0,
         "k2": 0.0,
         "p1": 0.0,
@@ -83,8 +68,6 @@ def transforms_json(cameras: list[Camera]) -> dict:
 
 
 @dataclass(frozen=True)
-
-
 class SceneFrame:
     """The scene's normalized frame (scene.json): centre of interest (3,), up (3,) unit,
     radius (the 90th percentile of camera distances from the centre, scene units),
