@@ -132,10 +132,11 @@ class _Model:
         return self.registered
 
 
-def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts):
+def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts, retry_apart=False):
     """stage._mend_sides with its collaborators replaced: one photo on the other side, the
     mapping again returning map_result (or raising it), the check of the retry finding
-    retry_conflicts conflicts."""
+    retry_conflicts conflicts, the side comparison of the retry putting b apart again
+    where retry_apart."""
     from pipeline.core.progress import StageProgress
     from pipeline.core.stage import StageContext
     from pipeline.stages.sfm import sides, stage
@@ -144,7 +145,11 @@ def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts):
     from pipeline.stages.sfm.refine import RefineOptions
 
     conflict = PairCheck("a", "b", 5.0, 100, 0.5)
-    monkeypatch.setattr(sides, "sides_of_reconstruction", lambda *a, **k: ({"a": 0, "b": 1}, []))
+    first = _Model(32)
+    def fake_sides(model, *a, **k):  # the first model has b apart, a retry nothing (or b again)
+        return ({"a": 0, "b": 1 if model is first or retry_apart else 0}, [])
+
+    monkeypatch.setattr(sides, "sides_of_reconstruction", fake_sides)
     monkeypatch.setattr(sides, "pairs_across_sides", lambda *a, **k: [(1, 2)])
     monkeypatch.setattr(sides, "drop_pairs", lambda *a, **k: None)
 
@@ -158,7 +163,7 @@ def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts):
     monkeypatch.setattr(stage, "_look_alike", lambda ctx, rec, images: LookAlikeCheck([conflict] * retry_conflicts))
     (tmp_path / "database.db").write_bytes(b"")
     ctx = StageContext(stage="sfm", params=SfmParams(), inputs={}, out=tmp_path, progress=StageProgress("sfm", enabled=False))
-    first, check = _Model(32), LookAlikeCheck([conflict] * 3)
+    check = LookAlikeCheck([conflict] * 3)
     rec, out_check, _ = stage._mend_sides(ctx, tmp_path / "database.db", tmp_path, tmp_path, first, check, {}, False, 32, RefineOptions())
     return first, rec, out_check
 
@@ -176,6 +181,9 @@ def test_a_mend_that_registers_fewer_photos_or_conflicts_as_much_is_not_kept(mon
     assert rec is first and not check.mend["rounds"][-1]["kept"]
     first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(32), 3)
     assert rec is first and not check.mend["rounds"][-1]["kept"] and len(check.conflicts) == 3
+    # the check satisfied, but the side comparison still puts as many photos apart
+    first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(32), 0, retry_apart=True)
+    assert rec is first and not check.mend["rounds"][-1]["kept"] and check.mend["rounds"][-1]["photos_apart_after"] == 1
 
 
 def test_a_mend_with_no_conflict_left_is_kept(monkeypatch, tmp_path):

@@ -98,19 +98,25 @@ def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, chec
     """Where the look-alike check finds conflicts: each photo's side chosen from how
     nearby photos compare (sides.py), the verified pairs that contradict the sides dropped,
     the database mapped again and adjusted, up to MEND_SIDES_ROUNDS times. A model is kept
-    when it registers as many photos and the check finds fewer conflicts in it. Returns
-    (reconstruction, its check, its final adjustment's outcome); check.mend records what
-    was done."""
+    when it registers as many photos, the check finds fewer conflicts in it and the side
+    comparison puts fewer photos apart (both evidences must agree that it is better: the
+    side comparison alone is noisy on real photos). Returns (reconstruction, its check, its
+    final adjustment's outcome); check.mend records what was done."""
     from .sides import SideOptions, drop_pairs, pairs_across_sides, sides_of_reconstruction
 
     side_opts = SideOptions()
+
+    def apart(model) -> tuple[dict[str, int], list[str]]:
+        """Each photo's side in `model`, and the photos on side 1."""
+        task = ctx.progress.task("choosing each photo's side of the look-alike scene", None)
+        sides, _ = sides_of_reconstruction(model, lambda name: images / name, check.options, side_opts)
+        task.done()
+        return sides, sorted(n for n, s in sides.items() if s)
+
     mend = {"conflicts_before": len(check.conflicts), "rounds": []}
     current_db = db
+    sides, moved = apart(rec)
     for round_ in range(1, MEND_SIDES_ROUNDS + 1):
-        task = ctx.progress.task("choosing each photo's side of the look-alike scene", None)
-        sides, _ = sides_of_reconstruction(rec, lambda name: images / name, check.options, side_opts)
-        task.done()
-        moved = sorted(n for n, s in sides.items() if s)
         if not moved:
             break
         across = pairs_across_sides(rec, current_db, sides, side_opts.explained_px)
@@ -121,22 +127,25 @@ def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, chec
             f"look-alike sides: {len(moved)} photos put on the other side ({', '.join(moved[:5])}{' ...' if len(moved) > 5 else ''}); "
             f"mapping again without the {len(across)} pairs that contradict the sides"
         )
+        record = {"photos_moved": moved, "pairs_dropped": len(across), "registered": 0, "kept": False}
+        mend["rounds"].append(record)
         try:
             retry = map_database(ctx, next_db, images, work / f"mapping_sides_{round_}", fixed_camera, num_photos)
         except InputError:  # nothing mapped without the dropped pairs
-            mend["rounds"].append({"photos_moved": moved, "pairs_dropped": len(across), "registered": 0, "kept": False})
             break
         task = ctx.progress.task("final bundle adjustment of the mended model", None)
         retry_outcome = {}
         retry = refine(retry, opts, info=ctx.info, outcome=retry_outcome)
         task.done()
         retry_check = _look_alike(ctx, retry, images)
-        kept = retry.num_reg_images() >= rec.num_reg_images() and len(retry_check.conflicts) < len(check.conflicts)
-        mend["rounds"].append({"photos_moved": moved, "pairs_dropped": len(across), "registered": retry.num_reg_images(),
-                               "conflicts": len(retry_check.conflicts), "kept": kept})
-        if not kept:
+        retry_sides, retry_moved = apart(retry)
+        record.update(registered=retry.num_reg_images(), conflicts=len(retry_check.conflicts), photos_apart_after=len(retry_moved))
+        record["kept"] = (
+            retry.num_reg_images() >= rec.num_reg_images() and len(retry_check.conflicts) < len(check.conflicts) and len(retry_moved) < len(moved)
+        )
+        if not record["kept"]:
             break
-        rec, check, outcome, current_db = retry, retry_check, retry_outcome, next_db
+        rec, check, outcome, current_db, sides, moved = retry, retry_check, retry_outcome, next_db, retry_sides, retry_moved
         if not check.conflicts:
             ctx.info(f"look-alike sides mended: the check finds no conflict in the model mapped again ({retry.num_reg_images()} photos registered)")
             break
