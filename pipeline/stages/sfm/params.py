@@ -27,7 +27,7 @@ class SfmParams(Params):
     mapper: Mapper = param("incremental", "incremental (COLMAP) or global (GLOMAP) mapping")
     global_ba_ratio: float = param(1.4, "incremental mapping adjusts the whole model each time it has grown by this factor in photos or points (COLMAP's default: 1.1); the final robust adjustment follows either way", gt=1.0)
     global_ba_refinements: int = param(1, "rounds of each of incremental mapping's whole-model adjustments, retriangulating and filtering between them (COLMAP's default: up to 5)", ge=1)
-    mend_look_alike: bool = param(True, "where the look-alike check finds photos on the wrong side of a scene that looks alike from several sides: choose each photo's side from how nearby photos compare, drop the pairs matched across the sides and map again (kept when the check then finds fewer conflicts)")
+    mend_look_alike: bool = param(True, "where the look-alike check finds photos on the wrong side of a scene that looks alike from several sides: choose each photo's side from how nearby photos compare, drop the pairs matched across the sides and map again (kept when the check then finds fewer conflicts and the comparison fewer photos apart)")
     refine_principal_point: Literal["auto", "on", "off"] = param("auto", "refine the principal point in the final bundle adjustment: auto keeps it when well determined")
     refine_loss: Loss = param("cauchy", "robust loss of the final bundle adjustment; trivial is plain least squares")
     refine_loss_scale: float = param(1.0, "residual in pixels where the robust loss starts to discount", gt=0)
