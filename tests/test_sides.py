@@ -14,7 +14,7 @@ from sample_data_gen.object_scene import BOX, ObjectRenderer, _camera, _prints
 from test_look_alike import H, K, W, Pinhole, _view
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(st.integers(4, 30), st.integers(0, 10_000))
 def test_choose_sides_finds_the_planted_sides(n, seed):
     """Photos on two sides, pairs within a side under the threshold and across it above:

@@ -23,7 +23,7 @@ look_alike.py (COLMAP pixels, world-to-camera R, t).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -37,6 +37,9 @@ class SideOptions:
     """
     same_side_below: pairs disagreeing at a smaller share are taken to be on one side,
         those above it on opposite sides (weighted by how far, and by points compared).
+    max_angle_deg: only photos whose viewing directions differ by at most this are
+        compared (narrower than the check's: on real photos wider pairs disagree through
+        lighting and relief, while the photos a fold puts together lie close).
     facing: a point is seen from a camera whose ray meets its surface at more than this
         cosine (about 84 deg from the normal at most).
     occlusion_px: a point is hidden where a model point within this radius (working-size
@@ -47,6 +50,7 @@ class SideOptions:
     """
 
     same_side_below: float = 0.12
+    max_angle_deg: float = 30.0
     facing: float = 0.1
     occlusion_px: float = 6.0
     max_points: int = 300
@@ -109,8 +113,10 @@ def visible_points(v: View, surface: Surface, opts: SideOptions, depth_tolerance
 
 
 def side_pairs(views: list[View], xyz: np.ndarray, look: LookAlikeOptions = LookAlikeOptions(), opts: SideOptions = SideOptions()) -> list[PairCheck]:
-    """Nearby pairs (as the look-alike check chooses them) compared at the points both
-    photos see and not both observe: the share of those that disagree."""
+    """Nearby pairs (as the look-alike check chooses them, within opts.max_angle_deg)
+    compared at the points both photos see and not both observe: the share of those that
+    disagree."""
+    look = replace(look, max_angle_deg=min(look.max_angle_deg, opts.max_angle_deg))
     surface = model_surface(views, xyz, look.plane_points)
     seen = {v.name: visible_points(v, surface, opts, look.depth_tolerance) for v in views}
     observed = {}
@@ -134,9 +140,10 @@ def side_pairs(views: list[View], xyz: np.ndarray, look: LookAlikeOptions = Look
 def choose_sides(names: list[str], pairs: list[PairCheck], same_side_below: float, seed: int = 0) -> dict[str, int]:
     """A side (0 or 1) per photo that keeps pairs under `same_side_below` on one side and
     pairs over it across: the sides maximizing the sum over pairs of points x (threshold -
-    share) where they share a side and points x (share - threshold) where they do not, by
-    single-photo moves from random starts. Photos in no pair stay on side 0; side 0 holds
-    most photos."""
+    share) where they share a side and points x (share - threshold) where they do not.
+    Started from the sides the strongest pairs decide (a maximum spanning tree, exact
+    where the pairs agree with each other) and from random sides, each improved by moving
+    single photos. Photos in no pair stay on side 0; side 0 holds most photos."""
     index = {n: i for i, n in enumerate(names)}
     weights = np.zeros((len(names), len(names)))  # > 0: the pair wants one side
     for p in pairs:
@@ -146,20 +153,45 @@ def choose_sides(names: list[str], pairs: list[PairCheck], same_side_below: floa
         return {n: 0 for n in names}
     rng = np.random.default_rng(seed)
     best, best_sides = -np.inf, np.zeros(len(names), int)
-    for start in range(20):
-        sides = np.zeros(len(names), int) if start == 0 else rng.integers(0, 2, len(names))
+    starts = [_spanning_tree_sides(weights)] + [rng.integers(0, 2, len(names)) for _ in range(20)]
+    for sides in starts:
         signs = 1 - 2 * sides
-        gain = -2 * signs * (weights @ signs)  # what moving each photo adds
+        gain = -signs * (weights @ signs)  # what moving each photo adds (half of it)
         while gain.max() > 1e-9:
             k = int(np.argmax(gain))
             signs[k] = -signs[k]
-            gain = -2 * signs * (weights @ signs)
+            gain = -signs * (weights @ signs)
         score = signs @ weights @ signs
         if score > best + 1e-9:
             best, best_sides = score, (1 - signs) // 2
     if best_sides.sum() * 2 > len(names):
         best_sides = 1 - best_sides
     return {n: int(best_sides[index[n]]) for n in names}
+
+
+def _spanning_tree_sides(weights: np.ndarray) -> np.ndarray:
+    """(N,) sides decided along a maximum spanning tree of |weights| (N, N): each photo
+    takes its tree neighbour's side where their weight is positive, the other where it is
+    negative (Prim's order, one tree per connected part)."""
+    import heapq
+
+    n = len(weights)
+    sides = np.full(n, -1)
+    for root in range(n):
+        if sides[root] >= 0:
+            continue
+        sides[root] = 0
+        heap = [(-abs(weights[root, j]), root, j) for j in np.flatnonzero(weights[root])]
+        heapq.heapify(heap)
+        while heap:
+            _, i, j = heapq.heappop(heap)
+            if sides[j] >= 0:
+                continue
+            sides[j] = sides[i] if weights[i, j] > 0 else 1 - sides[i]
+            for k in np.flatnonzero(weights[j]):
+                if sides[k] < 0:
+                    heapq.heappush(heap, (-abs(weights[j, k]), j, int(k)))
+    return sides
 
 
 def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float) -> list[tuple[int, int]]:
