@@ -159,7 +159,7 @@ def _sees_surface(uv: np.ndarray, depth: np.ndarray, b: View, b_depths: np.ndarr
     return same.any(1) & ~nearer.any(1)
 
 
-def _local_planes(xyz: np.ndarray, centres: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def local_planes(xyz: np.ndarray, centres: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) unit normals and (N,) offsets (n . X = d) of planes fitted to the k points
     of `xyz` (M, 3) nearest each of `centres` (N, 3), through the centre."""
     from scipy.spatial import cKDTree
@@ -226,7 +226,7 @@ def compare_one_way(a: View, b: View, xyz: np.ndarray, opts: LookAlikeOptions) -
     # Each patch is carried from a to b through the plane of the model points around its
     # point, so that a slanted surface seen from two directions compares like with like.
     centres = xyz[a.point_ids[only][ok]]
-    normals, offsets = _local_planes(xyz[a.point_ids], centres, opts.plane_points)
+    normals, offsets = local_planes(xyz[a.point_ids], centres, opts.plane_points)
     return disagreements(a, b, a.xy[only][ok], normals, offsets, opts)
 
 

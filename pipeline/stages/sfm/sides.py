@@ -11,11 +11,12 @@ A photo on the wrong side observes little of what tells the sides apart (the box
 seen obliquely from low down, does not match across the sides, so it is not triangulated
 for that photo), while the points other photos triangulated there are in its view all the
 same. Points both photos observe are left out: they are matches, alike by construction.
-Right pairs of the object sample disagree at up to 0.08, pairs across the sides at 0.16
-and more; on real captures with lighting changes and sparse points in the background
-right pairs reach 0.4 (BENCHMARKS.md, "Look-alike check"), which is why this comparison
-chooses sides only once the check has found conflicts, and why a mended model is kept
-only when the check then finds none.
+Right pairs of the object sample disagree at up to 0.05, pairs across the sides at 0.18
+and more; on real captures with lighting changes, specular and thin structure right pairs
+reach 0.16 (Kermit) and 0.39 (the beer video) (BENCHMARKS.md, "Look-alike check"), which
+is why this comparison chooses sides only once the check has found conflicts, and why a
+model mapped again is kept only when the check finds fewer conflicts in it and this
+comparison fewer photos apart (stage._mend_sides).
 
 A side is 0 or 1 per photo; 0 is the side most photos are on. Conventions as in
 look_alike.py (COLMAP pixels, world-to-camera R, t).
@@ -29,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from .look_alike import LookAlikeOptions, PairCheck, View, _local_planes, compare_nearby, disagreements, views_of_reconstruction
+from .look_alike import LookAlikeOptions, PairCheck, View, local_planes, compare_nearby, disagreements, views_of_reconstruction
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ def model_surface(views: list[View], xyz: np.ndarray, plane_points: int) -> Surf
     normals = np.zeros_like(xyz)
     offsets = np.zeros(len(xyz))
     if observed.sum() >= 3:
-        n, d = _local_planes(xyz[observed], xyz[observed], plane_points)
+        n, d = local_planes(xyz[observed], xyz[observed], plane_points)
         side = np.sign(np.einsum("ij,ij->i", n, toward[observed] / count[observed, None] - xyz[observed]))
         side[side == 0] = 1.0
         normals[observed], offsets[observed] = n * side[:, None], d * side
@@ -104,7 +105,7 @@ def visible_points(v: View, surface: Surface, opts: SideOptions, depth_tolerance
     idx = np.flatnonzero(ok)
     if len(idx) > 1:
         px = uv[idx] * v.scale
-        dist, nb = cKDTree(px).query(px, k=min(16, len(idx)), distance_upper_bound=opts.occlusion_px)
+        dist, nb = cKDTree(px).query(px, k=min(32, len(idx)), distance_upper_bound=opts.occlusion_px)
         z = cam[idx, 2]
         near = np.isfinite(dist)
         z_nb = np.where(near, z[np.minimum(nb, len(idx) - 1)], np.inf)
