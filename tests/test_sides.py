@@ -191,3 +191,29 @@ def test_a_mend_with_no_conflict_left_is_kept(monkeypatch, tmp_path):
     first, rec, check = _mend_with(monkeypatch, tmp_path, retry, 0)
     assert rec is retry and check.conflicts == [] and check.mend["rounds"][-1]["kept"]
     assert check.mend["conflicts_before"] == 3 and len(check.mend["rounds"]) == 1
+
+
+def test_the_warning_says_what_the_mend_did():
+    from pipeline.stages.sfm import stage
+    from pipeline.stages.sfm.look_alike import LookAlikeCheck
+
+    class Ctx:
+        def __init__(self):
+            self.warnings = []
+
+        def warn(self, text):
+            self.warnings.append(text)
+
+    conflict = PairCheck("a.jpg", "b.jpg", 5.0, 100, 0.5)
+    said = {}
+    for label, mend in (("none", None), ("one side", {"conflicts_before": 1, "rounds": []}),
+                        ("tried", {"conflicts_before": 1, "rounds": [{"photos_moved": ["b.jpg"], "kept": False}]})):
+        ctx = Ctx()
+        stage._warn_look_alike(ctx, LookAlikeCheck([conflict], mend=mend))
+        said[label] = ctx.warnings[0]
+    assert all("a.jpg / b.jpg" in w for w in said.values())
+    assert "mapping again" not in said["none"] and "nothing was mapped again" in said["one side"]
+    assert "mapping again did not remove them" in said["tried"]
+    ctx = Ctx()
+    stage._warn_look_alike(ctx, LookAlikeCheck([], mend={"conflicts_before": 3, "rounds": [{"photos_moved": ["b.jpg"], "kept": True}]}))
+    assert ctx.warnings == []  # mended: nothing to warn about

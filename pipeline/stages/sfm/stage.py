@@ -239,7 +239,12 @@ def _warn_look_alike(ctx: StageContext, check: LookAlikeCheck) -> None:
     if not bad:
         return
     pairs = ", ".join(f"{p.a} / {p.b} ({p.disagreement:.0%} of {p.points} points)" for p in bad[:5])
-    tried = " Putting photos on the other side and mapping again did not remove the conflicts." if check.mend else ""
+    tried = ""
+    if check.mend is not None:
+        tried = (
+            " Putting photos on the other side and mapping again did not remove them." if check.mend["rounds"]
+            else " Compared at every point they see, the photos all look to be on one side, so nothing was mapped again."
+        )
     ctx.warn(
         f"{len(bad)} pairs of nearby photos look different where the model says they see the same surface: {pairs}"
         + (" ..." if len(bad) > 5 else "")
