@@ -132,11 +132,12 @@ class _Model:
         return self.registered
 
 
-def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts, retry_apart=False):
+def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts, retry_apart=False, retry_jumps=0):
     """stage._mend_sides with its collaborators replaced: one photo on the other side, the
     mapping again returning map_result (or raising it), the check of the retry finding
     retry_conflicts conflicts, the side comparison of the retry putting b apart again
-    where retry_apart."""
+    where retry_apart; the photos in capture order, the retry's path jumping retry_jumps
+    times (the first model's not at all)."""
     from pipeline.core.progress import StageProgress
     from pipeline.core.stage import StageContext
     from pipeline.stages.sfm import sides, stage
@@ -160,11 +161,13 @@ def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts, retry_apart=F
 
     monkeypatch.setattr(stage, "map_database", fake_map)
     monkeypatch.setattr(stage, "refine", lambda rec, *a, **k: rec)
+    monkeypatch.setattr(stage, "_jumps", lambda model: [] if model is first else [("x", "y", 180.0)] * retry_jumps)
     monkeypatch.setattr(stage, "_look_alike", lambda ctx, rec, images: LookAlikeCheck([conflict] * retry_conflicts))
     (tmp_path / "database.db").write_bytes(b"")
     ctx = StageContext(stage="sfm", params=SfmParams(), inputs={}, out=tmp_path, progress=StageProgress("sfm", enabled=False))
     check = LookAlikeCheck([conflict] * 3)
-    rec, out_check, _ = stage._mend_sides(ctx, tmp_path / "database.db", tmp_path, tmp_path, first, check, {}, False, 32, RefineOptions())
+    rec, out_check, _ = stage._mend_sides(ctx, tmp_path / "database.db", tmp_path, tmp_path, first, check, {}, False, 32, RefineOptions(),
+                                          in_capture_order=True)
     return first, rec, out_check
 
 
@@ -176,7 +179,7 @@ def test_a_mend_that_maps_nothing_keeps_the_first_model(monkeypatch, tmp_path):
     assert check.mend["rounds"] == [{"photos_moved": ["b"], "pairs_dropped": 1, "registered": 0, "kept": False}]
 
 
-def test_a_mend_that_registers_fewer_photos_or_conflicts_as_much_is_not_kept(monkeypatch, tmp_path):
+def test_a_mend_that_registers_fewer_photos_conflicts_as_much_or_jumps_is_not_kept(monkeypatch, tmp_path):
     first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(30), 0)
     assert rec is first and not check.mend["rounds"][-1]["kept"]
     first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(32), 3)
@@ -184,6 +187,9 @@ def test_a_mend_that_registers_fewer_photos_or_conflicts_as_much_is_not_kept(mon
     # the check satisfied, but the side comparison still puts as many photos apart
     first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(32), 0, retry_apart=True)
     assert rec is first and not check.mend["rounds"][-1]["kept"] and check.mend["rounds"][-1]["photos_apart_after"] == 1
+    # photos in capture order whose path jumps after the mend
+    first, rec, check = _mend_with(monkeypatch, tmp_path, _Model(32), 0, retry_jumps=2)
+    assert rec is first and not check.mend["rounds"][-1]["kept"]
 
 
 def test_a_mend_with_no_conflict_left_is_kept(monkeypatch, tmp_path):

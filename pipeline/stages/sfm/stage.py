@@ -50,7 +50,7 @@ from ...io import glog
 from ...io.colmap import model_points, read_model
 from ..ingest import Manifest, read_manifest
 from .look_alike import LookAlikeCheck, check_reconstruction
-from .mapping import MEND_OVERLAP, map_database, mend_path_jumps
+from .mapping import MEND_OVERLAP, map_database, mend_path_jumps, path_jumps
 from .matching import match_into_database, reader_options
 from .params import SfmParams
 from .refine import RefineOptions, refine
@@ -86,22 +86,29 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     task.done()
     check = _look_alike(ctx, rec, images)
     if check.conflicts and p.mend_look_alike:
-        rec, check, outcome = _mend_sides(ctx, db, images, work, rec, check, outcome, fixed_camera, num, opts)
+        rec, check, outcome = _mend_sides(ctx, db, images, work, rec, check, outcome, fixed_camera, num, opts, matcher.startswith("sequential"))
     return rec, matcher, outcome, check
 
 
 MEND_SIDES_ROUNDS = 2
 
 
+def _jumps(rec) -> list:
+    """Where the camera path of `rec` jumps between consecutive photos (mapping.path_jumps)."""
+    return path_jumps(cameras_from_reconstruction(rec))
+
+
 def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, check: LookAlikeCheck, outcome: dict,
-                fixed_camera: bool, num_photos: int, opts: RefineOptions):
+                fixed_camera: bool, num_photos: int, opts: RefineOptions, in_capture_order: bool = False):
     """Where the look-alike check finds conflicts: each photo's side chosen from how
     nearby photos compare (sides.py), the verified pairs that contradict the sides dropped,
     the database mapped again and adjusted, up to MEND_SIDES_ROUNDS times. A model is kept
     when it registers as many photos, the check finds fewer conflicts in it and the side
     comparison puts fewer photos apart (both evidences must agree that it is better: the
-    side comparison alone is noisy on real photos). Returns (reconstruction, its check, its
-    final adjustment's outcome); check.mend records what was done."""
+    side comparison alone is noisy on real photos) and, for photos in capture order
+    (`in_capture_order`: matched sequentially), its camera path jumps no more often
+    (mapping.path_jumps). Returns (reconstruction, its check, its final adjustment's
+    outcome); check.mend records what was done."""
     from .sides import SideOptions, drop_pairs, pairs_across_sides, sides_of_reconstruction
 
     side_opts = SideOptions()
@@ -142,6 +149,7 @@ def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, chec
         record.update(registered=retry.num_reg_images(), conflicts=len(retry_check.conflicts), photos_apart_after=len(retry_moved))
         record["kept"] = (
             retry.num_reg_images() >= rec.num_reg_images() and len(retry_check.conflicts) < len(check.conflicts) and len(retry_moved) < len(moved)
+            and (not in_capture_order or len(_jumps(retry)) <= len(_jumps(rec)))
         )
         if not record["kept"]:
             break
