@@ -157,7 +157,7 @@ def choose_sides(names: list[str], pairs: list[PairCheck], same_side_below: floa
     starts = [_spanning_tree_sides(weights)] + [rng.integers(0, 2, len(names)) for _ in range(20)]
     for sides in starts:
         signs = 1 - 2 * sides
-        gain = -signs * (weights @ signs)  # what moving each photo adds (half of it)
+        gain = -signs * (weights @ signs)  # > 0 where moving that photo raises the score
         while gain.max() > 1e-9:
             k = int(np.argmax(gain))
             signs[k] = -signs[k]
