@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pipeline.core.cache import Cache  # noqa: E402
 from pipeline.geometry.transforms import rotation_angle_deg  # noqa: E402
-from pipeline.stages.sfm.look_alike import check_reconstruction  # noqa: E402
-from pipeline.stages.sfm.sides import sides_of_reconstruction  # noqa: E402
+from pipeline.stages.sfm.look_alike import LookAlikeOptions, check_views, views_of_reconstruction  # noqa: E402
+from pipeline.stages.sfm.sides import sides_of_views  # noqa: E402
 
 
 def _latest(workdir: Path, stage: str) -> Path:
@@ -57,10 +57,12 @@ def main() -> None:
         images = _latest(wd, "ingest") / "images"
         rec = pycolmap.Reconstruction(str(model))
         t0 = time.perf_counter()
-        check = check_reconstruction(rec, lambda name: images / name)
-        row = {"workdir": str(wd), **check.to_json(), "seconds": round(time.perf_counter() - t0, 2)}
+        views = views_of_reconstruction(rec, lambda name: images / name, LookAlikeOptions())
+        read_s = time.perf_counter() - t0
+        check = check_views(*views)
+        row = {"workdir": str(wd), **check.to_json(), "seconds": round(time.perf_counter() - t0, 2), "reading_seconds": round(read_s, 2)}
         t0 = time.perf_counter()
-        sides, side_checks = sides_of_reconstruction(rec, lambda name: images / name)
+        sides, side_checks = sides_of_views(*views)
         row["sides"] = {"photos_on_side_1": sorted(n for n, s in sides.items() if s), "max_share": round(max((p.disagreement for p in side_checks), default=0.0), 3),
                         "seconds": round(time.perf_counter() - t0, 2)}
         if wd.name in truths:

@@ -28,26 +28,11 @@ sys.path.insert(0, str(ROOT))
 WRONG_PX = 3.0
 
 
-def sampson_px(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """(N,) Sampson distances in pixels of matches x1 <-> x2 (N, 2) under x2^T F x1 = 0."""
-    h1, h2 = np.c_[x1, np.ones(len(x1))], np.c_[x2, np.ones(len(x2))]
-    l2, l1 = h1 @ F.T, h2 @ F
-    return np.abs(np.sum(h2 * l2, 1)) / np.sqrt(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2)
-
-
-def true_fundamental(a, b) -> np.ndarray:
-    """F taking camera a's pixels to epipolar lines in camera b's (pipeline Cameras:
-    world-to-camera R, t and K)."""
-    R = b.R @ a.R.T
-    t = b.t - R @ a.t
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    return np.linalg.inv(b.K).T @ tx @ R @ np.linalg.inv(a.K)
-
-
 def main() -> None:
     import pycolmap
 
     from pipeline.eval.poses import load_gt_cameras
+    from pipeline.geometry.epipolar import fundamental_matrix, sampson_distance
     from pipeline.io.glog import info_dropped
 
     ap = argparse.ArgumentParser()
@@ -77,7 +62,8 @@ def main() -> None:
         if len(m) == 0:
             continue
         i, j = pycolmap.pair_id_to_image_pair(int(pid))
-        err = sampson_px(true_fundamental(gt[names[i]], gt[names[j]]), keypoints[i][m[:, 0]], keypoints[j][m[:, 1]])
+        ca, cb = gt[names[i]], gt[names[j]]
+        err = sampson_distance(fundamental_matrix(ca.K, ca.R, ca.t, cb.K, cb.R, cb.t), keypoints[i][m[:, 0]], keypoints[j][m[:, 1]])
         pairs.append({"a": names[i], "b": names[j], "inliers": int(len(m)), "median_sampson_px": float(np.median(err))})
     wrong = [p for p in pairs if p["median_sampson_px"] > WRONG_PX]
     right = [p for p in pairs if p["median_sampson_px"] <= WRONG_PX]

@@ -142,3 +142,36 @@ def test_rotation_angle_of_small_turns_survives_rounding(angle_deg, seed):
     Ra6, Rb6 = np.round(Ra, 6), np.round(Rb, 6)
     assert rotation_angle_deg(Ra6, Rb6) == pytest.approx(angle_deg, abs=2e-4)
     assert rotation_angle_deg(Rb, Rb) == 0.0
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.5, 5.0))
+def test_sampson_distance_is_zero_on_true_matches_and_the_offset_across_the_epipolar_line(seed, offset_px):
+    from pipeline.geometry.epipolar import essential_matrix, fundamental_matrix, sampson_distance
+
+    rng = np.random.default_rng(seed)
+    K = intrinsics(500.0, 500.0, 320.0, 240.0)
+    Ra, Rb = Rotation.random(2, random_state=seed).as_matrix()
+    ta, tb = rng.normal(size=3), rng.normal(size=3)
+    X = rng.normal(size=(20, 3)) * 0.5
+    # points in front of both cameras: push them along each camera's optical axis
+    X = X - Ra.T @ ta + Ra[2] * 4.0
+    X = X[((X @ Ra.T + ta)[:, 2] > 0.5) & ((X @ Rb.T + tb)[:, 2] > 0.5)]
+    if len(X) < 3:
+        return
+    ya, yb = X @ Ra.T + ta, X @ Rb.T + tb
+    na, nb = ya[:, :2] / ya[:, 2:], yb[:, :2] / yb[:, 2:]
+    xa, xb = na * 500.0 + [320.0, 240.0], nb * 500.0 + [320.0, 240.0]
+    F = fundamental_matrix(K, Ra, ta, K, Rb, tb)
+    E = essential_matrix(Ra, ta, Rb, tb)
+    assert np.all(sampson_distance(F, xa, xb) < 1e-6 * (1 + np.abs(xa).max()))
+    assert np.all(sampson_distance(E, na, nb) < 1e-9 * (1 + np.abs(na).max()))
+    # a point of b moved d pixels across its epipolar line: the Sampson distance shares
+    # that residual between both images, so it is positive and at most d
+    line = np.c_[xa, np.ones(len(xa))] @ F.T
+    normal = line[:, :2] / np.linalg.norm(line[:, :2], axis=1, keepdims=True)
+    d = sampson_distance(F, xa, xb + offset_px * normal)
+    assert np.all(d <= offset_px * (1 + 1e-6)) and np.all(d > 0)
+    # the same distance in pixels from E through the focal length, for one focal
+    d_e = sampson_distance(E, na, (xb + offset_px * normal - [320.0, 240.0]) / 500.0) * 500.0
+    assert np.allclose(d, d_e, rtol=1e-6, atol=1e-9)

@@ -150,7 +150,8 @@ def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts, retry_apart=F
     def fake_sides(model, *a, **k):  # the first model has b apart, a retry nothing (or b again)
         return ({"a": 0, "b": 1 if model is first or retry_apart else 0}, [])
 
-    monkeypatch.setattr(sides, "sides_of_reconstruction", fake_sides)
+    monkeypatch.setattr(sides, "sides_of_views", fake_sides)
+    monkeypatch.setattr(stage, "_read_views", lambda ctx, rec, images: (rec, None))  # a model's "views" are the model
     monkeypatch.setattr(sides, "pairs_across_sides", lambda *a, **k: [(1, 2)])
     monkeypatch.setattr(sides, "drop_pairs", lambda *a, **k: None)
 
@@ -162,11 +163,11 @@ def _mend_with(monkeypatch, tmp_path, map_result, retry_conflicts, retry_apart=F
     monkeypatch.setattr(stage, "map_database", fake_map)
     monkeypatch.setattr(stage, "refine", lambda rec, *a, **k: rec)
     monkeypatch.setattr(stage, "_jumps", lambda model: [] if model is first else [("x", "y", 180.0)] * retry_jumps)
-    monkeypatch.setattr(stage, "_look_alike", lambda ctx, rec, images: LookAlikeCheck([conflict] * retry_conflicts))
+    monkeypatch.setattr(stage, "_look_alike", lambda ctx, views: LookAlikeCheck([conflict] * retry_conflicts))
     (tmp_path / "database.db").write_bytes(b"")
     ctx = StageContext(stage="sfm", params=SfmParams(), inputs={}, out=tmp_path, progress=StageProgress("sfm", enabled=False))
     check = LookAlikeCheck([conflict] * 3)
-    rec, out_check, _ = stage._mend_sides(ctx, tmp_path / "database.db", tmp_path, tmp_path, first, check, {}, False, 32, RefineOptions(),
+    rec, out_check, _ = stage._mend_sides(ctx, tmp_path / "database.db", tmp_path, tmp_path, first, (first, None), check, {}, False, 32, RefineOptions(),
                                           in_capture_order=True)
     return first, rec, out_check
 

@@ -202,8 +202,6 @@ def _warped_patches(a: View, b: View, xy_a: np.ndarray, normals: np.ndarray, off
 def compare_one_way(a: View, b: View, xyz: np.ndarray, opts: LookAlikeOptions) -> tuple[int, int]:
     """(points compared, points disagreeing) for the points `a` observes and `b` does
     not, seen from `b`. xyz: (P, 3) model points indexed by point id."""
-    from ...io.images import sample_bilinear
-
     only = ~np.isin(a.point_ids, b.point_ids)
     if not only.any() or len(a.point_ids) < 4:
         return 0, 0
@@ -302,12 +300,6 @@ def read_grey(path, working_size: int) -> tuple[np.ndarray, float]:
     if scale < 1.0:
         image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     return image, scale
-
-
-def check_reconstruction(rec, image_path: Callable[[str], object], opts: LookAlikeOptions = LookAlikeOptions()) -> LookAlikeCheck:
-    """check_views over a pycolmap Reconstruction's registered images, the photos read
-    from image_path(name)."""
-    return check_views(*views_of_reconstruction(rec, image_path, opts), opts)
 
 
 def views_of_reconstruction(rec, image_path: Callable[[str], object], opts: LookAlikeOptions) -> tuple[list[View], np.ndarray]:

@@ -26,11 +26,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from .look_alike import LookAlikeOptions, PairCheck, View, local_planes, compare_nearby, disagreements, views_of_reconstruction
+from pipeline.geometry.epipolar import essential_matrix, sampson_distance
+
+from .look_alike import LookAlikeOptions, PairCheck, View, compare_nearby, disagreements, local_planes
 
 
 @dataclass(frozen=True)
@@ -62,22 +63,25 @@ class SideOptions:
 class Surface:
     """The model's points as surface samples: xyz (P, 3) indexed like the views' point
     ids, normals (P, 3) unit, turned towards the cameras that observe each point, offsets
-    (P,) (n . X = d), observed (P,) whether any view observes the point."""
+    (P,) (n . X = d), observers (V, P) whether view v observes point p, observed (P,)
+    whether any view does."""
 
     xyz: np.ndarray
     normals: np.ndarray
     offsets: np.ndarray
+    observers: np.ndarray
     observed: np.ndarray
 
 
 def model_surface(views: list[View], xyz: np.ndarray, plane_points: int) -> Surface:
     """Each observed point's plane, fitted to its `plane_points` nearest observed points
     and turned towards the mean centre of the views observing it."""
-    toward = np.zeros_like(xyz)
-    count = np.zeros(len(xyz))
-    for v in views:
-        np.add.at(toward, v.point_ids, -v.R.T @ v.t)
-        np.add.at(count, v.point_ids, 1)
+    observers = np.zeros((len(views), len(xyz)), bool)
+    for i, v in enumerate(views):
+        observers[i, v.point_ids] = True
+    centres = np.array([-v.R.T @ v.t for v in views]).reshape(-1, 3)
+    count = observers.sum(axis=0)
+    toward = observers.T.astype(float) @ centres  # (P, 3) sum of the observing centres
     observed = count > 0
     normals = np.zeros_like(xyz)
     offsets = np.zeros(len(xyz))
@@ -86,7 +90,7 @@ def model_surface(views: list[View], xyz: np.ndarray, plane_points: int) -> Surf
         side = np.sign(np.einsum("ij,ij->i", n, toward[observed] / count[observed, None] - xyz[observed]))
         side[side == 0] = 1.0
         normals[observed], offsets[observed] = n * side[:, None], d * side
-    return Surface(xyz, normals, offsets, observed)
+    return Surface(xyz, normals, offsets, observers, observed)
 
 
 def visible_points(v: View, surface: Surface, opts: SideOptions, depth_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
@@ -120,11 +124,7 @@ def side_pairs(views: list[View], xyz: np.ndarray, look: LookAlikeOptions = Look
     look = replace(look, max_angle_deg=min(look.max_angle_deg, opts.max_angle_deg))
     surface = model_surface(views, xyz, look.plane_points)
     seen = {v.name: visible_points(v, surface, opts, look.depth_tolerance) for v in views}
-    observed = {}
-    for v in views:
-        mask = np.zeros(len(xyz), bool)
-        mask[v.point_ids] = True
-        observed[v.name] = mask
+    observed = {v.name: surface.observers[i] for i, v in enumerate(views)}
 
     def one_way(a: View, b: View) -> tuple[int, int]:
         both = seen[a.name][0] & seen[b.name][0] & ~(observed[a.name] & observed[b.name])
@@ -228,16 +228,12 @@ def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float
 
 def _median_sampson_px(rec, a, b, xa: np.ndarray, xb: np.ndarray) -> float:
     """Median Sampson distance, in pixels, of matches xa <-> xb (N, 2) (COLMAP pixels of
-    images a, b) under the model's relative pose of a and b."""
+    images a, b) under the model's relative pose of a and b; the rays through the model's
+    cameras, so their distortion is undone."""
     ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
-    ra = np.c_[ca.cam_from_img(xa), np.ones(len(xa))]
-    rb = np.c_[cb.cam_from_img(xb), np.ones(len(xb))]
     Ta, Tb = a.cam_from_world().matrix(), b.cam_from_world().matrix()
-    R = Tb[:, :3] @ Ta[:, :3].T
-    t = Tb[:, 3] - R @ Ta[:, 3]
-    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
-    lb, la = ra @ E.T, rb @ E
-    d = np.abs(np.sum(rb * lb, 1)) / np.sqrt(lb[:, 0] ** 2 + lb[:, 1] ** 2 + la[:, 0] ** 2 + la[:, 1] ** 2 + 1e-18)
+    E = essential_matrix(Ta[:, :3], Ta[:, 3], Tb[:, :3], Tb[:, 3])
+    d = sampson_distance(E, np.asarray(ca.cam_from_img(xa)), np.asarray(cb.cam_from_img(xb)))
     return float(np.median(d)) * 0.5 * (ca.mean_focal_length() + cb.mean_focal_length())
 
 
@@ -254,9 +250,9 @@ def drop_pairs(db: Path, pairs: list[tuple[int, int]]) -> None:
         database.close()
 
 
-def sides_of_reconstruction(rec, image_path: Callable[[str], object], look: LookAlikeOptions = LookAlikeOptions(),
-                            opts: SideOptions = SideOptions()) -> tuple[dict[str, int], list[PairCheck]]:
-    """Each registered photo's side (choose_sides) and the pair comparisons it rests on."""
-    views, xyz = views_of_reconstruction(rec, image_path, look)
+def sides_of_views(views: list[View], xyz: np.ndarray, look: LookAlikeOptions = LookAlikeOptions(),
+                   opts: SideOptions = SideOptions()) -> tuple[dict[str, int], list[PairCheck]]:
+    """Each view's side (choose_sides) and the pair comparisons it rests on; views and
+    xyz as look_alike.views_of_reconstruction gives them."""
     pairs = side_pairs(views, xyz, look, opts)
     return choose_sides([v.name for v in views], pairs, opts.same_side_below), pairs

@@ -49,7 +49,7 @@ from ...geometry.camera import cameras_from_reconstruction
 from ...io import glog
 from ...io.colmap import model_points, read_model
 from ..ingest import Manifest, read_manifest
-from .look_alike import LookAlikeCheck, check_reconstruction
+from .look_alike import LookAlikeCheck, LookAlikeOptions, View, check_views, views_of_reconstruction
 from .mapping import MEND_OVERLAP, map_database, mend_path_jumps, path_jumps
 from .matching import match_into_database, reader_options
 from .params import SfmParams
@@ -84,9 +84,10 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     outcome = {}
     rec = refine(rec, opts, info=ctx.info, outcome=outcome)
     task.done()
-    check = _look_alike(ctx, rec, images)
+    views = _read_views(ctx, rec, images)
+    check = _look_alike(ctx, views)
     if check.conflicts and p.mend_look_alike:
-        rec, check, outcome = _mend_sides(ctx, db, images, work, rec, check, outcome, fixed_camera, num, opts, matcher.startswith("sequential"))
+        rec, check, outcome = _mend_sides(ctx, db, images, work, rec, views, check, outcome, fixed_camera, num, opts, matcher.startswith("sequential"))
     return rec, matcher, outcome, check
 
 
@@ -98,8 +99,8 @@ def _jumps(rec) -> list:
     return path_jumps(cameras_from_reconstruction(rec))
 
 
-def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, check: LookAlikeCheck, outcome: dict,
-                fixed_camera: bool, num_photos: int, opts: RefineOptions, in_capture_order: bool = False):
+def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, views: tuple[list[View], np.ndarray], check: LookAlikeCheck,
+                outcome: dict, fixed_camera: bool, num_photos: int, opts: RefineOptions, in_capture_order: bool = False):
     """Where the look-alike check finds conflicts: each photo's side chosen from how
     nearby photos compare (sides.py), the verified pairs that contradict the sides dropped,
     the database mapped again and adjusted, up to MEND_SIDES_ROUNDS times. A model is kept
@@ -108,21 +109,22 @@ def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, chec
     side comparison alone is noisy on real photos) and, for photos in capture order
     (`in_capture_order`: matched sequentially), its camera path jumps no more often
     (mapping.path_jumps). Returns (reconstruction, its check, its final adjustment's
-    outcome); check.mend records what was done."""
-    from .sides import SideOptions, drop_pairs, pairs_across_sides, sides_of_reconstruction
+    outcome); check.mend records what was done. `views`: rec's photos and points as
+    _read_views gives them."""
+    from .sides import SideOptions, drop_pairs, pairs_across_sides, sides_of_views
 
     side_opts = SideOptions()
 
-    def apart(model) -> tuple[dict[str, int], list[str]]:
-        """Each photo's side in `model`, and the photos on side 1."""
+    def apart(model_views) -> tuple[dict[str, int], list[str]]:
+        """Each photo's side in a model (its _read_views), and the photos on side 1."""
         task = ctx.progress.task("choosing each photo's side of the look-alike scene", None)
-        sides, _ = sides_of_reconstruction(model, lambda name: images / name, check.options, side_opts)
+        sides, _ = sides_of_views(*model_views, check.options, side_opts)
         task.done()
         return sides, sorted(n for n, s in sides.items() if s)
 
     mend = {"conflicts_before": len(check.conflicts), "rounds": []}
     current_db = db
-    sides, moved = apart(rec)
+    sides, moved = apart(views)
     for round_ in range(1, MEND_SIDES_ROUNDS + 1):
         if not moved:
             break
@@ -144,8 +146,9 @@ def _mend_sides(ctx: StageContext, db: Path, images: Path, work: Path, rec, chec
         retry_outcome = {}
         retry = refine(retry, opts, info=ctx.info, outcome=retry_outcome)
         task.done()
-        retry_check = _look_alike(ctx, retry, images)
-        retry_sides, retry_moved = apart(retry)
+        retry_views = _read_views(ctx, retry, images)
+        retry_check = _look_alike(ctx, retry_views)
+        retry_sides, retry_moved = apart(retry_views)
         record.update(registered=retry.num_reg_images(), conflicts=len(retry_check.conflicts), photos_apart_after=len(retry_moved))
         record["kept"] = (
             retry.num_reg_images() >= rec.num_reg_images() and len(retry_check.conflicts) < len(check.conflicts) and len(retry_moved) < len(moved)
@@ -232,10 +235,21 @@ def _check_registered(ctx: StageContext, names: list[str], rec) -> tuple[list[st
     return registered, unregistered
 
 
-def _look_alike(ctx: StageContext, rec, images: Path) -> LookAlikeCheck:
-    """Compare nearby photos where the model says they see the same surface (look_alike.py)."""
+def _read_views(ctx: StageContext, rec, images: Path) -> tuple[list[View], np.ndarray]:
+    """rec's registered photos at the look-alike check's working size, and its points
+    (look_alike.views_of_reconstruction): read once per model, for the check and, where it
+    finds conflicts, the side comparison."""
+    task = ctx.progress.task("reading the photos to compare nearby ones", None)
+    views = views_of_reconstruction(rec, lambda name: images / name, LookAlikeOptions())
+    task.done()
+    return views
+
+
+def _look_alike(ctx: StageContext, views: tuple[list[View], np.ndarray]) -> LookAlikeCheck:
+    """Compare nearby photos where the model says they see the same surface (look_alike.py);
+    `views` as _read_views gives them."""
     task = ctx.progress.task("checking nearby photos against each other", None)
-    check = check_reconstruction(rec, lambda name: images / name)
+    check = check_views(*views, LookAlikeOptions())
     task.done()
     return check
 
@@ -304,7 +318,7 @@ def run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     if manifest.source_kind == "colmap":
         rec, matcher, adjustment = _import_model(ctx, manifest), "imported", {}
-        look_alike = _look_alike(ctx, rec, manifest.images_dir)
+        look_alike = _look_alike(ctx, _read_views(ctx, rec, manifest.images_dir))
     else:
         rec, matcher, adjustment, look_alike = _reconstruct(ctx, manifest, work)
     t_map = time.perf_counter() - t0
