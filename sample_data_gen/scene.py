@@ -322,6 +322,14 @@ def _write_view(folder: Path, cam: Camera, rgb: np.ndarray, depth: np.ndarray, d
         np.save(depth_dir / (Path(cam.name).stem + ".npy"), depth)
 
 
+def scene_renderer(seed: int = 0) -> Renderer:
+    """The ray-caster of the room scene that `generate` draws for `seed` (its texture and
+    surfaces), to render any camera of it in the true frame."""
+    rng = np.random.default_rng(seed)
+    texture = _fractal_texture(rng, TEXTURE_SIZE)
+    return Renderer(_scene(rng), texture)
+
+
 def generate(out, views: int = 32, novel: int = 8, width: int = 480, height: int = 360, seed: int = 0, path: str = "arc") -> Path:
     """Write a synthetic capture to `out` (see the module docstring), the cameras on `path`
     (PATHS, see _cameras). Deterministic for a seed."""
@@ -331,10 +339,8 @@ def generate(out, views: int = 32, novel: int = 8, width: int = 480, height: int
         raise ValueError(f"path {path!r}: expected one of {', '.join(PATHS)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    texture = _fractal_texture(rng, TEXTURE_SIZE)
-    surfaces = _scene(rng)
-    renderer = Renderer(surfaces, texture)
+    renderer = scene_renderer(seed)
+    surfaces = renderer.surfaces
     train, test = _cameras(views, novel, width, height, path, seed)
     # a forward-facing capture barely constrains the focal length (a small baseline, one
     # direction), so its photos carry the EXIF focal length a phone would write
