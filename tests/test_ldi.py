@@ -7,7 +7,8 @@ import pytest
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
-from pipeline.methods.ldi.stage import LdiParams, build_ldi, choose_references
+from pipeline.methods.ldi.references import choose_references, coverage_quality, facility_location, view_samples
+from pipeline.methods.ldi.stage import LdiParams, build_ldi
 
 
 def cam_at(eye, target=(0.0, 0.0, 0.0), w=40, h=30, f=40.0):
@@ -32,11 +33,53 @@ def test_merge_layers_separates_surfaces_and_averages_one_surface():
     assert offsets1.tolist() == [0, 1, 1, 2] and depth1[0] == pytest.approx(2.015)
 
 
+def _wall_depth(cam: Camera, z_wall: float = 0.0) -> np.ndarray:
+    """(H, W) depth of cam's view of the plane z = z_wall (0 where it misses it)."""
+    j, i = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    rays = np.c_[j.ravel(), i.ravel(), np.ones(j.size)] @ np.linalg.inv(cam.K).T @ cam.R  # world directions, z_cam = 1
+    t = (z_wall - cam.center[2]) / rays[:, 2]
+    return np.where(t > 0, t, 0.0).reshape(cam.height, cam.width)
+
+
 def test_references_are_spread_over_the_capture():
     cams = [cam_at((np.cos(a) * 3, 0.0, np.sin(a) * 3)) for a in np.linspace(0, np.pi, 11)]
-    refs = choose_references(cams, 3)
+    refs = choose_references(cams, [np.zeros((30, 40))] * 11, 3, "spread")
     assert len(refs) == 3 and 5 in refs, "the central camera first"
     assert 0 in refs and 10 in refs, "then the two ends"
+
+
+def test_path_references_are_the_views_that_see_what_the_path_sees():
+    # a row of cameras facing a wall at z = 0; the path flies past the left end only
+    cams = [cam_at((x, 0.0, -3.0), target=(x, 0.0, 0.0)) for x in np.linspace(-4, 4, 9)]
+    depths = [_wall_depth(c) for c in cams]
+    path = [cam_at((x, 0.0, -2.5), target=(x, 0.0, 0.0)) for x in np.linspace(-4, -2.5, 12)]
+    refs = choose_references(cams, depths, 2, "path", path)
+    assert refs == [0, 1], refs
+    spread = choose_references(cams, depths, 2, "spread", path)
+    assert spread != refs
+    # a path that sees none of what the views saw: the references spread instead
+    away = [cam_at((0.0, 0.0, -3.0), target=(0.0, 0.0, -10.0))]
+    assert choose_references(cams, depths, 3, "path", away) == choose_references(cams, depths, 3, "spread")
+
+
+def test_coverage_counts_only_the_front_surface():
+    # the frame sees the near wall (z = 0); a candidate whose samples lie on a wall behind
+    # it (z = 2), as if it saw through, covers nothing where the near wall's samples are
+    frame = cam_at((0.0, 0.0, -3.0), target=(0.0, 0.0, 0.0))
+    near, far = cam_at((0.2, 0.0, -3.0), target=(0.2, 0.0, 0.0)), cam_at((-0.2, 0.0, -3.0), target=(-0.2, 0.0, 0.0))
+    q = coverage_quality([near, far], [view_samples(near, _wall_depth(near)), view_samples(far, _wall_depth(far, 2.0))], [frame])
+    assert (q[0] > 0.9).mean() > 0.5 and not (q[1][q[0] > 0] > 0).any()
+
+
+def test_facility_location_adds_what_the_chosen_do_not_cover():
+    quality = np.array([
+        [1.0, 1.0, 0.0, 0.0],
+        [0.9, 0.9, 0.1, 0.0],  # nearly the first again
+        [0.0, 0.0, 0.8, 0.8],
+        [0.0, 0.0, 0.0, 0.0],  # adds nothing
+    ])
+    assert facility_location(quality, 2) == [0, 2]
+    assert facility_location(quality, 4) == [0, 2], "once 0 and 2 are chosen, rows 1 and 3 add nothing"
 
 
 def test_splat_keeps_the_nearest_surface_and_fill_uses_the_background():

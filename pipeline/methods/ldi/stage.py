@@ -1,7 +1,7 @@
 """ldi: layered depth images (Shade et al. 1998) built from the filtered depth maps.
 
-A few reference cameras are chosen among the training views, spread over the capture
-(farthest-point sampling of their centres). Every training view's depth map (the depths
+A few reference cameras are chosen among the training views: by default those that best
+cover the fly-through's frames (references.py), or spread over the capture. Every training view's depth map (the depths
 that `min_consistent` neighbouring views confirm and no more than `max_seen_through` see
 through) is unprojected with its colours and projected into each reference; per reference pixel the
 samples are sorted by depth and merged into layers: a sample within `depth_tolerance`
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -36,10 +37,11 @@ from ...core.errors import InputError
 from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
-from ...geometry.view_selection import spread_cameras
 from ...io.images import read_rgb_float
 from ...render import BACKGROUND_HELP, BackgroundChoice
+from .references import choose_references
 from ...stages.depth import read_depth
+from ...stages.path import load_path
 from ...stages.split import read_split
 
 
@@ -49,7 +51,10 @@ FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small
 
 @dataclass(frozen=True)
 class LdiParams(Params):
-    references: int = param(8, "reference LDIs, spread over the capture", ge=1)
+    references: int = param(8, "reference LDIs", ge=1)
+    choose_references: Literal["path", "spread"] = param(
+        "path", "path: the training views that best cover the fly-through's frames (their depth samples seen from the path); spread: spread over the capture"
+    )
     layers: int = param(4, "layers kept per pixel; 1 = plain depth-image warping", ge=1)
     depth_tolerance: float = param(0.02, "relative depth gap that separates two surfaces", gt=0, lt=1)
     min_support: float = param(0.5, "cosine-weighted samples a layer needs to be kept", ge=0)
@@ -57,11 +62,6 @@ class LdiParams(Params):
     max_seen_through: int = param(0, "depths that more neighbouring views see through (each sees a surface beyond the point: it floats in space they see empty) are left out", ge=0)
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
-
-
-def choose_references(cams: list[Camera], k: int) -> list[int]:
-    """Indices of k cameras spread over the capture (spread_cameras), sorted."""
-    return sorted(spread_cameras(cams, k))
 
 
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
@@ -155,7 +155,8 @@ def run(ctx: StageContext) -> dict:
     # photos at the depth maps' resolution
     views = [(dmaps.cameras[n], dmaps.confirmed(n, p.min_consistent, p.max_seen_through), read_rgb_float(dmaps.image_path(n))) for n in names]
     cams = [v[0] for v in views]
-    refs = choose_references(cams, p.references)
+    path = load_path(ctx.inputs["path"])[0] if p.choose_references == "path" else None
+    refs = choose_references(cams, [v[1] for v in views], p.references, p.choose_references, path)
     info = {"references": []}
     for r in ctx.progress.track(refs, "building layered depth images"):
         ref = cams[r]
@@ -194,9 +195,9 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="5",
+    version="6",
     params=LdiParams,
-    needs=("depth", "sfm", "split"),
+    needs=("depth", "sfm", "split", "path"),
     run=run,
     summary="layered depth images in a few reference cameras from the filtered depth maps",
 )
