@@ -176,21 +176,26 @@ def test_ldi_end_to_end_and_layers_one(small_depth_run):
     assert scores[1][0] > 16.0 and scores[4][0] > scores[1][0] - 0.2, (scores[1][0], scores[4][0])
 
 
-def test_an_observed_surface_beats_an_inferred_nearer_one_between_references():
+def test_where_references_disagree_the_nearest_stays_unless_only_the_other_observed():
     cam = cam_at((0.0, 0.0, -5.0))
+    beside = cam_at((0.3, 0.0, -5.0))
     n = cam.width * cam.height
     offsets = np.arange(n + 1)
 
-    def ldi(z, rgb, support):
+    def ldi(at, z, rgb, support):
         color = np.tile(np.array(rgb, np.uint8), (n, 1))
-        return LayeredDepthImage(cam, offsets, np.full(n, z, np.float32), color, support=np.full(n, support, np.float32))
+        return LayeredDepthImage(at, offsets, np.full(n, z, np.float32), color, support=np.full(n, support, np.float32))
 
-    near_inferred, far_observed = ldi(2.0, (255, 0, 0), 0.0), ldi(4.0, (0, 0, 255), 1.0)
+    # the nearest reference's surface inferred, the other's observed behind it: the observed one
+    near_inferred, far_observed = ldi(cam, 2.0, (255, 0, 0), 0.0), ldi(beside, 4.0, (0, 0, 255), 1.0)
     out = LdiRenderer([near_inferred, far_observed], radius=1.0).render(cam)
+    centre = (slice(8, 22), slice(8, 32))  # where both references' planes reach
+    assert (out.rgb[centre][..., 2] > 0.99).all() and (out.depth[centre] > 3.5).all()  # its plane is slanted in cam
+    # both observed: the nearest reference's surface stays though the other's is nearer (the
+    # other's own resampling error: both are built from the same views' samples)
+    nearest_far, other_near = ldi(cam, 4.0, (0, 0, 255), 1.0), ldi(beside, 2.0, (255, 0, 0), 1.0)
+    out = LdiRenderer([nearest_far, other_near], radius=1.0).render(cam)
     assert (out.rgb[..., 2] > 0.99).all() and (out.depth == 4.0).all()
-    near_observed = ldi(2.0, (255, 0, 0), 1.0)
-    out = LdiRenderer([near_observed, far_observed], radius=1.0).render(cam)
-    assert (out.rgb[..., 0] > 0.99).all(), "both observed: the nearer wins"
 
 
 def test_a_farther_reference_fills_only_what_the_nearest_two_miss():

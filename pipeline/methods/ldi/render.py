@@ -6,8 +6,12 @@ the novel camera, then splatted as a square whose side is the sample's footprint
 reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
 z-buffer, so the nearest surface wins and no cracks open. The references are blended by
 proximity where they see the same surface (depths within DEPTH_AGREE); where they
-disagree an observed surface wins over one the ldi stage inferred (support 0, filled where
-no depth sample landed), and otherwise the nearer one. While more than 1 % of the frame
+disagree the nearest reference's surface stays, unless the ldi stage inferred it (support
+0, filled where no depth sample landed) and the other's is observed. Every reference is
+built from all the views' depth samples in its frame, so the second reference shows no
+surface the nearest lacks there: where they disagree, the second's is its own
+resampling error (a foreground edge fattened by its larger splats, seen more obliquely).
+While more than 1 % of the frame
 is still empty, the next references in order fill what they can of it (only that). Small
 holes left over are filled from the farthest (background) valid neighbour, repeatedly,
 never from the foreground; what stays empty gets the background colour and alpha 0.
@@ -181,9 +185,8 @@ class LdiRenderer:
                 same = both & (np.abs(zbuf - z2) <= DEPTH_AGREE * np.minimum(zbuf, z2))
             a = w[0] / (w[0] + w[1])
             rgb[same] = a * rgb[same] + (1 - a) * rgb2[same]
-            # where they disagree an observed surface beats an inferred one, else the nearer wins
-            nearer2 = np.where(inf == inf2, z2 < zbuf, inf & ~inf2)
-            take2 = (f2 & ~f1) | (both & ~same & nearer2)
+            # where they disagree the nearest stays, unless only the second's surface is observed
+            take2 = (f2 & ~f1) | (both & ~same & inf & ~inf2)
             rgb[take2], zbuf[take2], lay[take2] = rgb2[take2], z2[take2], lay2[take2]
             lay[same] = np.minimum(lay[same], lay2[same])
         for i in ranked[self.blend:]:
