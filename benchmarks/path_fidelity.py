@@ -11,7 +11,8 @@ true frame (the similarity that takes the SfM camera centres to the true ones, a
 evaluation does for novel views, reversed), renders the method there and the scene there,
 and prints PSNR / SSIM per frame and their mean. The held-out and novel views are single
 poses; the path is the set of views a user actually watches. Appends to
-benchmarks/results/path_fidelity.json; --save writes side-by-side PNGs.
+benchmarks/results/path_fidelity.json; --save writes side-by-side PNGs. --path-views A:B
+flies a path through the registered views A..B-1 only (a video of part of the capture).
 """
 
 from __future__ import annotations
@@ -50,8 +51,12 @@ def main() -> None:
     ap.add_argument("--config", default=None, help="a preset or TOML (as ibr run --config)")
     ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--save", type=Path, default=None)
+    ap.add_argument("--path-views", default=None, metavar="A:B",
+                    help="fly along the registered views A..B-1 only (sorted names): their cameras as the keyframes of a path.kind=file path")
     a = ap.parse_args()
 
+    if a.path_views:
+        a.sets += _keyframes_of_views(a, build_config(a.config, tuple(a.sets), {("run", "method"): a.method}))
     cfg = build_config(a.config, tuple(a.sets), {("run", "method"): a.method})
     method = get_method(a.method)
     _, art = run_pipeline(a.capture, a.workdir, cfg, until=method.proxy.name, show_progress=False)
@@ -95,6 +100,25 @@ def main() -> None:
     doc = json.loads(results.read_text()) if results.exists() else {"rows": []}
     doc["rows"].append(out)
     results.write_text(json.dumps(doc, indent=1))
+
+
+def _keyframes_of_views(a, cfg) -> list[str]:
+    """Write WORKDIR/keyframes_A_B.json from the SfM cameras of views A..B-1 (sorted
+    names); the --set arguments that fly the path through them."""
+    from pipeline.core.run import run_pipeline
+    from pipeline.stages.sfm import read_sfm
+
+    first, last = (int(x) for x in a.path_views.split(":"))
+    _, art = run_pipeline(a.capture, a.workdir, cfg, until="sfm", show_progress=False)
+    cams = sorted(read_sfm(art["sfm"]).cameras, key=lambda c: c.name)[first:last]
+    keys = []
+    for c in cams:
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = c.R.T, c.center
+        keys.append({"camera_to_world": c2w.tolist(), "fov": float(np.degrees(2 * np.arctan(c.height / (2 * c.K[1, 1]))))})
+    out = a.workdir / f"keyframes_{first}_{last}.json"
+    out.write_text(json.dumps({"keyframes": keys}))
+    return ["path.kind=file", f"path.file={out}"]
 
 
 if __name__ == "__main__":
