@@ -1,13 +1,13 @@
 """ldi: layered depth images (Shade et al. 1998) built from the filtered depth maps.
 
 A few reference cameras are chosen among the training views: by default those that best
-cover the fly-through's frames (references.py), or spread over the capture. Every training view's depth map (the depths
-that `min_consistent` neighbouring views confirm and no more than `max_seen_through` see
-through) is unprojected with its colours and projected into each reference; per reference pixel the
-samples are sorted by depth and merged into layers: a sample within `depth_tolerance`
-(relative) of the current layer's front joins it (colour and depth averaged, weighted by
-the cosine between the sample's and the reference's viewing rays), a farther one starts
-the next layer. A pixel keeps its `layers` front-most layers with at least `min_support`
+cover the fly-through's frames (references.py), or spread over the capture. Every
+training view's depth map (the depths that `min_consistent` neighbouring views confirm
+and no more than `max_seen_through` see through) is unprojected with its colours and
+projected into each reference; per reference pixel the samples are sorted by depth and
+merged into layers: a sample within `depth_tolerance` (relative) of the current layer's
+front joins it (colour and depth averaged, weighted by the cosine between the sample's and
+the reference's viewing rays), a farther one starts the next layer. A pixel keeps its `layers` front-most layers with at least `min_support`
 samples. `layers = 1` keeps only the front surface: plain depth-image warping (Chen &
 Williams 1993) with every view's colour merged in.
 
@@ -39,10 +39,10 @@ from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
 from ...io.images import read_rgb_float
 from ...render import BACKGROUND_HELP, BackgroundChoice
-from .references import choose_references
 from ...stages.depth import read_depth
 from ...stages.path import load_path
 from ...stages.split import read_split
+from .references import choose_references
 
 
 MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth needs to pin the fill
@@ -156,7 +156,9 @@ def run(ctx: StageContext) -> dict:
     views = [(dmaps.cameras[n], dmaps.confirmed(n, p.min_consistent, p.max_seen_through), read_rgb_float(dmaps.image_path(n))) for n in names]
     cams = [v[0] for v in views]
     path = load_path(ctx.inputs["path"])[0] if p.choose_references == "path" else None
+    task = ctx.progress.task("choosing the references that cover the path" if path else "choosing the references", None)
     refs = choose_references(cams, [v[1] for v in views], p.references, p.choose_references, path)
+    task.done()
     info = {"references": []}
     for r in ctx.progress.track(refs, "building layered depth images"):
         ref = cams[r]
