@@ -8,7 +8,7 @@ from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.references import choose_references, coverage_quality, facility_location, view_samples
-from pipeline.methods.ldi.stage import LdiParams, build_ldi
+from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo
 
 
 def cam_at(eye, target=(0.0, 0.0, 0.0), w=40, h=30, f=40.0):
@@ -31,6 +31,16 @@ def test_merge_layers_separates_surfaces_and_averages_one_surface():
     # one layer: only the front surface stays (Chen & Williams)
     offsets1, depth1, _, _ = merge_layers(pix, z, color, w, 3, 0.02, 1, 0.5)
     assert offsets1.tolist() == [0, 1, 1, 2] and depth1[0] == pytest.approx(2.015)
+
+
+def test_the_front_layer_takes_the_reference_photo_colour_the_layers_behind_keep_theirs():
+    # 3 pixels: two layers, none, one layer
+    offsets = np.array([0, 2, 2, 3])
+    color = np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [0.3, 0.3, 0.3]])
+    photo = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]])  # (1, 3, 3)
+    out = front_colour_from_photo(offsets, color, photo)
+    np.testing.assert_array_equal(out, [[1.0, 0.0, 0.0], [0.2, 0.2, 0.2], [0.0, 0.0, 1.0]])
+    assert color[0, 0] == 0.1, "the input is left as it was"
 
 
 def _wall_depth(cam: Camera, z_wall: float = 0.0) -> np.ndarray:

@@ -18,6 +18,11 @@ photo's own colour at a depth filled from the covered pixels around it (harmonic
 inverse depth, depth_fill.py: exact inside a plane, never beyond the nearest and
 farthest surfaces seen), marked by support 0 (inferred, not observed).
 
+With `front_from_photo` each pixel's front layer takes its colour from the reference's
+own photo rather than the mean of the samples merged into it: along each reference ray
+the photo shows exactly the front surface, sharp, where the mean blurs the views' small
+misregistrations together. The layers behind keep the mean (the photo does not see them).
+
 Output per reference r: `ldi_<r>.npz` with offsets (H*W + 1,) int64 (pixel p's layers are
 entries offsets[p]:offsets[p+1], front to back), depth (M,) float32 z in scene units,
 color (M, 3) uint8, support (M,) float32 (summed weights); `ldi.json`: the reference
@@ -61,6 +66,7 @@ class LdiParams(Params):
     min_consistent: int = param(4, "depths fewer neighbouring views confirm are left out (every kept sample is warped into the new views, so a wrong one is a visible floater; the depth stage keeps what depth.min_consistent views confirm)", ge=1)
     max_seen_through: int = param(0, "depths that more neighbouring views see through (each sees a surface beyond the point: it floats in space they see empty) are left out", ge=0)
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
+    front_from_photo: bool = param(True, "each pixel's front layer takes the reference photo's colour (sharp) instead of the mean of the views' samples")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
 
@@ -145,6 +151,15 @@ def complete_front_layer(offsets, depth, color, support, rgb):
     return new_offsets, d2, c2, s2
 
 
+def front_colour_from_photo(offsets: np.ndarray, color: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """color (M, 3) with each covered pixel's front sample (offsets (H*W + 1,) as from
+    merge_layers) set to the reference photo's colour rgb (H, W, 3) at that pixel."""
+    covered = np.diff(offsets) > 0
+    out = color.copy()
+    out[offsets[:-1][covered]] = rgb.reshape(-1, 3)[covered]
+    return out
+
+
 def run(ctx: StageContext) -> dict:
     p: LdiParams = ctx.params
     dmaps = read_depth(ctx.inputs["depth"])
@@ -169,6 +184,8 @@ def run(ctx: StageContext) -> dict:
         offsets, depth, color, support = res
         if p.fill_uncovered:
             offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2])
+        if p.front_from_photo:
+            color = front_colour_from_photo(offsets, color, views[r][2])
         per_pixel = np.diff(offsets)
         front = offsets[:-1][per_pixel > 0]  # each covered pixel's front sample
         observed = float(np.sum(support[front] > 0)) / len(per_pixel)
@@ -197,7 +214,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="6",
+    version="7",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
