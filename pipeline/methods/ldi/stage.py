@@ -50,13 +50,20 @@ from ...stages.split import read_split
 from .references import choose_references
 
 
+# With references = 0 their number follows the capture's density: the renderer draws each
+# frame from its two nearest references, whose samples stretch the farther they are.
+VIEWS_PER_REFERENCE = 4
+MIN_REFERENCES = 8
+MAX_REFERENCES = 32  # every reference is held in memory while rendering
 MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth needs to pin the fill
 FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
 
 
 @dataclass(frozen=True)
 class LdiParams(Params):
-    references: int = param(8, "reference LDIs", ge=1)
+    references: int = param(
+        0, f"reference LDIs; 0: one per {VIEWS_PER_REFERENCE} training views, at least {MIN_REFERENCES} and at most {MAX_REFERENCES}", ge=0
+    )
     choose_references: Literal["path", "spread"] = param(
         "path", "path: the training views that best cover the fly-through's frames (their depth samples seen from the path); spread: spread over the capture"
     )
@@ -68,6 +75,13 @@ class LdiParams(Params):
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
     front_from_photo: bool = param(True, "each pixel's front layer takes the reference photo's colour (sharp) instead of the mean of the views' samples")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
+
+
+def reference_count(p: "LdiParams", training_views: int) -> int:
+    """How many reference LDIs to build for a capture of `training_views`."""
+    if p.references:
+        return p.references
+    return int(np.clip(np.ceil(training_views / VIEWS_PER_REFERENCE), MIN_REFERENCES, MAX_REFERENCES))
 
 
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
@@ -172,7 +186,7 @@ def run(ctx: StageContext) -> dict:
     cams = [v[0] for v in views]
     path = load_path(ctx.inputs["path"])[0] if p.choose_references == "path" else None
     task = ctx.progress.task("choosing the references that cover the path" if path else "choosing the references", None)
-    refs = choose_references(cams, [v[1] for v in views], p.references, p.choose_references, path)
+    refs = choose_references(cams, [v[1] for v in views], reference_count(p, len(cams)), p.choose_references, path)
     task.done()
     info = {"references": []}
     for r in ctx.progress.track(refs, "building layered depth images"):
@@ -214,7 +228,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="7",
+    version="8",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
