@@ -77,7 +77,7 @@ class LdiParams(Params):
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
 
-def reference_count(p: "LdiParams", training_views: int) -> int:
+def reference_count(p: LdiParams, training_views: int) -> int:
     """How many reference LDIs to build for a capture of `training_views`."""
     if p.references:
         return p.references
@@ -220,7 +220,8 @@ def run(ctx: StageContext) -> dict:
     lay = np.mean([r["layered"] for r in info["references"]])
     fill = np.mean([r["filled"] for r in info["references"]])
     ctx.info(
-        f"{len(info['references'])} reference LDIs: {cov:.0%} of pixels covered by depth samples"
+        f"{len(info['references'])} reference LDIs ({'covering the path' if path else 'spread over the capture'}) for "
+        f"{len(cams)} training views: {cov:.0%} of pixels covered by depth samples"
         + (f", {fill:.0%} filled" if p.fill_uncovered else "") + f", {lay:.0%} with more than one layer"
     )
     return {"references": len(info["references"]), "covered": cov, "layered": lay}
