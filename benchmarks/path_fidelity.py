@@ -34,9 +34,8 @@ def main() -> None:
     from pipeline.core.registry import get_method
     from pipeline.core.run import run_pipeline
     from pipeline.eval.metrics import score
-    from pipeline.eval.poses import load_gt_cameras, match_names
-    from pipeline.geometry.camera import Camera
     from pipeline.geometry.transforms import umeyama
+    from pipeline.stages.evaluate import truth_pairs
     from pipeline.stages.ingest import read_manifest
     from pipeline.stages.path import load_path
     from pipeline.stages.sfm import read_sfm
@@ -61,10 +60,7 @@ def main() -> None:
     method = get_method(a.method)
     _, art = run_pipeline(a.capture, a.workdir, cfg, until=method.proxy.name, show_progress=False)
     art = {**art, **run_pipeline(a.capture, a.workdir, cfg, until="path", show_progress=False)[1]}
-    sfm = read_sfm(art["sfm"])
-    truth = load_gt_cameras(a.capture / "ground_truth_cameras.json")
-    source = {e.name: e.source for e in read_manifest(art["ingest"]).photos}
-    pairs = match_names([Camera(c.K, c.R, c.t, c.width, c.height, source.get(c.name, c.name)) for c in sfm.cameras], truth)
+    pairs = truth_pairs(read_manifest(art["ingest"]), read_sfm(art["sfm"]).cameras)
     to_true = umeyama(np.array([e.center for e, _ in pairs]), np.array([t.center for _, t in pairs]))  # SfM -> true
     path, _ = load_path(art["path"])
     picks = np.linspace(0, len(path) - 1, min(a.frames, len(path))).round().astype(int)
@@ -75,12 +71,9 @@ def main() -> None:
     rows = []
     t0 = time.perf_counter()
     for i in picks:
-        cam = path[i]
-        R = cam.R @ to_true.R.T
-        true_cam = Camera(cam.K, R, -R @ to_true.apply(cam.center[None])[0], cam.width, cam.height, cam.name)
-        rgb, _ = scene.render(true_cam)
+        rgb, _ = scene.render(to_true.apply_to_camera(path[i]))
         expected = rgb.astype(np.float32) / 255.0
-        result = renderer.render(cam)
+        result = renderer.render(path[i])
         psnr, ssim = score(result.rgb, expected)
         rows.append({"frame": int(i), "psnr": psnr, "ssim": ssim})
         if a.save:
@@ -107,17 +100,13 @@ def _keyframes_of_views(a, cfg) -> list[str]:
     names); the --set arguments that fly the path through them."""
     from pipeline.core.run import run_pipeline
     from pipeline.stages.sfm import read_sfm
+    from pipeline.viewer.keyframes import Keyframe, save_keyframes
 
     first, last = (int(x) for x in a.path_views.split(":"))
     _, art = run_pipeline(a.capture, a.workdir, cfg, until="sfm", show_progress=False)
     cams = sorted(read_sfm(art["sfm"]).cameras, key=lambda c: c.name)[first:last]
-    keys = []
-    for c in cams:
-        c2w = np.eye(4)
-        c2w[:3, :3], c2w[:3, 3] = c.R.T, c.center
-        keys.append({"camera_to_world": c2w.tolist(), "fov": float(np.degrees(2 * np.arctan(c.height / (2 * c.K[1, 1]))))})
-    out = a.workdir / f"keyframes_{first}_{last}.json"
-    out.write_text(json.dumps({"keyframes": keys}))
+    keys = [Keyframe(c.camera_to_world, c.fov_y_deg) for c in cams]
+    out = save_keyframes(a.workdir / f"keyframes_{first}_{last}.json", keys)
     return ["path.kind=file", f"path.file={out}"]
 
 

@@ -175,3 +175,19 @@ def test_sampson_distance_is_zero_on_true_matches_and_the_offset_across_the_epip
     # the same distance in pixels from E through the focal length, for one focal
     d_e = sampson_distance(E, na, (xb + offset_px * normal - [320.0, 240.0]) / 500.0) * 500.0
     assert np.allclose(d, d_e, rtol=1e-6, atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.1, 10.0))
+def test_a_camera_moved_with_the_scene_sees_each_point_at_the_same_pixel(seed, scale):
+    from pipeline.geometry.transforms import Sim3
+
+    rng = np.random.default_rng(seed)
+    cam = Camera(intrinsics(300.0, 300.0, 160.0, 120.0), Rotation.random(random_state=seed).as_matrix(), rng.normal(size=3), 320, 240, "c")
+    sim = Sim3(scale, Rotation.random(random_state=seed + 1).as_matrix(), rng.normal(size=3) * 5)
+    X = cam.unproject(rng.uniform([0, 0], [320, 240], size=(10, 2)), rng.uniform(1, 5, 10))
+    moved = sim.apply_to_camera(cam)
+    uv, z = cam.project(X)
+    uv2, z2 = moved.project(sim.apply(X))
+    assert np.allclose(uv, uv2, atol=1e-6) and np.allclose(z2, scale * z, rtol=1e-9)
+    assert moved.name == "c" and np.array_equal(moved.K, cam.K)

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .camera import Camera
+
 
 @dataclass(frozen=True)
 class Sim3:
@@ -18,6 +20,12 @@ class Sim3:
     def apply(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) -> (N, 3)."""
         return self.scale * points @ self.R.T + self.t
+
+    def apply_to_camera(self, cam: Camera) -> Camera:
+        """The camera moved with the scene: it sees sim.apply(X) where cam saw X, at the same
+        pixel (world-to-camera R composed with R^T, centre mapped; intrinsics and name kept)."""
+        R = cam.R @ self.R.T
+        return Camera(cam.K, R, -R @ self.apply(cam.center[None])[0], cam.width, cam.height, cam.name)
 
     def matrix(self) -> np.ndarray:
         m = np.eye(4)

@@ -46,25 +46,26 @@ def _summary(rows: list[dict]) -> dict | None:
     }
 
 
-def novel_cameras(manifest: Manifest, estimated: list[Camera]) -> list[tuple[Camera, str]]:
-    """Novel-view cameras moved into the SfM frame, with their image paths."""
-    if not manifest.has_novel or manifest.ground_truth_cameras is None:
+def truth_pairs(manifest: Manifest, estimated: list[Camera]) -> list[tuple[Camera, Camera]]:
+    """(estimated, true) camera pairs of a capture with true cameras, the estimated ones
+    named by their source photos as the truth is; empty without a truth."""
+    if manifest.ground_truth_cameras is None:
         return []
-    truth = load_gt_cameras(manifest.ground_truth_cameras)
     src_of = {e.name: e.source for e in manifest.photos}
     renamed = [Camera(c.K, c.R, c.t, c.width, c.height, src_of.get(c.name, c.name)) for c in estimated]
-    pairs = match_names(renamed, truth)
+    return match_names(renamed, load_gt_cameras(manifest.ground_truth_cameras))
+
+
+def novel_cameras(manifest: Manifest, estimated: list[Camera]) -> list[tuple[Camera, str]]:
+    """Novel-view cameras moved into the SfM frame, with their image paths."""
+    if not manifest.has_novel:
+        return []
+    pairs = truth_pairs(manifest, estimated)
     if len(pairs) < 3:
         return []
     sim = umeyama(np.array([t.center for _, t in pairs]), np.array([e.center for e, _ in pairs]))  # true -> SfM
-    out = []
     novel_truth = load_gt_cameras(manifest.novel_cameras)
-    for name, img in manifest.novel_views():
-        cam = novel_truth[name]
-        R = cam.R @ sim.R.T
-        center = sim.apply(cam.center[None])[0]
-        out.append((Camera(cam.K, R, -R @ center, cam.width, cam.height, name), str(img)))
-    return out
+    return [(sim.apply_to_camera(novel_truth[name]), str(img)) for name, img in manifest.novel_views()]
 
 
 def run(ctx: StageContext) -> dict:
