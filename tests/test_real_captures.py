@@ -76,8 +76,17 @@ def test_beer_video_is_one_continuous_path(tmp_path):
     # retry with fewer neighbours here; the report says so)
     assert json.loads((sfm / "report.json").read_text())["matcher"].startswith("sequential")
     # consecutive video frames: small turns and no jumps (a symmetric can invites a flip:
-    # the reference model in the folder has one, 23 frames turned by ~180 deg)
+    # the reference model in the folder has three, where frames that share no points turn
+    # by ~170 deg: benchmarks/reference_model.py)
     turns = [rotation_angle_deg(a.R, b.R) for a, b in zip(cams[:-1], cams[1:])]
     steps = np.linalg.norm(np.diff([c.center for c in cams], axis=0), axis=1)
     assert max(turns) < 20.0
     assert steps.max() < 5 * np.median(steps)
+    # against the reference run by run: between its jumps it is a model of the same frames
+    # (measured 0.36-1.22 deg median per run, benchmarks/reference_model.py)
+    ref = sorted(model_cameras(photos / "reference_sparse_full_res" / "0"), key=lambda c: c.name)
+    assert [c.name for c in ref] == [c.name for c in cams]
+    cuts = [0] + [i + 1 for i in range(len(ref) - 1) if rotation_angle_deg(ref[i].R, ref[i + 1].R) > 20.0] + [len(ref)]
+    assert len(cuts) - 2 == 3  # the reference's own jumps
+    for s, e in zip(cuts, cuts[1:]):
+        assert pose_errors(cams[s:e], {c.name: c for c in ref[s:e]})["median_rotation_deg"] < 2.0
