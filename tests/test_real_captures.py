@@ -88,5 +88,13 @@ def test_beer_video_is_one_continuous_path(tmp_path):
     assert [c.name for c in ref] == [c.name for c in cams]
     cuts = [0] + [i + 1 for i in range(len(ref) - 1) if rotation_angle_deg(ref[i].R, ref[i + 1].R) > 20.0] + [len(ref)]
     assert len(cuts) - 2 == 3  # the reference's own jumps
-    for s, e in zip(cuts, cuts[1:]):
+    runs = [(s, e) for s, e in zip(cuts, cuts[1:])]
+    for s, e in runs:
         assert pose_errors(cams[s:e], {c.name: c for c in ref[s:e]})["median_rotation_deg"] < 2.0
+    # the video passes each side twice (runs 1 and 3, 2 and 4): aligned together, the passes
+    # agree only where the loops between them are closed (measured 0.37-0.41 deg; 0.73-1.01
+    # with the path matched again without the loop closures)
+    for first, second in ((0, 2), (1, 3)):
+        idx = [*range(*runs[first]), *range(*runs[second])]
+        truth = {ref[i].name: ref[i] for i in idx}
+        assert pose_errors([cams[i] for i in idx], truth)["median_rotation_deg"] < 0.6

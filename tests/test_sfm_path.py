@@ -1,8 +1,10 @@
-"""The sfm stage's check that a sequentially matched capture is one continuous camera path."""
+"""The sfm stage's check that a sequentially matched capture is one continuous camera path,
+and where such a path comes back (the loop closures matched after mending it)."""
 
 import numpy as np
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
+from pipeline.stages.sfm.loops import MAX_ANGLE_DEG, NEIGHBORS, loop_candidates
 from pipeline.stages.sfm.mapping import path_jumps
 
 K = intrinsics(500.0, 500.0, 320.0, 240.0)
@@ -37,3 +39,25 @@ def test_a_sharp_turn_in_place_is_not_a_jump():
     R = look_at(c.center, c.center + (c.center - np.zeros(3)), np.array([0.0, 0.0, 1.0]))
     cams[5] = Camera(K, R, -R @ c.center, 640, 480, c.name)
     assert path_jumps(cams) == []
+
+
+def test_loop_candidates_are_where_the_path_comes_back():
+    # one and a half turns at 9 deg a frame: frames 40-59 pass where frames 0-19 did
+    cams = _orbit(np.arange(0, 540, 9.0))
+    pairs = loop_candidates(cams, depth=3.0, gap=3)
+    assert pairs
+    index = {c.name: i for i, c in enumerate(cams)}
+    for a, b in pairs:
+        i, j = index[a], index[b]
+        assert i < j and j - i > 3
+        # the same place on the circle, the second time round, within the angle limit
+        assert abs(((j - i) * 9.0 + 180.0) % 360.0 - 180.0) <= MAX_ANGLE_DEG
+    assert all(j - i >= 40 - 4 for i, j in ((index[a], index[b]) for a, b in pairs))
+    assert {index[a] for a, _ in pairs} >= set(range(4, 16))  # every frame of the first pass there
+    per_photo = np.bincount([index[n] for pair in pairs for n in pair], minlength=len(cams))
+    assert per_photo.max() <= 2 * NEIGHBORS
+
+
+def test_a_path_that_never_comes_back_has_no_loop_candidates():
+    cams = _orbit(np.arange(0, 270, 9.0))  # three quarters of a turn
+    assert loop_candidates(cams, depth=3.0, gap=3) == []

@@ -1,5 +1,6 @@
 """Mapping a matched database into a model (incremental or global), and mending a
-sequentially matched path that jumps across a symmetry."""
+sequentially matched path that jumps across a symmetry (then closing its loops again,
+loops.py)."""
 
 from __future__ import annotations
 
@@ -94,7 +95,8 @@ def path_jumps(cameras: list[Camera]) -> list[tuple[str, str, float]]:
 def mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixed_camera: bool, num_photos: int):
     """Where the sequentially matched path jumps, match again with only the nearest
     MEND_OVERLAP neighbours and map again; keep that model when it jumps less and registers
-    as many photos. Returns (reconstruction, whether it is the re-matched one).
+    as many photos, and where its path is continuous, close its loops again (loops.py).
+    Returns (reconstruction, how it was matched again: "" for the first one).
 
     Why: in a scene that looks alike from several sides (a can on a tiled floor, a
     symmetric building) photos a few frames apart can match across the symmetry, and one
@@ -105,12 +107,12 @@ def mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec, 
     p: SfmParams = ctx.params
     jumps = path_jumps(cameras_from_reconstruction(rec))
     if not jumps:
-        return rec, False
+        return rec, ""
     where = "the camera path jumps between consecutive photos: " + ", ".join(f"{a} -> {b} ({t:.0f} deg)" for a, b, t in jumps[:5])
     unmended = f"{where}; if the photos are in capture order, the poses there are probably wrong"
     if p.sequential_overlap <= MEND_OVERLAP:
         ctx.warn(unmended)
-        return rec, False
+        return rec, ""
     ctx.info(f"{where}; matching again with {MEND_OVERLAP} neighbours")
     database = pycolmap.Database.open(str(db))
     database.clear_matches()
@@ -122,8 +124,24 @@ def mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec, 
     if len(retry_jumps) < len(jumps) and retry.num_reg_images() >= rec.num_reg_images():
         if retry_jumps:
             ctx.warn(f"the camera path still jumps: {', '.join(f'{a} -> {b}' for a, b, _ in retry_jumps[:5])}")
-        else:
-            ctx.info(f"matching with {MEND_OVERLAP} neighbours gave a continuous path")
-        return retry, True
+            return retry, f"{MEND_OVERLAP} neighbours"
+        ctx.info(f"matching with {MEND_OVERLAP} neighbours gave a continuous path")
+        closed, loops = _with_loops_closed(ctx, db, images, work, retry, fixed_camera, num_photos)
+        return closed, f"{MEND_OVERLAP} neighbours" + (f" and {loops} loop closures" if loops else "")
     ctx.warn(unmended)
-    return rec, False
+    return rec, ""
+
+
+def _with_loops_closed(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixed_camera: bool, num_photos: int):
+    """(`rec` (a continuous path) mapped again with the loop closures it explains
+    (loops.close_loops), where that model is continuous too and registers as many photos,
+    and how many pairs closed loops), else (`rec`, 0)."""
+    from .loops import close_loops
+
+    closed, explained = close_loops(ctx, db, images, work, rec, fixed_camera, num_photos, gap=MEND_OVERLAP)
+    if closed is None:
+        return rec, 0
+    if path_jumps(cameras_from_reconstruction(closed)) or closed.num_reg_images() < rec.num_reg_images():
+        ctx.info("loop closures: the model mapped with them jumps or registers fewer photos; kept the one without")
+        return rec, 0
+    return closed, explained

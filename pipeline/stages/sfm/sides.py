@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Container
 
 import numpy as np
 
@@ -199,37 +200,43 @@ def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float
     """The database's verified pairs (image id pairs) that contradict `sides`: those the
     model explains between photos on different sides (matched across the symmetry), and
     those it does not explain between photos on one side."""
+    images = {im.name: im for im in rec.images.values() if im.has_pose}
+    out = []
+    for i, j, a, b, xa, xb in verified_matches(db, images):
+        explained = median_sampson_px(rec, images[a], images[b], xa, xb) <= explained_px
+        if explained != (sides[a] == sides[b]):
+            out.append((i, j))
+    return out
+
+
+def verified_matches(db: Path, names: Container[str], pairs: Container[tuple[int, int]] | None = None):
+    """(image id i, image id j, name i, name j, xa (N, 2), xb (N, 2)) for each verified
+    pair of the database with inlier matches between two photos in `names` (and, with
+    `pairs`, among those image id pairs, i < j): the matched keypoints in COLMAP pixels."""
     import pycolmap
 
-    images = {im.name: im for im in rec.images.values() if im.has_pose}
     database = pycolmap.Database.open(str(db))
     try:
-        names = {im.image_id: im.name for im in database.read_all_images()}
+        name_of = {im.image_id: im.name for im in database.read_all_images()}
         pair_ids, geometries = database.read_two_view_geometries()
         keypoints: dict[int, np.ndarray] = {}
-        out = []
         for pair_id, geometry in zip(pair_ids, geometries):
             matches = geometry.inlier_matches
             i, j = pycolmap.pair_id_to_image_pair(int(pair_id))
-            a, b = images.get(names[i]), images.get(names[j])
-            if len(matches) == 0 or a is None or b is None:
+            if len(matches) == 0 or name_of[i] not in names or name_of[j] not in names or (pairs is not None and (i, j) not in pairs):
                 continue
             for k in (i, j):
                 if k not in keypoints:
                     keypoints[k] = database.read_keypoints(k)[:, :2]
-            xa, xb = keypoints[i][matches[:, 0]], keypoints[j][matches[:, 1]]
-            explained = _median_sampson_px(rec, a, b, xa, xb) <= explained_px
-            if explained != (sides[a.name] == sides[b.name]):
-                out.append((i, j))
-        return out
+            yield i, j, name_of[i], name_of[j], keypoints[i][matches[:, 0]], keypoints[j][matches[:, 1]]
     finally:
         database.close()
 
 
-def _median_sampson_px(rec, a, b, xa: np.ndarray, xb: np.ndarray) -> float:
+def median_sampson_px(rec, a, b, xa: np.ndarray, xb: np.ndarray) -> float:
     """Median Sampson distance, in pixels, of matches xa <-> xb (N, 2) (COLMAP pixels of
-    images a, b) under the model's relative pose of a and b; the rays through the model's
-    cameras, so their distortion is undone."""
+    the model's images a, b) under the model's relative pose of a and b; the rays through
+    the model's cameras, so their distortion is undone."""
     ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
     Ta, Tb = a.cam_from_world().matrix(), b.cam_from_world().matrix()
     E = essential_matrix(Ta[:, :3], Ta[:, 3], Tb[:, :3], Tb[:, 3])

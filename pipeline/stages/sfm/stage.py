@@ -50,7 +50,7 @@ from ...io import glog
 from ...io.colmap import model_points, read_model
 from ..ingest import Manifest, read_manifest
 from .look_alike import LookAlikeCheck, LookAlikeOptions, View, check_views, views_of_reconstruction
-from .mapping import MEND_OVERLAP, map_database, mend_path_jumps, path_jumps
+from .mapping import map_database, mend_path_jumps, path_jumps
 from .matching import match_into_database, reader_options
 from .params import SfmParams
 from .refine import RefineOptions, refine
@@ -75,7 +75,7 @@ def _reconstruct(ctx: StageContext, manifest: Manifest, work: Path):
     if matcher.startswith("sequential"):
         rec, mended = mend_path_jumps(ctx, db, images, work, rec, fixed_camera, num)
         if mended:
-            matcher = f"sequential, then {MEND_OVERLAP} neighbours (the path jumped)"
+            matcher = f"sequential, then {mended} (the path jumped)"
     task = ctx.progress.task(f"final bundle adjustment ({p.refine_loss} loss)", None)
     opts = RefineOptions(
         loss=p.refine_loss, loss_scale=p.refine_loss_scale, refine_intrinsics=not fixed_camera, principal_point=p.refine_principal_point,
@@ -362,7 +362,7 @@ def space_needed(inputs, params: SfmParams, source) -> int:
 
 STAGE = Stage(
     name="sfm",
-    version="11",
+    version="12",
     params=SfmParams,
     needs=("ingest",),
     run=run,
