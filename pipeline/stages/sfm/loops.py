@@ -67,7 +67,7 @@ def close_loops(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixe
     map again. Returns (the new model, the pairs it explained), or (None, 0) where there is
     no candidate or none the model explains."""
     from .mapping import map_database
-    from .matching import _match_pairs
+    from .matching import match_pairs
     from .sides import drop_pairs, median_sampson_px, verified_matches
 
     cams = sorted(cameras_from_reconstruction(rec), key=lambda c: c.name)
@@ -76,7 +76,7 @@ def close_loops(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixe
         return None, 0
     pairs_file = work / "loop_candidates.txt"
     pairs_file.write_text("".join(f"{a} {b}\n" for a, b in candidates))
-    _match_pairs(ctx, db, pairs_file, f"{len(candidates)} pairs where the path comes back")
+    match_pairs(ctx, db, pairs_file, f"{len(candidates)} pairs where the path comes back")
     images_by_name = {im.name: im for im in rec.images.values() if im.has_pose}
     wanted = set(candidates)
     explained, unexplained = 0, []

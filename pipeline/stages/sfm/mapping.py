@@ -133,9 +133,9 @@ def mend_path_jumps(ctx: StageContext, db: Path, images: Path, work: Path, rec, 
 
 
 def _with_loops_closed(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixed_camera: bool, num_photos: int):
-    """(`rec` (a continuous path) mapped again with the loop closures it explains
-    (loops.close_loops), where that model is continuous too and registers as many photos,
-    and how many pairs closed loops), else (`rec`, 0)."""
+    """Returns (model, loop-closure pairs): `rec`, a continuous path, mapped again with the
+    loop closures it explains (loops.close_loops) where that model is continuous too and
+    registers as many photos; else (`rec`, 0)."""
     from .loops import close_loops
 
     closed, explained = close_loops(ctx, db, images, work, rec, fixed_camera, num_photos, gap=MEND_OVERLAP)

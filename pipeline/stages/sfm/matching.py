@@ -31,7 +31,7 @@ def match(ctx: StageContext, db: Path, matcher: str, overlap: int) -> None:
     task.done()
 
 
-def _match_pairs(ctx: StageContext, db: Path, pairs_file: Path, what: str) -> None:
+def match_pairs(ctx: StageContext, db: Path, pairs_file: Path, what: str) -> None:
     """Match the image pairs listed in `pairs_file` (pairs already matched are skipped)."""
     import pycolmap
 
@@ -62,10 +62,10 @@ def _choose_and_match(ctx: StageContext, db: Path, manifest: Manifest, work: Pat
         loops = retrieval.loop_pairs(sim, min_gap=2 * p.sequential_overlap)
         if loops:
             n = retrieval.write_pairs(work / "loop_pairs.txt", names, loops)
-            _match_pairs(ctx, db, work / "loop_pairs.txt", f"{n} loop-closure candidates")
+            match_pairs(ctx, db, work / "loop_pairs.txt", f"{n} loop-closure candidates")
         return "sequential + loop closures"
     n = retrieval.write_pairs(work / "retrieval_pairs.txt", names, retrieval.retrieval_pairs(sim, p.retrieval_neighbors))
-    _match_pairs(ctx, db, work / "retrieval_pairs.txt", f"{n} retrieved pairs")
+    match_pairs(ctx, db, work / "retrieval_pairs.txt", f"{n} retrieved pairs")
     return "retrieval"
 
 

@@ -209,10 +209,10 @@ def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float
     return out
 
 
-def verified_matches(db: Path, names: Container[str], pairs: Container[tuple[int, int]] | None = None):
+def verified_matches(db: Path, names: Container[str]):
     """(image id i, image id j, name i, name j, xa (N, 2), xb (N, 2)) for each verified
-    pair of the database with inlier matches between two photos in `names` (and, with
-    `pairs`, among those image id pairs, i < j): the matched keypoints in COLMAP pixels."""
+    pair of the database with inlier matches between two photos in `names`: the matched
+    keypoints in COLMAP pixels."""
     import pycolmap
 
     database = pycolmap.Database.open(str(db))
@@ -223,7 +223,7 @@ def verified_matches(db: Path, names: Container[str], pairs: Container[tuple[int
         for pair_id, geometry in zip(pair_ids, geometries):
             matches = geometry.inlier_matches
             i, j = pycolmap.pair_id_to_image_pair(int(pair_id))
-            if len(matches) == 0 or name_of[i] not in names or name_of[j] not in names or (pairs is not None and (i, j) not in pairs):
+            if len(matches) == 0 or name_of[i] not in names or name_of[j] not in names:
                 continue
             for k in (i, j):
                 if k not in keypoints:
