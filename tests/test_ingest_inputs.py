@@ -195,6 +195,40 @@ def test_a_video_gives_sharp_frames_in_capture_order(clip, tmp_path):
     assert again[0].computed, "the frame count is part of the key"
 
 
+def _pan(path, shift_px, frames=20, w=320, h=240, fps=10.0):
+    """A video of a random texture sliding `shift_px` pixels a frame to the left."""
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (h, w + shift_px * frames, 3), dtype=np.uint8), (5, 5), 1.5)
+    return _video(path, [np.ascontiguousarray(texture[:, i * shift_px : i * shift_px + w]) for i in range(frames)], fps)
+
+
+def test_the_view_s_motion_is_measured_in_image_widths(tmp_path):
+    from pipeline.stages.ingest.video import image_motion, probe
+
+    for shift in (0, 8, 24):
+        path = _pan(tmp_path / f"pan{shift}.mp4", shift)
+        # 19 steps of `shift` px across a 320 px wide image
+        assert image_motion(path, probe(path)) == pytest.approx(19 * shift / 320, abs=0.02)
+
+
+def test_a_fast_sweep_gets_more_frames_than_its_length_asks_for():
+    from pipeline.stages.ingest.video import MAX_AUTO_FRAMES, MIN_AUTO_FRAMES, auto_count
+
+    assert auto_count(10.0, 300) == 25  # 2.5 a second where the view moves slowly
+    assert auto_count(10.0, 300, motion=1.0) == 25
+    assert auto_count(10.0, 300, motion=6.0) == 60  # a frame every tenth of the width
+    assert auto_count(2.0, 300) == MIN_AUTO_FRAMES
+    assert auto_count(10.0, 40, motion=6.0) == 40  # never more than the video has
+    assert auto_count(100.0, 3000, motion=50.0) == MAX_AUTO_FRAMES
+
+
+def test_a_fast_sweep_is_ingested_with_a_frame_per_tenth_of_its_width(tmp_path):
+    # 20 frames at 10 fps, 26 px a frame: 1.54 widths in 2 s, so 16 frames, not the 12 that
+    # 2 s of video would get
+    manifest, _ = _ingest(_pan(tmp_path / "sweep.mp4", 26), tmp_path / "w")
+    assert len(manifest["images"]) == 16
+
+
 def test_a_portrait_phone_video_gives_portrait_frames(clip, tmp_path):
     rotated = tmp_path / "portrait.mov"
     _ffmpeg("-display_rotation", "90", "-i", clip, "-c", "copy", rotated)

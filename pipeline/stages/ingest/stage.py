@@ -39,7 +39,7 @@ MASKS = "masks"  # masks/<photo name>.png, COLMAP's naming for feature masks
 @dataclass(frozen=True)
 class IngestParams(Params):
     max_size: int = param(0, "longest side in pixels after downscaling; 0 keeps the original size", ge=0)
-    video_frames: int = param(0, "frames taken from a video, spread evenly in time, each the sharpest of its window; 0: 2.5 per second of video, 12 to 150", ge=0)
+    video_frames: int = param(0, "frames taken from a video, spread evenly in time, each the sharpest of its window; 0: 2.5 per second of video, or one per tenth of the image's width the view moves where that is more, 12 to 150", ge=0)
     jpeg_quality: int = param(95, "quality of the JPEGs written for video frames and for photos that must be converted", ge=50, le=100)
 
 
@@ -265,7 +265,7 @@ def space_needed(inputs, params: IngestParams, source: Path | None) -> int:
 
 STAGE = Stage(
     name="ingest",
-    version="3",
+    version="4",
     params=IngestParams,
     needs=(),
     run=run,

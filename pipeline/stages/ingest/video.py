@@ -1,5 +1,10 @@
 """Frames of a video as photos: spread evenly in time, each the sharpest of its window.
 
+Without a count, it follows the video's length (FRAMES_PER_SECOND) and how far the view
+moves: a first pass over small grey copies sums the dominant shift between frames (phase
+correlation), and a camera that sweeps fast gets a frame every MAX_MOTION_PER_FRAME of the
+image's width, so that consecutive frames still overlap enough to be matched.
+
 The video is cut into `count` windows of equal length (in frames); in each, up to
 CANDIDATES_PER_WINDOW frames evenly spaced are decoded at full size and the one with the
 largest variance of the Laplacian (on a grey copy at most SHARPNESS_SIZE pixels long) is
@@ -23,7 +28,10 @@ VIDEO_SUFFIXES = {".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi"}
 CANDIDATES_PER_WINDOW = 6
 SHARPNESS_SIZE = 640
 FRAMES_PER_SECOND = 2.5  # of video, when the count is not given
+MAX_MOTION_PER_FRAME = 0.1  # of the image's width: the view's shift between chosen frames, at most (when the count is not given)
 MIN_AUTO_FRAMES, MAX_AUTO_FRAMES = 12, 150
+MOTION_SIZE = 160  # px, the longest side of the grey copies the motion is measured on
+MOTION_FPS = 10.0  # at most this many frames a second are compared for the motion
 
 
 @dataclass(frozen=True)
@@ -51,9 +59,42 @@ def probe(path: Path) -> dict:
     return meta
 
 
-def auto_count(duration: float, total: int) -> int:
-    """Frames to take from a video of `duration` seconds and `total` frames."""
-    return int(min(total, max(MIN_AUTO_FRAMES, min(MAX_AUTO_FRAMES, round(FRAMES_PER_SECOND * duration)))))
+def auto_count(duration: float, total: int, motion: float = 0.0) -> int:
+    """Frames to take from a video of `duration` seconds and `total` frames whose view
+    moves by `motion` image widths in all (image_motion)."""
+    wanted = max(round(FRAMES_PER_SECOND * duration), int(np.ceil(motion / MAX_MOTION_PER_FRAME)))
+    return int(min(total, max(MIN_AUTO_FRAMES, min(MAX_AUTO_FRAMES, wanted))))
+
+
+def image_motion(path: Path, meta: dict) -> float:
+    """How far the view moves over the video, in image widths: the sum over consecutive
+    frames (at most MOTION_FPS a second, grey, MOTION_SIZE px long) of the length of their
+    dominant shift (phase correlation)."""
+    import imageio_ffmpeg
+
+    fps = float(meta.get("fps") or 0)
+    step = max(1, int(round(fps / MOTION_FPS))) if fps > 0 else 1
+    w, h = meta["size"]
+    s = min(1.0, MOTION_SIZE / max(w, h))
+    sw, sh = max(8, round(w * s) // 2 * 2), max(8, round(h * s) // 2 * 2)
+    window = None
+    total, prev = 0.0, None
+    try:
+        gen = imageio_ffmpeg.read_frames(
+            str(path), pix_fmt="gray", bpp=1, output_params=["-vf", f"select=not(mod(n\\,{step})),scale={sw}:{sh}", "-fps_mode", "passthrough"]
+        )
+        next(gen)
+        for buf in gen:
+            grey = np.frombuffer(buf, np.uint8).reshape(sh, sw).astype(np.float64)
+            if window is None:
+                window = cv2.createHanningWindow((sw, sh), cv2.CV_64F)
+            if prev is not None:
+                (dx, dy), _ = cv2.phaseCorrelate(prev, grey, window)
+                total += float(np.hypot(dx, dy)) / sw
+            prev = grey
+    except (OSError, RuntimeError) as e:
+        raise InputError(f"video {path}: decoding failed ({str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__})") from None
+    return total
 
 
 def sharpness(rgb: np.ndarray) -> float:
@@ -77,7 +118,7 @@ def sharpest_frames(path: Path, count: int, progress=None):
     total = int(round(fps * duration)) if fps > 0 and duration > 0 else 0
     if total < 1:
         raise InputError(f"video {path}: it has no frames (duration {duration:g} s at {fps:g} fps)")
-    count = auto_count(duration, total) if count <= 0 else min(count, total)
+    count = auto_count(duration, total, image_motion(path, meta)) if count <= 0 else min(count, total)
     window = total / count
     step = max(1, int(window // CANDIDATES_PER_WINDOW))
     w, h = meta["size"]
