@@ -45,6 +45,12 @@ class VideoFrame:
     sharpness: float
 
 
+def _ffmpeg_reason(e: Exception) -> str:
+    """The last line of what ffmpeg (through imageio-ffmpeg) said, or the error's type."""
+    text = str(e).strip()
+    return text.splitlines()[-1] if text else type(e).__name__
+
+
 def probe(path: Path) -> dict:
     """imageio-ffmpeg's header of a video: size (W, H) after rotation, fps, duration (s),
     rotate. InputError naming the file when ffmpeg cannot read it."""
@@ -55,7 +61,7 @@ def probe(path: Path) -> dict:
         meta = next(gen)
         gen.close()
     except (OSError, RuntimeError, StopIteration, ValueError, IndexError, AttributeError) as e:
-        raise InputError(f"video {path}: ffmpeg cannot decode it ({str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__})") from None
+        raise InputError(f"video {path}: ffmpeg cannot decode it ({_ffmpeg_reason(e)})") from None
     return meta
 
 
@@ -77,7 +83,7 @@ def image_motion(path: Path, meta: dict) -> float:
     w, h = meta["size"]
     s = min(1.0, MOTION_SIZE / max(w, h))
     sw, sh = max(8, round(w * s) // 2 * 2), max(8, round(h * s) // 2 * 2)
-    window = None
+    window = cv2.createHanningWindow((sw, sh), cv2.CV_64F)  # no spurious shift from the frame's edges
     total, prev = 0.0, None
     try:
         gen = imageio_ffmpeg.read_frames(
@@ -86,14 +92,12 @@ def image_motion(path: Path, meta: dict) -> float:
         next(gen)
         for buf in gen:
             grey = np.frombuffer(buf, np.uint8).reshape(sh, sw).astype(np.float64)
-            if window is None:
-                window = cv2.createHanningWindow((sw, sh), cv2.CV_64F)
             if prev is not None:
                 (dx, dy), _ = cv2.phaseCorrelate(prev, grey, window)
                 total += float(np.hypot(dx, dy)) / sw
             prev = grey
     except (OSError, RuntimeError) as e:
-        raise InputError(f"video {path}: decoding failed ({str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__})") from None
+        raise InputError(f"video {path}: decoding failed ({_ffmpeg_reason(e)})") from None
     return total
 
 
@@ -145,4 +149,4 @@ def sharpest_frames(path: Path, count: int, progress=None):
         if best is not None:
             yield best
     except (OSError, RuntimeError) as e:
-        raise InputError(f"video {path}: decoding failed ({str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__})") from None
+        raise InputError(f"video {path}: decoding failed ({_ffmpeg_reason(e)})") from None
