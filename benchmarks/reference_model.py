@@ -27,38 +27,32 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pipeline.geometry.transforms import rotation_angle_deg, umeyama  # noqa: E402
+from pipeline.eval.poses import aligned_errors  # noqa: E402
+from pipeline.geometry.camera import Camera, cameras_from_reconstruction  # noqa: E402
+from pipeline.geometry.transforms import rotation_angle_deg  # noqa: E402
 
 
-def poses(rec) -> dict[str, tuple[np.ndarray, np.ndarray, set[int]]]:
-    """name -> (world-to-camera R (3, 3), centre (3,), ids of the 3D points it observes)."""
-    out = {}
-    for im in rec.images.values():
-        if not im.has_pose:
-            continue
-        T = im.cam_from_world()
-        R = T.rotation.matrix()
-        out[im.name] = (R, -R.T @ T.translation, {p.point3D_id for p in im.points2D if p.has_point3D()})
-    return out
+def poses(rec) -> dict[str, tuple[Camera, set[int]]]:
+    """name -> (its camera, ids of the 3D points it observes), the registered images."""
+    observed = {im.name: {p.point3D_id for p in im.points2D if p.has_point3D()} for im in rec.images.values() if im.has_pose}
+    return {c.name: (c, observed[c.name]) for c in cameras_from_reconstruction(rec)}
 
 
 def jumps(model: dict, names: list[str], limit_deg: float) -> list[dict]:
     """Consecutive frames the model turns by more than `limit_deg` between."""
     out = []
     for a, b in zip(names, names[1:]):
-        turn = rotation_angle_deg(model[a][0], model[b][0])
+        turn = rotation_angle_deg(model[a][0].R, model[b][0].R)
         if turn > limit_deg:
-            out.append({"from": a, "to": b, "turn_deg": round(turn, 1), "shared_points": len(model[a][2] & model[b][2]),
-                        "points": [len(model[a][2]), len(model[b][2])]})
+            out.append({"from": a, "to": b, "turn_deg": round(turn, 1), "shared_points": len(model[a][1] & model[b][1]),
+                        "points": [len(model[a][1]), len(model[b][1])]})
     return out
 
 
 def compare_run(est: dict, ref: dict, run: list[str]) -> dict:
-    """Rotation errors of `est` against `ref` over one run of frames, aligned by its centres."""
-    sim = umeyama(np.array([est[n][1] for n in run]), np.array([ref[n][1] for n in run]))
-    err = [rotation_angle_deg(ref[n][0], est[n][0] @ sim.R.T) for n in run]
-    rel = [rotation_angle_deg(est[m][0] @ est[n][0].T, ref[m][0] @ ref[n][0].T)
-           for i, n in enumerate(run) for m in run[i + 1:]]
+    """Rotation errors of `est` against `ref` over one run of frames, aligned by its centres
+    (pipeline.eval.poses.aligned_errors, as `ibr eval-poses` aligns)."""
+    _, err, rel, _ = aligned_errors([(est[n][0], ref[n][0]) for n in run])
     return {"first": run[0], "last": run[-1], "frames": len(run), "median_rotation_deg": float(np.median(err)),
             "max_rotation_deg": float(np.max(err)), "median_relative_rotation_deg": float(np.median(rel)), "errors": err, "relative": rel}
 
@@ -84,8 +78,8 @@ def main() -> None:
         print(f"{label} model: {len(row[label + '_jumps'])} jumps over {a.jump_deg:g} deg")
         for j in row[label + "_jumps"]:
             other = est if label == "reference" else ref
-            j["other_model"] = {"turn_deg": round(rotation_angle_deg(other[j["from"]][0], other[j["to"]][0]), 1),
-                                "shared_points": len(other[j["from"]][2] & other[j["to"]][2])}
+            j["other_model"] = {"turn_deg": round(rotation_angle_deg(other[j["from"]][0].R, other[j["to"]][0].R), 1),
+                                "shared_points": len(other[j["from"]][1] & other[j["to"]][1])}
             print(f"  {j['from']} -> {j['to']}: turns {j['turn_deg']} deg, {j['shared_points']} shared points "
                   f"(of {j['points'][0]} and {j['points'][1]}); the other model: turns {j['other_model']['turn_deg']} deg, "
                   f"{j['other_model']['shared_points']} shared points")

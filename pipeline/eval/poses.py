@@ -45,17 +45,7 @@ def pose_errors(estimated: list[Camera], truth: dict[str, Camera]) -> dict:
     pairs = match_names(estimated, truth)
     if len(pairs) < 3:
         raise InputError(f"only {len(pairs)} estimated cameras match ground-truth names; need 3")
-    est_c = np.array([e.center for e, _ in pairs])
-    gt_c = np.array([t.center for _, t in pairs])
-    sim = umeyama(est_c, gt_c)
-    aligned = sim.apply(est_c)
-    center_err = np.linalg.norm(aligned - gt_c, axis=1)
-    rot_err = np.array([rotation_angle_deg(t.R, e.R @ sim.R.T) for e, t in pairs])
-    relative = [
-        rotation_angle_deg(pairs[i][0].R @ pairs[j][0].R.T, pairs[i][1].R @ pairs[j][1].R.T)
-        for i in range(len(pairs))
-        for j in range(i + 1, len(pairs))
-    ]
+    sim, rot_err, relative, center_err = aligned_errors(pairs)
     all_gt = np.array([t.center for t in truth.values()])
     extent = float(np.max(np.linalg.norm(all_gt[:, None] - all_gt[None], axis=-1)))
     return {
@@ -69,3 +59,21 @@ def pose_errors(estimated: list[Camera], truth: dict[str, Camera]) -> dict:
         "scene_extent": extent,
         "sim3": {"scale": sim.scale, "R": sim.R.tolist(), "t": sim.t.tolist()},
     }
+
+
+def aligned_errors(pairs: list[tuple[Camera, Camera]]):
+    """For (estimated, true) camera pairs (at least 3): the Sim3 taking the estimated centres
+    onto the true ones, the rotation error of each pair after it (N,) in degrees, the
+    relative rotation error of every two pairs (N (N - 1) / 2,) in degrees (no alignment),
+    and each centre's distance from its true one after it (N,) in the truth's units."""
+    est_c = np.array([e.center for e, _ in pairs])
+    gt_c = np.array([t.center for _, t in pairs])
+    sim = umeyama(est_c, gt_c)
+    center_err = np.linalg.norm(sim.apply(est_c) - gt_c, axis=1)
+    rot_err = np.array([rotation_angle_deg(t.R, e.R @ sim.R.T) for e, t in pairs])
+    relative = np.array([
+        rotation_angle_deg(pairs[i][0].R @ pairs[j][0].R.T, pairs[i][1].R @ pairs[j][1].R.T)
+        for i in range(len(pairs))
+        for j in range(i + 1, len(pairs))
+    ])
+    return sim, rot_err, relative, center_err
