@@ -88,7 +88,7 @@ def test_beer_video_is_one_continuous_path(tmp_path):
     assert [c.name for c in ref] == [c.name for c in cams]
     cuts = [0] + [i + 1 for i in range(len(ref) - 1) if rotation_angle_deg(ref[i].R, ref[i + 1].R) > 20.0] + [len(ref)]
     assert len(cuts) - 2 == 3  # the reference's own jumps
-    runs = [(s, e) for s, e in zip(cuts, cuts[1:])]
+    runs = list(zip(cuts, cuts[1:]))
     for s, e in runs:
         assert pose_errors(cams[s:e], {c.name: c for c in ref[s:e]})["median_rotation_deg"] < 2.0
     # the video passes each side twice (runs 1 and 3, 2 and 4): aligned together, the passes
