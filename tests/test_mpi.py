@@ -16,7 +16,7 @@ from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.mpi.fit import DEAD_LOGIT, FitOptions, MpiModel, composite, fit, plane_sweep_init, prune
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
 from pipeline.methods.mpi import render_cpp
-from pipeline.methods.mpi.render import T_MIN, MpiRenderer, occupancy_tables, render_kernel, render_mpi
+from pipeline.methods.mpi.render import CONF_FLOOR, T_MIN, MpiRenderer, _Planes, occupancy_tables, render_kernel, render_mpi
 from pipeline.geometry.view_selection import spread_cameras
 from pipeline.methods.mpi.stage import direction_spread_deg
 
@@ -167,13 +167,24 @@ def test_cpp_kernel_draws_what_the_numba_kernel_draws(dx, dy, dz, seed, size):
     planes[-1, ..., 3] = 255  # an opaque back plane: most pixels stop before the end
     target = _camera((dx, dy, dz), (rng.uniform(-2, 2), rng.uniform(-2, 2), 10.0)).scaled(W * size // 2 + 3, H * size // 2 + 5)
     bg = np.array([0.1, 0.2, 0.3])
-    a = render_mpi(Mpi(grid, planes), target, bg, kernels="numba")
-    b = render_mpi(Mpi(grid, planes), target, bg, kernels="cpp")
+    # with confidence planes the two draw the same confidence-weighted blend
+    confidence = rng.integers(0, 256, planes.shape[:3]).astype(np.uint8) if seed % 2 else None
+    a = render_mpi(Mpi(grid, planes, confidence), target, bg, kernels="numba")
+    b = render_mpi(Mpi(grid, planes, confidence), target, bg, kernels="cpp")
     np.testing.assert_allclose(b.rgb, a.rgb, atol=2e-3)
     np.testing.assert_allclose(b.alpha, a.alpha, atol=2e-3)
     np.testing.assert_allclose(b.alpha * b.depth, a.alpha * a.depth, rtol=2e-3, atol=T_MIN * grid.depths.max())
     assert np.abs(b.rgb - a.rgb).mean() < 1e-4
     assert np.abs(b.alpha * b.depth - a.alpha * a.depth).mean() < 1e-4
+    if confidence is not None:  # the weights, which a single MPI's render divides out
+        sums = []
+        for kernel in ("numba", "cpp"):
+            acc = [np.zeros((target.height, target.width, 3), np.float32)] + [np.zeros((target.height, target.width), np.float32) for _ in range(3)]
+            _Planes(Mpi(grid, planes, confidence), kernel).draw(target, 0.5, *acc)
+            sums.append(acc[3])
+        assert sums[0].max() > 0.1 and sums[0].min() >= 0.5 * CONF_FLOOR - 1e-7
+        # a pixel whose transmittance is one half within rounding may take the next plane's
+        assert np.mean(np.abs(sums[1] - sums[0]) < 2e-3) > 0.99
 
 
 def test_without_the_cpp_kernel_the_numba_one_renders(monkeypatch, tmp_path, caplog):
@@ -306,6 +317,47 @@ def test_mpi_renderer_blends_the_nearest_references(kernels):
     np.testing.assert_allclose(both.rgb, w[0] * a.rgb + w[1] * b.rgb, atol=1e-5)
     np.testing.assert_allclose(both.alpha, w[0] * a.alpha + w[1] * b.alpha, atol=1e-5)
     assert 0.1 < w[0] < 0.9
+
+
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_blend_weighs_each_mpi_by_its_confidence_per_pixel(kernels):
+    """Where one MPI's reference did not see what a pixel shows (confidence 0), the other
+    MPI's colour is the pixel's, however near the first MPI's reference the target is;
+    where both are sure, the blend is the view-cost-weighted mean of the two."""
+    grid_a = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
+    other = _camera((1.0, 0.0, 0.0), (1.0, 0.0, 10.0), name="other")
+    grid_b = PlaneGrid.around(other, 2.0, 20.0, 4, pad=8)
+    red = np.zeros((4, grid_a.camera.height, grid_a.camera.width, 4), np.uint8)
+    red[3] = (255, 0, 0, 255)
+    blue = red.copy()
+    blue[3] = (0, 0, 255, 255)
+    unsure_left = np.full(red.shape[:3], 255, np.uint8)
+    unsure_left[..., : grid_a.camera.width // 2] = 0
+    sure = np.full(red.shape[:3], 255, np.uint8)
+    r = MpiRenderer([Mpi(grid_a, red, unsure_left), Mpi(grid_b, blue, sure)], radius=5.0, blend=2, kernels=kernels)
+    near_a = r.render(_camera((0.05, 0.0, 0.0), (0.05, 0.0, 10.0)))
+    rows = slice(H // 2 - 5, H // 2 + 5)
+    left, right = near_a.rgb[rows, 5 : W // 2 - 10], near_a.rgb[rows, W // 2 + 10 : W - 5]
+    assert left[..., 2].min() > 0.95 and left[..., 0].max() < 0.05  # red's reference did not see it
+    assert right[..., 0].mean() > right[..., 2].mean() > 0.02  # both sure: the nearer dominates
+    np.testing.assert_allclose(near_a.rgb.sum(-1), 1.0, atol=2e-3)  # a blend, not a sum
+    np.testing.assert_allclose(near_a.alpha, 1.0, atol=2e-3)
+
+
+def test_reference_confidence_falls_behind_the_first_surface_and_outside_the_frame():
+    from pipeline.methods.mpi.planes import OUTSIDE_CONFIDENCE, reference_confidence
+
+    alpha = np.zeros((5, 10, 12), np.float32)
+    alpha[2] = 1.0  # an opaque plane
+    alpha[1, :, :6] = 0.5  # half opaque in front of it on the left
+    conf = reference_confidence(alpha, pad=2)
+    inside = (slice(2, 8), slice(2, 10))
+    np.testing.assert_allclose(conf[:2][(slice(None), *inside)], 1.0)  # in front of the surfaces
+    np.testing.assert_allclose(conf[2][inside][:, :4], 0.5)  # seen through the half-opaque one
+    np.testing.assert_allclose(conf[2][inside][:, 4:], 1.0)
+    np.testing.assert_allclose(conf[3:][(slice(None), *inside)], 0.0)  # behind the opaque plane
+    np.testing.assert_allclose(conf[0, 0], OUTSIDE_CONFIDENCE)  # the pad
+    np.testing.assert_allclose(conf[0, :, :2], OUTSIDE_CONFIDENCE)
 
 
 def test_references_spread_and_direction_spread():

@@ -77,16 +77,38 @@ def plane_bounds(cam: Camera, points: np.ndarray, margin: float = 0.15) -> tuple
     return float(1.0 / (inv_lo + margin * span)), float(1.0 / max(inv_hi - margin * span, 0.1 * inv_hi))
 
 
+# confidence of the plane pixels outside the reference's frame (the pad), which only its
+# neighbours saw: another MPI's view of them wins wherever it has one
+OUTSIDE_CONFIDENCE = 0.01
+
+
+def reference_confidence(alpha: np.ndarray, pad: int) -> np.ndarray:
+    """(D, H, W) how surely the reference saw each plane pixel, from the planes' alpha (D,
+    H, W) on a grid widened by `pad` pixels each side: the transmittance from the
+    reference up to the plane (1 on and before the first surface it sees, falling to 0
+    behind it), times OUTSIDE_CONFIDENCE beyond the reference's frame."""
+    trans = np.cumprod(np.concatenate([np.ones_like(alpha[:1]), 1 - alpha[:-1]]), axis=0)
+    _, H, W = alpha.shape
+    inside = np.full((H, W), OUTSIDE_CONFIDENCE, alpha.dtype)
+    inside[pad:H - pad, pad:W - pad] = 1
+    return trans * inside
+
+
 @dataclass
 class Mpi:
-    """One multiplane image: its PlaneGrid and (D, H, W, 4) uint8 premultiplied RGBA."""
+    """One multiplane image: its PlaneGrid, (D, H, W, 4) uint8 premultiplied RGBA and
+    (D, H, W) uint8 confidence (reference_confidence times 255; None: every plane pixel
+    alike, the MPIs blended by view cost alone)."""
 
     grid: PlaneGrid
     planes: np.ndarray
+    confidence: np.ndarray | None = None
 
     @classmethod
-    def from_rgba(cls, grid: PlaneGrid, rgba: np.ndarray) -> "Mpi":
-        """From (D, 4, H, W) float RGBA in [0, 1] (straight alpha)."""
+    def from_rgba(cls, grid: PlaneGrid, rgba: np.ndarray, pad: int | None = None) -> "Mpi":
+        """From (D, 4, H, W) float RGBA in [0, 1] (straight alpha); with the confidence of
+        its reference where `pad` (the grid's widening, pixels each side) is given."""
         a = rgba[:, 3:4]
         pre = np.concatenate([rgba[:, :3] * a, a], axis=1).transpose(0, 2, 3, 1)
-        return cls(grid, np.clip(np.round(pre * 255), 0, 255).astype(np.uint8))
+        conf = None if pad is None else np.clip(np.round(reference_confidence(rgba[:, 3], pad) * 255), 0, 255).astype(np.uint8)
+        return cls(grid, np.clip(np.round(pre * 255), 0, 255).astype(np.uint8), conf)

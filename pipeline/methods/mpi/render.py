@@ -4,7 +4,11 @@ back until a pixel is opaque, which also gives the coverage and the expected dep
 plane is skipped for a whole tile where the tile's footprint on it (the hull of its
 corners' images) holds no alpha, looked up in a summed-area table of the plane's occupied
 blocks. With several MPIs the nearest two (pipeline.render.view_costs) are rendered and
-blended by inverse cost, as Local Light Field Fusion blends its local MPIs.
+blended per pixel: each by its inverse cost times its confidence where the pixel's
+transmittance falls below one half (how surely its reference saw the surface the pixel
+mostly shows, Mpi.confidence), so that where one MPI shows what
+its reference could not see (behind a foreground edge, beyond its frame) the other's
+view of it wins.
 
 Two kernels draw the same images: the C++ one of pipeline.methods.mpi.render_cpp
 (vectorized over pixels; used where it builds) and the numba one here (the fallback and
@@ -24,6 +28,7 @@ from .planes import Mpi
 BLOCK = 4  # plane pixels per side of an occupancy block
 TILE = 16  # target pixels per side of a tile (the numba kernel's)
 T_MIN = 1e-3  # a pixel stops compositing where its transmittance falls below this (both kernels)
+CONF_FLOOR = 1e-3  # added to a pixel's confidence: no MPI's weight is 0 (both kernels)
 KERNELS = native.KERNELS
 
 
@@ -55,18 +60,20 @@ def occupancy_tables(planes):
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb, cover, depth):
+def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, use_confidence, weight, rgb, cover, depth, wsum):
     """Warp and composite, front to back, per TILE x TILE tile of target pixels, stopping
     where a pixel is opaque and skipping a plane where the tile sees none of its alpha.
 
     planes (D, PH, PW, 4) uint8 premultiplied RGBA, nearest first; occupancy (D, GH + 1,
     GW + 1) their occupancy_tables; homographies (D, 3, 3) take target pixels to plane
     pixels (COLMAP convention, centres at +0.5); plane i's z-depth at target pixel (u, v)
-    is num[i] / (den_coeffs . (u, v, 1)). Adds `weight` times the composite to the
-    accumulators: rgb (H, W, 3) the premultiplied colour, cover (H, W) the coverage and
-    depth (H, W) coverage times the expected depth (finish_composite turns them into an
-    image). Sampling is bilinear with transparent black outside the planes; the skipping
-    changes no pixel."""
+    is num[i] / (den_coeffs . (u, v, 1)). Adds the composite to the accumulators, weighted
+    by `weight` (where use_confidence, times CONF_FLOOR plus the confidence (D, PH, PW)
+    uint8 of the plane where the pixel's transmittance falls below one half, the surface
+    it mostly shows): rgb (H, W, 3) the premultiplied
+    colour, cover (H, W) the coverage, depth (H, W) coverage times the expected depth and
+    wsum (H, W) the weights (finish_composite turns them into an image). Sampling is
+    bilinear with transparent black outside the planes; the skipping changes no pixel."""
     D, PH, PW, _ = planes.shape
     H, W = cover.shape
     GH = occupancy.shape[1] - 1
@@ -87,6 +94,7 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb,
         G = np.zeros(n)
         Bl = np.zeros(n)
         Z = np.zeros(n)
+        Cf = np.zeros(n)
         active = n
         for i in range(D):
             if active == 0:
@@ -195,6 +203,19 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb,
                     G[k] += ts * s1
                     Bl[k] += ts * s2
                     Z[k] += t * a * num[i]
+                    if use_confidence and t >= 0.5 and t * (1.0 - a) < 0.5:
+                        # the surface the pixel mostly shows: its confidence weighs the pixel
+                        s4 = 0.0
+                        for dy in range(2):
+                            yy = y0 + dy
+                            if yy < 0 or yy >= PH:
+                                continue
+                            wy = fy if dy == 1 else 1.0 - fy
+                            for dx in range(2):
+                                xx = x0 + dx
+                                if xx >= 0 and xx < PW:
+                                    s4 += wy * (fx if dx == 1 else 1.0 - fx) * confidence[i, yy, xx]
+                        Cf[k] = s4 * (1.0 / 255.0)
                     t *= 1.0 - a
                     T[k] = t
                     if t < T_MIN:
@@ -203,26 +224,31 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, weight, rgb,
             y = ya + k // tw
             x = xa + k - (k // tw) * tw
             c = 1.0 - T[k]
-            rgb[y, x, 0] += weight * R[k]
-            rgb[y, x, 1] += weight * G[k]
-            rgb[y, x, 2] += weight * Bl[k]
-            cover[y, x] += weight * c
+            wk = weight * (Cf[k] + CONF_FLOOR) if use_confidence else weight
+            rgb[y, x, 0] += wk * R[k]
+            rgb[y, x, 1] += wk * G[k]
+            rgb[y, x, 2] += wk * Bl[k]
+            cover[y, x] += wk * c
+            wsum[y, x] += wk
             den = den_coeffs[0] * (x + 0.5) + den_coeffs[1] * (y + 0.5) + den_coeffs[2]
             if c > 1e-6 and den > 0:
-                depth[y, x] += weight * Z[k] / den
+                depth[y, x] += wk * Z[k] / den
 
 
 @njit(cache=True)
-def finish_composite(rgb, cover, depth, background):
-    """In place: the accumulated premultiplied colour over `background` (3,), clipped to
-    [0, 1]; coverage clipped to [0, 1]; depth divided by the coverage (0 where empty)."""
+def finish_composite(rgb, cover, depth, wsum, background):
+    """In place: the accumulated premultiplied colour and coverage divided by the
+    accumulated weights, the colour over `background` (3,), clipped to [0, 1]; coverage
+    clipped to [0, 1]; depth divided by the coverage (0 where empty)."""
     H, W = cover.shape
     for y in range(H):
         for x in range(W):
-            c = cover[y, x]
+            s = wsum[y, x]
+            inv = 1.0 / s if s > 0 else 0.0
+            c = cover[y, x] * inv
             for ch in range(3):
-                rgb[y, x, ch] = min(max(rgb[y, x, ch] + (1.0 - c) * background[ch], 0.0), 1.0)
-            depth[y, x] = depth[y, x] / c if c > 1e-6 else 0.0
+                rgb[y, x, ch] = min(max(rgb[y, x, ch] * inv + (1.0 - c) * background[ch], 0.0), 1.0)
+            depth[y, x] = depth[y, x] * inv / c if c > 1e-6 else 0.0
             cover[y, x] = min(max(c, 0.0), 1.0)
 
 
@@ -247,29 +273,39 @@ class _Planes:
         self.kernel = kernel
         self.occupancy = occupancy_tables(mpi.planes) if occupancy is None else occupancy
         self.texels = render_cpp.packed_texels(mpi.planes) if kernel == "cpp" else mpi.planes
+        conf = mpi.confidence
+        if kernel == "cpp":
+            self.confidence = None if conf is None else render_cpp.packed_confidence(conf)
+        else:
+            self.confidence = np.zeros((1, 1, 1), np.uint8) if conf is None else np.ascontiguousarray(conf, np.uint8)
+        self.use_confidence = conf is not None
 
-    def draw(self, target: Camera, weight: float, rgb, cover, depth) -> None:
-        """Add `weight` times this MPI's composite seen from `target` to the accumulators."""
+    def draw(self, target: Camera, weight: float, rgb, cover, depth, wsum) -> None:
+        """Add this MPI's composite seen from `target`, weighted by `weight` (times its
+        confidence there where it has one), to the accumulators."""
         from . import render_cpp
 
         num, den_coeffs = self.grid.depth_in(target)
         homographies = self.grid.homographies(target)
         if self.kernel == "cpp":
-            render_cpp.render_planes(self.texels, self.occupancy, BLOCK, homographies, num, den_coeffs, weight, rgb, cover, depth)
+            render_cpp.render_planes(self.texels, self.occupancy, BLOCK, homographies, num, den_coeffs, self.confidence,
+                                     weight, rgb, cover, depth, wsum)
         else:
-            render_planes(self.texels, self.occupancy, homographies, num, den_coeffs, weight, rgb, cover, depth)
+            render_planes(self.texels, self.occupancy, homographies, num, den_coeffs, self.confidence, self.use_confidence,
+                          weight, rgb, cover, depth, wsum)
 
 
 def _composite(planes: list[_Planes], weights, target: Camera, background) -> RenderResult:
-    """The MPIs seen from `target`, their composites blended with `weights` (summing to 1)
-    before the background (3,) goes under them."""
+    """The MPIs seen from `target`, their composites blended per pixel with `weights`
+    (times each one's confidence there) before the background (3,) goes under them."""
     H, W = target.height, target.width
     rgb = np.zeros((H, W, 3), np.float32)
     cover = np.zeros((H, W), np.float32)
     depth = np.zeros((H, W), np.float32)
+    wsum = np.zeros((H, W), np.float32)
     for p, w in zip(planes, weights):
-        p.draw(target, float(w), rgb, cover, depth)
-    finish_composite(rgb, cover, depth, np.asarray(background, np.float64))
+        p.draw(target, float(w), rgb, cover, depth, wsum)
+    finish_composite(rgb, cover, depth, wsum, np.asarray(background, np.float64))
     return RenderResult(rgb, cover, depth)
 
 
@@ -281,7 +317,8 @@ def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray, occupancy: np.n
 
 
 class MpiRenderer:
-    """The nearest MPIs of the target, blended by inverse view cost. radius: the scene
+    """The nearest `blend` MPIs of the target, blended per pixel by inverse view cost
+    times confidence. radius: the scene
     radius (scene units) that scales camera distances in view_costs. kernels: see
     render_kernel."""
 

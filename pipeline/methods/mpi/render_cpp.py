@@ -38,7 +38,7 @@ def library() -> ctypes.CDLL | None:
         log.warning("C++ MPI kernel unavailable, using the slower numba kernel: %s", exc)
         return None
     p, i64 = ctypes.c_void_p, ctypes.c_int64
-    lib.ibr_mpi_render.argtypes = [p] * 5 + [i64] * 8 + [ctypes.c_double, ctypes.c_int] + [p] * 3
+    lib.ibr_mpi_render.argtypes = [p] * 6 + [i64] * 8 + [ctypes.c_double, ctypes.c_int] + [p] * 4
     lib.ibr_mpi_render.restype = ctypes.c_int
     return lib
 
@@ -57,15 +57,26 @@ def packed_texels(planes: np.ndarray) -> np.ndarray:
     return out
 
 
+def packed_confidence(confidence: np.ndarray) -> np.ndarray:
+    """(D, PH, PW) uint8 -> (D, PH + 2, PW + 2) bordered as packed_texels, flat with 4
+    bytes of slack: the kernel reads each texel's byte with its right neighbour's in one
+    32-bit load."""
+    D, PH, PW = confidence.shape
+    out = np.zeros(D * (PH + 2) * (PW + 2) + 4, np.uint8)
+    out[:-4].reshape(D, PH + 2, PW + 2)[:, 1:-1, 1:-1] = confidence
+    return out
+
+
 def _arg(a: np.ndarray, dtype) -> int:
     if a.dtype != dtype or not a.flags.c_contiguous:
         raise TypeError(f"expected a C-contiguous {np.dtype(dtype)} array, got {a.dtype}")
     return a.ctypes.data
 
 
-def render_planes(texels, occupancy, block, homographies, num, den_coeffs, weight, rgb, cover, depth) -> None:
-    """As pipeline.methods.mpi.render.render_planes, from packed_texels(planes) and the
-    planes' occupancy tables over `block` x `block` pixel blocks."""
+def render_planes(texels, occupancy, block, homographies, num, den_coeffs, confidence, weight, rgb, cover, depth, wsum) -> None:
+    """As pipeline.methods.mpi.render.render_planes, from packed_texels(planes), the
+    planes' occupancy tables over `block` x `block` pixel blocks and
+    packed_confidence(confidence) or None."""
     D, PH, PW = texels.shape[0], texels.shape[1] - 2, texels.shape[2] - 2
     H, W = cover.shape
     hom = np.ascontiguousarray(homographies, np.float64)
@@ -75,6 +86,7 @@ def render_planes(texels, occupancy, block, homographies, num, den_coeffs, weigh
         raise ValueError(f"the C++ MPI kernel draws at most {MAX_PLANES} planes, not {D}")
     library().ibr_mpi_render(
         _arg(texels, np.uint32), _arg(occupancy, np.int32), hom.ctypes.data, num.ctypes.data, den.ctypes.data,
+        None if confidence is None else _arg(confidence, np.uint8),
         D, PH, PW, occupancy.shape[1] - 1, occupancy.shape[2] - 1, block, H, W, float(weight), native.threads(),
-        _arg(rgb, np.float32), _arg(cover, np.float32), _arg(depth, np.float32),
+        _arg(rgb, np.float32), _arg(cover, np.float32), _arg(depth, np.float32), _arg(wsum, np.float32),
     )

@@ -12,8 +12,9 @@ SSIM, total variation and sparsity priors on alpha; plane pixels fainter than
 than `max_spread_deg` from their mean direction is not forward-facing: the stage warns
 and names the methods made for it.
 
-Output: `mpi_<k>.npz` per MPI with planes (D, H, W, 4) uint8 premultiplied RGBA and depths
-(D,); `mpi.json` with the reference cameras (widened grid), the training views each used
+Output: `mpi_<k>.npz` per MPI with planes (D, H, W, 4) uint8 premultiplied RGBA, depths
+(D,) and confidence (D, H, W) uint8 (planes.reference_confidence: how surely the reference
+saw each plane pixel, which the renderer's blend weighs); `mpi.json` with the reference cameras (widened grid), the training views each used
 and the fit's losses; `planes/mpi_<k>/plane_<i>.png` (straight-alpha RGBA, exported to
 out/mpi/planes/) with `planes/mpi_<k>/planes.json` (each plane's depth).
 """
@@ -78,7 +79,8 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     bounds = plane_bounds(ref, xyz[sfm.visibility.get(ref.name, np.zeros(0, int))], p.depth_margin)
     if bounds is None:
         return None
-    grid = PlaneGrid.around(ref, bounds[0], bounds[1], p.planes, int(round(p.pad * max(ref.width, ref.height))))
+    pad = int(round(p.pad * max(ref.width, ref.height)))
+    grid = PlaneGrid.around(ref, bounds[0], bounds[1], p.planes, pad)
     centers = np.array([c.center for c in cams])
     names = [cams[i].name for i in np.argsort(np.linalg.norm(centers - cams[r].center, axis=1))[: p.neighbors]]
     views = list(sfm.iter_views(names, max_size=p.max_size))
@@ -90,7 +92,7 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
         rgba = model.rgba().numpy()
     info = {"reference": ref.name, "camera": grid.camera.to_json(), "near": bounds[0], "far": bounds[1], "views": names,
             "final_loss": float(np.mean(losses[-50:])) if losses else None, "losses": losses[:: max(1, len(losses) // 200)]}
-    return Mpi.from_rgba(grid, rgba), rgba, info
+    return Mpi.from_rgba(grid, rgba, pad), rgba, info
 
 
 def _export_planes(folder, mpi, rgba: np.ndarray) -> None:
@@ -138,7 +140,7 @@ def run(ctx: StageContext) -> dict:
             continue
         mpi, rgba, mpi_info = fitted
         n = len(info["mpis"])
-        np.savez_compressed(ctx.out / f"mpi_{n}.npz", planes=mpi.planes, depths=mpi.grid.depths)
+        np.savez_compressed(ctx.out / f"mpi_{n}.npz", planes=mpi.planes, depths=mpi.grid.depths, confidence=mpi.confidence)
         _export_planes(ctx.out / "planes" / f"mpi_{n}", mpi, rgba)
         info["mpis"].append(mpi_info)
     if not info["mpis"]:
@@ -156,20 +158,21 @@ def read_mpis(artifact: Artifact):
     out = []
     for k, m in enumerate(info["mpis"]):
         with np.load(artifact.file(f"mpi_{k}.npz")) as z:
-            out.append(Mpi(PlaneGrid(Camera.from_json(m["camera"]), z["depths"]), z["planes"]))
+            out.append(Mpi(PlaneGrid(Camera.from_json(m["camera"]), z["depths"]), z["planes"], z["confidence"]))
     return out, np.asarray(info["background"], np.float32)
 
 
 def space_needed(inputs, params: MpiParams, source) -> int:
-    """Per MPI its planes twice over (the npz and the PNGs, each at most raw RGBA), on a
-    square grid of max_size widened by pad on every side."""
+    """Per MPI its planes twice over (the npz and the PNGs, each at most raw RGBA) and its
+    confidence (a byte a plane pixel), on a square grid of max_size widened by pad on
+    every side."""
     side = params.max_size * (1 + 2 * params.pad)
-    return int(params.references * params.planes * side * side * 4 * 2)
+    return int(params.references * params.planes * side * side * (4 * 2 + 1))
 
 
 STAGE = Stage(
     name="mpi",
-    version="1",
+    version="2",
     params=MpiParams,
     needs=("sfm", "split", "ingest"),
     run=run,

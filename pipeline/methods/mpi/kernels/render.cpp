@@ -7,7 +7,9 @@
 // bilinear, transparent black outside the plane) from premultiplied RGBA uint8 texels,
 // composited until a pixel's transmittance is below T_MIN; a plane is skipped for a
 // whole tile where the tile's footprint on it holds no alpha (the summed-area table of
-// its occupied blocks).
+// its occupied blocks). With confidence planes, each pixel's composite is added with the
+// weight times the confidence where its transmittance falls below one half (plus
+// CONF_FLOOR), and that weight to `wsum`.
 //
 // Why a second implementation: numba samples one pixel at a time, and every texel read
 // waits on memory (a frame reads tens of megabytes of planes once). Here a tile row is one
@@ -33,6 +35,7 @@ namespace {
 constexpr int TILE = 8;  // target pixels per side of a tile; a tile row is one __m256
 constexpr int NPX = TILE * TILE;
 constexpr float T_MIN = 1e-3f;
+constexpr float CONF_FLOOR = 1e-3f;  // as CONF_FLOOR in render.py
 constexpr int MAX_PLANES = 256;
 
 struct Frame {
@@ -42,13 +45,17 @@ struct Frame {
     const double* homographies;  // (D, 3, 3) target pixel -> plane pixel
     const double* num;           // (D,) plane i's z-depth at (u, v) is num[i] / (den . (u, v, 1))
     const double* den;           // (3,)
+    const uint8_t* conf;         // (D, PH + 2, PW + 2) confidence bytes, bordered as the
+                                 // texels, and 4 bytes of slack; nullptr: none
     int64_t D, PH, PW, GH, GW, block, H, W;
     float weight;
     float* rgb;    // (H, W, 3) accumulated premultiplied colour
     float* cover;  // (H, W) accumulated coverage
     float* depth;  // (H, W) accumulated coverage x expected depth
+    float* wsum;   // (H, W) accumulated weights
 
     const uint32_t* plane(int64_t i) const { return planes + i * (PH + 2) * (PW + 2); }
+    const uint8_t* conf_plane(int64_t i) const { return conf + i * (PH + 2) * (PW + 2); }
 };
 
 // The plane pixels a tile samples, [x0, x1] x [y0, y1]; empty (x1 < x0) where unknown.
@@ -127,7 +134,7 @@ void render_tile(const Frame& f, int64_t tile) {
     const int64_t ntx = (f.W + TILE - 1) / TILE;
     const int64_t xa = (tile % ntx) * TILE, ya = (tile / ntx) * TILE;
     const int64_t xb = std::min(f.W, xa + TILE), yb = std::min(f.H, ya + TILE);
-    alignas(32) float T[NPX], R[NPX], G[NPX], B[NPX], Z[NPX];
+    alignas(32) float T[NPX], R[NPX], G[NPX], B[NPX], Z[NPX], C[NPX];
     int row_live[TILE];  // pixels of each tile row still compositing
     int active = 0;
     for (int r = 0; r < TILE; ++r) {
@@ -136,7 +143,7 @@ void render_tile(const Frame& f, int64_t tile) {
             const int p = r * TILE + l;
             const bool inside = xa + l < xb && ya + r < yb;
             T[p] = inside ? 1.f : 0.f;  // pixels outside the image start (and stay) finished
-            R[p] = G[p] = B[p] = Z[p] = 0.f;
+            R[p] = G[p] = B[p] = Z[p] = C[p] = 0.f;
             row_live[r] += inside;
         }
         active += row_live[r];
@@ -200,6 +207,23 @@ void render_tile(const Frame& f, int64_t tile) {
             _mm256_store_ps(Zr, _mm256_fmadd_ps(_mm256_and_ps(hit, _mm256_mul_ps(t, alpha)), zi, _mm256_load_ps(Zr)));
             const __m256 t_next = _mm256_blendv_ps(t, _mm256_mul_ps(t, _mm256_sub_ps(one, alpha)), hit);
             _mm256_store_ps(Tr, t_next);
+            const __m256 crossing = _mm256_and_ps(_mm256_cmp_ps(t, half, _CMP_GE_OQ), _mm256_cmp_ps(t_next, half, _CMP_LT_OQ));
+            if (f.conf && _mm256_movemask_ps(crossing)) {
+                // the confidence of the surface the pixel mostly shows, where its transmittance
+                // falls below one half; a 32-bit load at byte k holds texel k's and its right
+                // neighbour's (every lane's k is a texel of the bordered plane)
+                const int* cp = reinterpret_cast<const int*>(f.conf_plane(i));
+                const __m256i c0 = _mm256_i32gather_epi32(cp, k, 1), c1 = _mm256_i32gather_epi32(cp, _mm256_add_epi32(k, stride_i), 1);
+                const __m256i byte = _mm256_set1_epi32(255);
+                auto lo = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(v, byte)); };
+                auto hi = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32(v, 8), byte)); };
+                __m256 cs = _mm256_mul_ps(b.w00, lo(c0));
+                cs = _mm256_fmadd_ps(b.w01, hi(c0), cs);
+                cs = _mm256_fmadd_ps(b.w10, lo(c1), cs);
+                cs = _mm256_fmadd_ps(b.w11, hi(c1), cs);
+                float* Cr = C + r * TILE;
+                _mm256_store_ps(Cr, _mm256_blendv_ps(_mm256_load_ps(Cr), _mm256_mul_ps(cs, inv255), crossing));
+            }
             const int ended = __builtin_popcount(_mm256_movemask_ps(_mm256_and_ps(hit, _mm256_cmp_ps(t_next, t_min, _CMP_LT_OQ))));
             row_live[r] -= ended;
             active -= ended;
@@ -210,12 +234,14 @@ void render_tile(const Frame& f, int64_t tile) {
         if (x >= xb || y >= yb) continue;
         const int64_t q = y * f.W + x;
         const float c = 1.f - T[p];
-        f.rgb[3 * q] += f.weight * R[p];
-        f.rgb[3 * q + 1] += f.weight * G[p];
-        f.rgb[3 * q + 2] += f.weight * B[p];
-        f.cover[q] += f.weight * c;
+        const float w = f.conf ? f.weight * (C[p] + CONF_FLOOR) : f.weight;
+        f.rgb[3 * q] += w * R[p];
+        f.rgb[3 * q + 1] += w * G[p];
+        f.rgb[3 * q + 2] += w * B[p];
+        f.cover[q] += w * c;
+        f.wsum[q] += w;
         const double d = f.den[0] * (double(x) + 0.5) + f.den[1] * (double(y) + 0.5) + f.den[2];
-        if (c > 1e-6f && d > 0) f.depth[q] += float(f.weight * Z[p] / d);
+        if (c > 1e-6f && d > 0) f.depth[q] += float(w * Z[p] / d);
     }
 }
 
@@ -223,11 +249,11 @@ void render_tile(const Frame& f, int64_t tile) {
 
 // Returns 0, or -1 where D > MAX_PLANES (nothing drawn).
 extern "C" int ibr_mpi_render(const uint32_t* planes, const int32_t* occupancy, const double* homographies,
-                              const double* num, const double* den, int64_t D, int64_t PH, int64_t PW,
-                              int64_t GH, int64_t GW, int64_t block, int64_t H, int64_t W, double weight,
-                              int n_threads, float* rgb, float* cover, float* depth) {
+                              const double* num, const double* den, const uint8_t* conf, int64_t D, int64_t PH,
+                              int64_t PW, int64_t GH, int64_t GW, int64_t block, int64_t H, int64_t W, double weight,
+                              int n_threads, float* rgb, float* cover, float* depth, float* wsum) {
     if (D > MAX_PLANES) return -1;
-    const Frame f{planes, occupancy, homographies, num, den, D, PH, PW, GH, GW, block, H, W, float(weight), rgb, cover, depth};
+    const Frame f{planes, occupancy, homographies, num, den, conf, D, PH, PW, GH, GW, block, H, W, float(weight), rgb, cover, depth, wsum};
     const int64_t n = ((W + TILE - 1) / TILE) * ((H + TILE - 1) / TILE);
     ibr::parallel_for(n, n_threads, [&](int64_t k, int) { render_tile(f, k); });
     return 0;
