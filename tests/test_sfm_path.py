@@ -61,3 +61,33 @@ def test_loop_candidates_are_where_the_path_comes_back():
 def test_a_path_that_never_comes_back_has_no_loop_candidates():
     cams = _orbit(np.arange(0, 270, 9.0))  # three quarters of a turn
     assert loop_candidates(cams, depth=3.0, gap=3) == []
+
+
+def test_verified_matches_yields_the_pairs_asked_for_in_either_order(tmp_path):
+    """The loop closures score only their candidate pairs: `pairs` picks them from the
+    database's verified pairs whichever way round they are named, with each pair's
+    matched keypoints."""
+    import pycolmap
+
+    from pipeline.stages.sfm.sides import verified_matches
+
+    path = tmp_path / "database.db"
+    db = pycolmap.Database.open(str(path))
+    cam = db.write_camera(pycolmap.Camera(model="SIMPLE_PINHOLE", width=64, height=48, params=[100, 32, 24]))
+    ids = []
+    for k, name in enumerate("abc"):
+        ids.append(db.write_image(pycolmap.Image(name=f"{name}.png", camera_id=cam)))
+        db.write_keypoints(ids[-1], np.arange(20, dtype=np.float32).reshape(10, 2) + 100 * k)
+    for i, j in [(0, 1), (1, 2), (0, 2)]:
+        geometry = pycolmap.TwoViewGeometry()
+        geometry.inlier_matches = np.array([[0, 1], [2, 3]], np.uint32)
+        db.write_two_view_geometry(ids[i], ids[j], geometry)
+    db.close()
+    names = {"a.png", "b.png", "c.png"}
+    assert sorted((a, b) for _, _, a, b, _, _ in verified_matches(path, names)) == [("a.png", "b.png"), ("a.png", "c.png"), ("b.png", "c.png")]
+    (found,) = verified_matches(path, names, {("c.png", "b.png")})
+    _, _, a, b, xa, xb = found
+    assert (a, b) == ("b.png", "c.png")
+    np.testing.assert_array_equal(xa, [[100, 101], [104, 105]])  # keypoints 0 and 2 of b
+    np.testing.assert_array_equal(xb, [[202, 203], [206, 207]])  # keypoints 1 and 3 of c
+    assert list(verified_matches(path, {"a.png", "b.png"}, {("b.png", "c.png")})) == []

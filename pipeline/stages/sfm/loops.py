@@ -78,11 +78,8 @@ def close_loops(ctx: StageContext, db: Path, images: Path, work: Path, rec, fixe
     pairs_file.write_text("".join(f"{a} {b}\n" for a, b in candidates))
     match_pairs(ctx, db, pairs_file, f"{len(candidates)} pairs where the path comes back")
     images_by_name = {im.name: im for im in rec.images.values() if im.has_pose}
-    wanted = set(candidates)
     explained, unexplained = 0, []
-    for i, j, a, b, xa, xb in verified_matches(db, images_by_name):
-        if (a, b) not in wanted and (b, a) not in wanted:
-            continue
+    for i, j, a, b, xa, xb in verified_matches(db, images_by_name, set(candidates)):
         cam = rec.cameras[images_by_name[a].camera_id]
         if median_sampson_px(rec, images_by_name[a], images_by_name[b], xa, xb) <= EXPLAINED * max(cam.width, cam.height):
             explained += 1

@@ -209,10 +209,11 @@ def pairs_across_sides(rec, db: Path, sides: dict[str, int], explained_px: float
     return out
 
 
-def verified_matches(db: Path, names: Container[str]):
+def verified_matches(db: Path, names: Container[str], pairs: Container[tuple[str, str]] | None = None):
     """(image id i, image id j, name i, name j, xa (N, 2), xb (N, 2)) for each verified
-    pair of the database with inlier matches between two photos in `names`: the matched
-    keypoints in COLMAP pixels."""
+    pair of the database with inlier matches between two photos in `names` (and, where
+    `pairs` is given, among those name pairs, in either order): the matched keypoints in
+    COLMAP pixels. Keypoints are read only for the photos of the pairs yielded."""
     import pycolmap
 
     database = pycolmap.Database.open(str(db))
@@ -224,6 +225,8 @@ def verified_matches(db: Path, names: Container[str]):
             matches = geometry.inlier_matches
             i, j = pycolmap.pair_id_to_image_pair(int(pair_id))
             if len(matches) == 0 or name_of[i] not in names or name_of[j] not in names:
+                continue
+            if pairs is not None and (name_of[i], name_of[j]) not in pairs and (name_of[j], name_of[i]) not in pairs:
                 continue
             for k in (i, j):
                 if k not in keypoints:
