@@ -84,6 +84,8 @@ def render_planes(texels, occupancy, block, homographies, num, den_coeffs, confi
     den = np.ascontiguousarray(den_coeffs, np.float64)
     if D > MAX_PLANES:
         raise ValueError(f"the C++ MPI kernel draws at most {MAX_PLANES} planes, not {D}")
+    if confidence is not None and confidence.size >= 2**31:
+        raise ValueError("the C++ MPI kernel reads confidence planes of under 2 GB (32-bit offsets)")
     library().ibr_mpi_render(
         _arg(texels, np.uint32), _arg(occupancy, np.int32), hom.ctypes.data, num.ctypes.data, den.ctypes.data,
         None if confidence is None else _arg(confidence, np.uint8),

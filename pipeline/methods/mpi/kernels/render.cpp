@@ -46,7 +46,8 @@ struct Frame {
     const double* num;           // (D,) plane i's z-depth at (u, v) is num[i] / (den . (u, v, 1))
     const double* den;           // (3,)
     const uint8_t* conf;         // (D, PH + 2, PW + 2) confidence bytes, bordered as the
-                                 // texels, and 4 bytes of slack; nullptr: none
+                                 // texels, and 4 bytes of slack (under 2^31 bytes: 32-bit
+                                 // gather offsets); nullptr: none
     int64_t D, PH, PW, GH, GW, block, H, W;
     float weight;
     float* rgb;    // (H, W, 3) accumulated premultiplied colour
@@ -55,7 +56,6 @@ struct Frame {
     float* wsum;   // (H, W) accumulated weights
 
     const uint32_t* plane(int64_t i) const { return planes + i * (PH + 2) * (PW + 2); }
-    const uint8_t* conf_plane(int64_t i) const { return conf + i * (PH + 2) * (PW + 2); }
 };
 
 // The plane pixels a tile samples, [x0, x1] x [y0, y1]; empty (x1 < x0) where unknown.
@@ -135,6 +135,10 @@ void render_tile(const Frame& f, int64_t tile) {
     const int64_t xa = (tile % ntx) * TILE, ya = (tile / ntx) * TILE;
     const int64_t xb = std::min(f.W, xa + TILE), yb = std::min(f.H, ya + TILE);
     alignas(32) float T[NPX], R[NPX], G[NPX], B[NPX], Z[NPX], C[NPX];
+    // where each pixel's transmittance fell below one half: the confidence texel (plane
+    // and texel, -1: nowhere) and the bilinear fractions, sampled once after the planes
+    alignas(32) int32_t CK[NPX];
+    alignas(32) float CX[NPX], CY[NPX];
     int row_live[TILE];  // pixels of each tile row still compositing
     int active = 0;
     for (int r = 0; r < TILE; ++r) {
@@ -143,7 +147,8 @@ void render_tile(const Frame& f, int64_t tile) {
             const int p = r * TILE + l;
             const bool inside = xa + l < xb && ya + r < yb;
             T[p] = inside ? 1.f : 0.f;  // pixels outside the image start (and stay) finished
-            R[p] = G[p] = B[p] = Z[p] = C[p] = 0.f;
+            R[p] = G[p] = B[p] = Z[p] = C[p] = CX[p] = CY[p] = 0.f;
+            CK[p] = -1;
             row_live[r] += inside;
         }
         active += row_live[r];
@@ -207,26 +212,48 @@ void render_tile(const Frame& f, int64_t tile) {
             _mm256_store_ps(Zr, _mm256_fmadd_ps(_mm256_and_ps(hit, _mm256_mul_ps(t, alpha)), zi, _mm256_load_ps(Zr)));
             const __m256 t_next = _mm256_blendv_ps(t, _mm256_mul_ps(t, _mm256_sub_ps(one, alpha)), hit);
             _mm256_store_ps(Tr, t_next);
-            const __m256 crossing = _mm256_and_ps(_mm256_cmp_ps(t, half, _CMP_GE_OQ), _mm256_cmp_ps(t_next, half, _CMP_LT_OQ));
-            if (f.conf && _mm256_movemask_ps(crossing)) {
-                // the confidence of the surface the pixel mostly shows, where its transmittance
-                // falls below one half; a 32-bit load at byte k holds texel k's and its right
-                // neighbour's (every lane's k is a texel of the bordered plane)
-                const int* cp = reinterpret_cast<const int*>(f.conf_plane(i));
-                const __m256i c0 = _mm256_i32gather_epi32(cp, k, 1), c1 = _mm256_i32gather_epi32(cp, _mm256_add_epi32(k, stride_i), 1);
-                const __m256i byte = _mm256_set1_epi32(255);
-                auto lo = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(v, byte)); };
-                auto hi = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32(v, 8), byte)); };
-                __m256 cs = _mm256_mul_ps(b.w00, lo(c0));
-                cs = _mm256_fmadd_ps(b.w01, hi(c0), cs);
-                cs = _mm256_fmadd_ps(b.w10, lo(c1), cs);
-                cs = _mm256_fmadd_ps(b.w11, hi(c1), cs);
-                float* Cr = C + r * TILE;
-                _mm256_store_ps(Cr, _mm256_blendv_ps(_mm256_load_ps(Cr), _mm256_mul_ps(cs, inv255), crossing));
+            if (f.conf) {
+                // the surface the pixel mostly shows, where its transmittance falls below one
+                // half: its confidence texel is read after the planes
+                const __m256 crossing = _mm256_and_ps(_mm256_cmp_ps(t, half, _CMP_GE_OQ), _mm256_cmp_ps(t_next, half, _CMP_LT_OQ));
+                if (_mm256_movemask_ps(crossing)) {
+                    const __m256i ck = _mm256_add_epi32(k, _mm256_set1_epi32(int(i * (f.PH + 2) * (f.PW + 2))));
+                    int32_t* CKr = CK + r * TILE;
+                    float *CXr = CX + r * TILE, *CYr = CY + r * TILE;
+                    _mm256_store_si256(reinterpret_cast<__m256i*>(CKr), _mm256_castps_si256(_mm256_blendv_ps(
+                        _mm256_castsi256_ps(_mm256_load_si256(reinterpret_cast<const __m256i*>(CKr))), _mm256_castsi256_ps(ck), crossing)));
+                    _mm256_store_ps(CXr, _mm256_blendv_ps(_mm256_load_ps(CXr), fx, crossing));
+                    _mm256_store_ps(CYr, _mm256_blendv_ps(_mm256_load_ps(CYr), fy, crossing));
+                }
             }
             const int ended = __builtin_popcount(_mm256_movemask_ps(_mm256_and_ps(hit, _mm256_cmp_ps(t_next, t_min, _CMP_LT_OQ))));
             row_live[r] -= ended;
             active -= ended;
+        }
+    }
+    if (f.conf) {
+        // each pixel's confidence at its crossing, bilinear; a 32-bit load at byte k holds
+        // texel k's and its right neighbour's
+        const int* cp = reinterpret_cast<const int*>(f.conf);
+        const __m256i byte = _mm256_set1_epi32(255), none = _mm256_set1_epi32(-1);
+        const __m256 one = _mm256_set1_ps(1.f), inv255 = _mm256_set1_ps(1.f / 255.f);
+        const __m256i stride_i = _mm256_set1_epi32(int(f.PW) + 2);
+        auto lo = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(v, byte)); };
+        auto hi = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32(v, 8), byte)); };
+        for (int r = 0; r < TILE; ++r) {
+            const __m256i ck = _mm256_load_si256(reinterpret_cast<const __m256i*>(CK + r * TILE));
+            const __m256i crossed = _mm256_cmpgt_epi32(ck, none);
+            if (_mm256_movemask_epi8(crossed) == 0) continue;
+            const __m256i at = _mm256_and_si256(ck, crossed);  // lanes that never crossed read texel 0
+            const __m256i c0 = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), cp, at, crossed, 1);
+            const __m256i c1 = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), cp, _mm256_add_epi32(at, stride_i), crossed, 1);
+            const __m256 fx = _mm256_load_ps(CX + r * TILE), fy = _mm256_load_ps(CY + r * TILE);
+            const __m256 gx = _mm256_sub_ps(one, fx), gy = _mm256_sub_ps(one, fy);
+            __m256 cs = _mm256_mul_ps(_mm256_mul_ps(gx, gy), lo(c0));
+            cs = _mm256_fmadd_ps(_mm256_mul_ps(fx, gy), hi(c0), cs);
+            cs = _mm256_fmadd_ps(_mm256_mul_ps(gx, fy), lo(c1), cs);
+            cs = _mm256_fmadd_ps(_mm256_mul_ps(fx, fy), hi(c1), cs);
+            _mm256_store_ps(C + r * TILE, _mm256_mul_ps(cs, inv255));
         }
     }
     for (int p = 0; p < NPX; ++p) {
