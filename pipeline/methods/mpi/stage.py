@@ -45,7 +45,7 @@ class MpiParams(Params):
     max_size: int = param(480, "MPI image size: the reference camera's at most this many pixels on its longest side", ge=32)
     pad: float = param(0.15, "the planes reach this share of the image beyond the reference's frame on every side", ge=0, le=1)
     depth_margin: float = param(0.15, "near and far bounds widened by this share of the inverse-depth range of the SfM points", ge=0)
-    neighbors: int = param(12, "training views each MPI is fitted to (its nearest)", ge=1)
+    neighbors: int = param(8, "training views each MPI is fitted to (its nearest)", ge=1)
     iterations: int = param(60, "gradient steps per MPI after its plane-sweep initialisation, one training view each", ge=0)
     lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
     lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
