@@ -290,7 +290,8 @@ def test_prune_clears_below_the_threshold_only():
     np.testing.assert_allclose(a[2], 0.5, rtol=1e-4)
 
 
-def test_mpi_renderer_blends_the_nearest_references(kernels):
+def _red_and_blue_mpis():
+    """Two MPIs a unit apart, each an opaque back plane: red in REF, blue in "other"."""
     grid_a = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
     other = _camera((1.0, 0.0, 0.0), (1.0, 0.0, 10.0), name="other")
     grid_b = PlaneGrid.around(other, 2.0, 20.0, 4, pad=8)
@@ -298,6 +299,11 @@ def test_mpi_renderer_blends_the_nearest_references(kernels):
     red[3] = (255, 0, 0, 255)
     blue = red.copy()
     blue[3] = (0, 0, 255, 255)
+    return grid_a, grid_b, red, blue
+
+
+def test_mpi_renderer_blends_the_nearest_references(kernels):
+    grid_a, grid_b, red, blue = _red_and_blue_mpis()
     mpis = [Mpi(grid_a, red), Mpi(grid_b, blue)]
     r = MpiRenderer(mpis, radius=5.0, blend=2, kernels=kernels)
     near_a = r.render(_camera((0.05, 0.0, 0.0), (0.05, 0.0, 10.0)))
@@ -323,14 +329,8 @@ def test_mpi_renderer_blends_the_nearest_references(kernels):
 def test_blend_weighs_each_mpi_by_its_confidence_per_pixel(kernels):
     """Where one MPI's reference did not see what a pixel shows (confidence 0), the other
     MPI's colour is the pixel's, however near the first MPI's reference the target is;
-    where both are sure, the blend is the view-cost-weighted mean of the two."""
-    grid_a = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
-    other = _camera((1.0, 0.0, 0.0), (1.0, 0.0, 10.0), name="other")
-    grid_b = PlaneGrid.around(other, 2.0, 20.0, 4, pad=8)
-    red = np.zeros((4, grid_a.camera.height, grid_a.camera.width, 4), np.uint8)
-    red[3] = (255, 0, 0, 255)
-    blue = red.copy()
-    blue[3] = (0, 0, 255, 255)
+    where both are sure, both show, the nearer one more."""
+    grid_a, grid_b, red, blue = _red_and_blue_mpis()
     unsure_left = np.full(red.shape[:3], 255, np.uint8)
     unsure_left[..., : grid_a.camera.width // 2] = 0
     sure = np.full(red.shape[:3], 255, np.uint8)

@@ -59,6 +59,24 @@ def occupancy_tables(planes):
     return sat
 
 
+@njit(cache=True)
+def bilinear_tap(image, x0, y0, fx, fy):
+    """(PH, PW) `image` interpolated at (x0 + fx, y0 + fy) in pixel-index coordinates,
+    zero outside it."""
+    PH, PW = image.shape
+    s = 0.0
+    for dy in range(2):
+        yy = y0 + dy
+        if yy < 0 or yy >= PH:
+            continue
+        wy = fy if dy == 1 else 1.0 - fy
+        for dx in range(2):
+            xx = x0 + dx
+            if xx >= 0 and xx < PW:
+                s += wy * (fx if dx == 1 else 1.0 - fx) * image[yy, xx]
+    return s
+
+
 @njit(cache=True, parallel=True, fastmath=True)
 def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, use_confidence, weight, rgb, cover, depth, wsum):
     """Warp and composite, front to back, per TILE x TILE tile of target pixels, stopping
@@ -205,17 +223,7 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
                     Z[k] += t * a * num[i]
                     if use_confidence and t >= 0.5 and t * (1.0 - a) < 0.5:
                         # the surface the pixel mostly shows: its confidence weighs the pixel
-                        s4 = 0.0
-                        for dy in range(2):
-                            yy = y0 + dy
-                            if yy < 0 or yy >= PH:
-                                continue
-                            wy = fy if dy == 1 else 1.0 - fy
-                            for dx in range(2):
-                                xx = x0 + dx
-                                if xx >= 0 and xx < PW:
-                                    s4 += wy * (fx if dx == 1 else 1.0 - fx) * confidence[i, yy, xx]
-                        Cf[k] = s4 * (1.0 / 255.0)
+                        Cf[k] = bilinear_tap(confidence[i], x0, y0, fx, fy) * (1.0 / 255.0)
                     t *= 1.0 - a
                     T[k] = t
                     if t < T_MIN:
