@@ -6,9 +6,8 @@ corners' images) holds no alpha, looked up in a summed-area table of the plane's
 blocks. With several MPIs the nearest two (pipeline.render.view_costs) are rendered and
 blended per pixel: each by its inverse cost times its confidence where the pixel's
 transmittance falls below one half (how surely its reference saw the surface the pixel
-mostly shows, Mpi.confidence), so that where one MPI shows what
-its reference could not see (behind a foreground edge, beyond its frame) the other's
-view of it wins.
+mostly shows, Mpi.confidence), so that where one MPI shows what its reference could not
+see (behind a foreground edge, beyond its frame) the other's view of it wins.
 
 Two kernels draw the same images: the C++ one of pipeline.methods.mpi.render_cpp
 (vectorized over pixels; used where it builds) and the numba one here (the fallback and
@@ -88,10 +87,10 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
     is num[i] / (den_coeffs . (u, v, 1)). Adds the composite to the accumulators, weighted
     by `weight` (where use_confidence, times CONF_FLOOR plus the confidence (D, PH, PW)
     uint8 of the plane where the pixel's transmittance falls below one half, the surface
-    it mostly shows): rgb (H, W, 3) the premultiplied
-    colour, cover (H, W) the coverage, depth (H, W) coverage times the expected depth and
-    wsum (H, W) the weights (finish_composite turns them into an image). Sampling is
-    bilinear with transparent black outside the planes; the skipping changes no pixel."""
+    it mostly shows): rgb (H, W, 3) the premultiplied colour, cover (H, W) the coverage,
+    depth (H, W) coverage times the expected depth and wsum (H, W) the weights
+    (finish_composite turns them into an image). Sampling is bilinear with transparent
+    black outside the planes; the skipping changes no pixel."""
     D, PH, PW, _ = planes.shape
     H, W = cover.shape
     GH = occupancy.shape[1] - 1
@@ -194,25 +193,11 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
                               + w10 * planes[i, y0 + 1, x0, 1] + w11 * planes[i, y0 + 1, x0 + 1, 1])
                         s2 = (w00 * planes[i, y0, x0, 2] + w01 * planes[i, y0, x0 + 1, 2]
                               + w10 * planes[i, y0 + 1, x0, 2] + w11 * planes[i, y0 + 1, x0 + 1, 2])
-                    else:
-                        s0 = 0.0
-                        s1 = 0.0
-                        s2 = 0.0
-                        s3 = 0.0
-                        for dy in range(2):
-                            yy = y0 + dy
-                            if yy < 0 or yy >= PH:
-                                continue
-                            wy = fy if dy == 1 else 1.0 - fy
-                            for dx in range(2):
-                                xx = x0 + dx
-                                if xx < 0 or xx >= PW:
-                                    continue
-                                w = wy * (fx if dx == 1 else 1.0 - fx)
-                                s0 += w * planes[i, yy, xx, 0]
-                                s1 += w * planes[i, yy, xx, 1]
-                                s2 += w * planes[i, yy, xx, 2]
-                                s3 += w * planes[i, yy, xx, 3]
+                    else:  # at the plane's edge: the taps outside it are transparent black
+                        s0 = bilinear_tap(planes[i, :, :, 0], x0, y0, fx, fy)
+                        s1 = bilinear_tap(planes[i, :, :, 1], x0, y0, fx, fy)
+                        s2 = bilinear_tap(planes[i, :, :, 2], x0, y0, fx, fy)
+                        s3 = bilinear_tap(planes[i, :, :, 3], x0, y0, fx, fy)
                     a = s3 * (1.0 / 255.0)
                     if a <= 0.0:
                         continue
@@ -326,9 +311,8 @@ def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray, occupancy: np.n
 
 class MpiRenderer:
     """The nearest `blend` MPIs of the target, blended per pixel by inverse view cost
-    times confidence. radius: the scene
-    radius (scene units) that scales camera distances in view_costs. kernels: see
-    render_kernel."""
+    times confidence. radius: the scene radius (scene units) that scales camera distances
+    in view_costs. kernels: see render_kernel."""
 
     def __init__(self, mpis: list[Mpi], radius: float, blend: int = 2, background=BACKGROUND, kernels: str = "auto"):
         kernel = render_kernel(kernels)

@@ -14,9 +14,10 @@ and names the methods made for it.
 
 Output: `mpi_<k>.npz` per MPI with planes (D, H, W, 4) uint8 premultiplied RGBA, depths
 (D,) and confidence (D, H, W) uint8 (planes.reference_confidence: how surely the reference
-saw each plane pixel, which the renderer's blend weighs); `mpi.json` with the reference cameras (widened grid), the training views each used
-and the fit's losses; `planes/mpi_<k>/plane_<i>.png` (straight-alpha RGBA, exported to
-out/mpi/planes/) with `planes/mpi_<k>/planes.json` (each plane's depth).
+saw each plane pixel, which the renderer's blend weighs); `mpi.json` with the reference
+cameras (widened grid), the training views each used and the fit's losses;
+`planes/mpi_<k>/plane_<i>.png` (straight-alpha RGBA, exported to out/mpi/planes/) with
+`planes/mpi_<k>/planes.json` (each plane's depth).
 """
 
 from __future__ import annotations
