@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from browser import FLAGS, chromium
+from browser import live_screenshot
 from pipeline.cli import cli
 from pipeline.core.config import build_config
 from pipeline.core.run import run_pipeline
@@ -35,6 +35,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _shows_a_scene(img: np.ndarray) -> bool:
+    """The page is not blank and the left part of the canvas, away from the GUI panel,
+    has colour: the scene, not only the panel."""
+    canvas = img[150:, : img.shape[1] * 2 // 3]
+    return img.std() > 15 and (np.abs(canvas.astype(int) - 255).sum(axis=2) > 60).mean() > 0.05
+
+
 def test_the_viewer_serves_the_scene_and_stops_cleanly(planar_workdir, tmp_path):
     from pipeline.viewer.server import Viewer
 
@@ -46,20 +53,11 @@ def test_the_viewer_serves_the_scene_and_stops_cleanly(planar_workdir, tmp_path)
         assert viewer.shown["points"] > 100
         with urllib.request.urlopen(viewer.url, timeout=10) as r:
             assert r.status == 200 and b"<html" in r.read(2000).lower()
-        import subprocess
-
-        shot = tmp_path / "viewer.png"
-        for attempt in range(3):  # the page draws once its websocket has delivered the scene: on a busy machine, late
-            subprocess.run([chromium(), *FLAGS, "--use-gl=swiftshader", "--enable-unsafe-swiftshader", f"--user-data-dir={tmp_path / f'p{attempt}'}",
-                            "--window-size=1000,700", f"--virtual-time-budget={15000 * (attempt + 1)}", f"--screenshot={shot}", viewer.url],
-                           capture_output=True, timeout=180)
-            img = cv2.imread(str(shot))
-            if img is not None and img.std() > 15:
-                break
-        assert img is not None and img.std() > 15, "the viewer's page is not blank"
-        # the scene itself, not only the panel: the left part of the canvas has colour
-        canvas = img[150:, : img.shape[1] * 2 // 3]
-        assert (np.abs(canvas.astype(int) - 255).sum(axis=2) > 60).mean() > 0.05
+        # the page draws once its websocket has delivered the scene: on a busy machine, late
+        img = live_screenshot(viewer.url, tmp_path / "viewer.png", tmp_path / "profile", ready=_shows_a_scene,
+                              extra=("--use-gl=swiftshader", "--enable-unsafe-swiftshader"))
+        assert img is not None and img.std() > 15, "the viewer's page is blank"
+        assert _shows_a_scene(img), "the viewer's canvas shows no scene, only the panel"
     finally:
         viewer.stop()
     import time
