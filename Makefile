@@ -25,7 +25,8 @@ demo: $(STAMP)
 	@echo "fly-through: demo/work/out/flythrough.mp4"
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	# two workers, one per core; a module's tests stay on one worker, so its fixtures are computed once
+	$(PY) -m pytest -q -n 2 --dist loadscope
 
 clean-demo:
 	rm -rf demo
