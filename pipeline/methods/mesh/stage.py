@@ -131,7 +131,9 @@ def fill_holes(mesh, cams: dict, depths: dict, octree_depth: int, max_gap: float
     if mesh.has_vertex_colors():
         pcd.colors = vec(np.asarray(mesh.vertex_colors)[used])
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        poisson, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=octree_depth)
+        # one thread: Open3D's threaded Poisson solve crashes now and then (SIGSEGV inside
+        # CreateFromPointCloudPoisson, isl-org/Open3D#6828); one thread is about 1.4x slower
+        poisson, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=octree_depth, n_threads=1)
     V = np.asarray(poisson.vertices)
     gap = cKDTree(points).query(V, distance_upper_bound=max_gap)[0]
     remove = ~np.isfinite(gap)
