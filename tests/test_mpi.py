@@ -391,3 +391,35 @@ def test_mpi_stage_warns_on_a_capture_that_is_not_forward_facing(small_depth_run
     assert len(pngs) == len(doc["depths"]) == 16
     img = cv2.imread(str(pngs[-1]), cv2.IMREAD_UNCHANGED)
     assert img.shape[2] == 4 and img[..., 3].max() > 200  # the far plane closes the stack
+
+
+def test_plane_residuals_mark_where_the_fitted_mpi_misses_its_photos():
+    """An MPI whose opaque plane 3 reproduces its views but for a square that the photos
+    show brighter: on plane 3 the residual is high where the square's rays meet it and
+    about 0 elsewhere; trust falls there and stays 1 where no view looks."""
+    from pipeline.methods.mpi.fit import plane_residuals
+    from pipeline.methods.mpi.planes import residual_trust
+
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 6, pad=8)
+    truth = Mpi(grid, _textured_plane(grid, 3, seed=4))
+    bg = np.zeros(3, np.float32)
+    a = truth.planes[..., 3:4].astype(np.float32) / 255
+    rgba = np.concatenate([truth.planes[..., :3] / np.maximum(a * 255, 1e-6) * a, a], -1).transpose(0, 3, 1, 2)
+    model = MpiModel(grid, np.clip(rgba, 0, 1).astype(np.float32))
+    views = []
+    for k, eye in enumerate([(0, 0, 0), (0.2, 0, 0), (0, 0.2, 0)]):
+        cam = _camera(eye, name=f"v{k}")
+        photo = render_mpi(truth, cam, bg).rgb.copy()
+        photo[30:42, 40:56] = np.clip(photo[30:42, 40:56] + 0.3, 0, 1)  # what the MPI does not hold
+        views.append((cam, photo))
+    res = plane_residuals(model, views, bg)
+    assert res.shape == (6, grid.camera.height, grid.camera.width)
+    # the reference view's square on plane 3: its pixels, offset by the pad
+    square = res[3, 8 + 32:8 + 40, 8 + 42:8 + 54]
+    assert np.nanmin(square) > 0.1
+    rest = res[3, 8 + 4:8 + 24, 8 + 4:8 + 30]  # far from where any view's square lands
+    assert np.nanmax(rest) < 0.02
+    trust = residual_trust(res, 0.02)
+    assert trust[3, 8 + 36, 8 + 48] < 0.01 and trust[3, 8 + 10, 8 + 10] > 0.5
+    assert np.isnan(res[3, 0, 0]) and trust[3, 0, 0] == 1.0  # the pad's corner: no view sees it
+    assert (residual_trust(res, 0.0) == 1).all()

@@ -114,6 +114,46 @@ def _warp(planes: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(planes, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+def _onto_planes(grid: PlaneGrid, cam: Camera, img: np.ndarray):
+    """Per plane (nearest first), an (h, w) image of `cam` (h', w', C) float32 or (h', w')
+    warped onto the plane's pixels: (inside (H, W) uint8, 1 where the plane pixel is in
+    the image; warped (H, W, ...) float32, 0 outside)."""
+    import cv2
+
+    W, H = grid.camera.width, grid.camera.height
+    to_cv, from_cv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]]), np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    ones = np.ones(img.shape[:2], np.uint8)
+    # the homographies take photo pixels to plane pixels: warpPerspective's forward map
+    for Hm in grid.homographies(cam):
+        M = to_cv @ Hm @ from_cv
+        # the border replicated so that edge pixels keep their value; outside, from a
+        # nearest-neighbour warp of ones
+        inside = cv2.warpPerspective(ones, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        warped = cv2.warpPerspective(img, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        warped *= inside[..., None] if warped.ndim == 3 else inside
+        yield inside, warped
+
+
+def plane_residuals(model: "MpiModel", views: list[tuple[Camera, np.ndarray]], background: np.ndarray) -> np.ndarray:
+    """(D, H, W) how badly the fitted MPI reproduces its own training views at each plane
+    pixel: the views' absolute error (mean over RGB in [0, 1]) carried onto every plane and
+    averaged over the views that see the plane pixel; NaN where none does. On the plane a
+    pixel shows, this is the error of the views where they see that surface."""
+    bg = torch.from_numpy(np.asarray(background, np.float32))
+    D = len(model.grid.depths)
+    W, H = model.grid.camera.width, model.grid.camera.height
+    total = np.zeros((D, H, W), np.float32)
+    count = np.zeros((D, H, W), np.float32)
+    with torch.no_grad():
+        for cam, img in views:
+            rgb, _ = model.render(cam, bg)
+            err = np.ascontiguousarray(np.abs(rgb.numpy().transpose(1, 2, 0) - img).mean(-1), np.float32)
+            for i, (inside, warped) in enumerate(_onto_planes(model.grid, cam, err)):
+                total[i] += warped
+                count[i] += inside
+    return np.where(count > 0, total / np.maximum(count, 1), np.nan).astype(np.float32)
+
+
 def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], temperature: float, window: int = 5) -> np.ndarray:
     """(D, 4, H, W) initial RGBA: the mean of the photos warped onto each plane, and
     alphas whose front-to-back weights are a softmax over the planes of minus the photos'
@@ -125,17 +165,8 @@ def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], te
     total = np.zeros((D, H, W, 3), np.float32)
     sq = np.zeros((D, H, W), np.float32)
     count = np.zeros((D, H, W), np.float32)
-    to_cv, from_cv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]]), np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
     for cam, img in views:
-        ones = np.ones(img.shape[:2], np.uint8)
-        # the homographies take photo pixels to plane pixels: warpPerspective's forward map
-        for i, Hm in enumerate(grid.homographies(cam)):
-            M = to_cv @ Hm @ from_cv
-            # the border replicated so that edge pixels keep their colour; outside, from
-            # a nearest-neighbour warp of ones
-            inside = cv2.warpPerspective(ones, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            warped = cv2.warpPerspective(img, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            warped *= inside[..., None]
+        for i, (inside, warped) in enumerate(_onto_planes(grid, cam, img)):
             total[i] += warped
             sq[i] += (warped * warped).sum(-1)
             count[i] += inside

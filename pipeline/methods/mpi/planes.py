@@ -94,21 +94,34 @@ def reference_confidence(alpha: np.ndarray, pad: int) -> np.ndarray:
     return trans * inside
 
 
+def residual_trust(residual: np.ndarray, scale: float) -> np.ndarray:
+    """(D, H, W) in (0, 1]: exp(-residual / scale), from an MPI's fit residual at each
+    plane pixel (fit.plane_residuals: mean absolute error, RGB in [0, 1]; NaN, where no
+    training view sees the pixel, is trusted as 1). scale 0: 1 everywhere."""
+    if scale <= 0:
+        return np.ones_like(residual)
+    return np.exp(-np.nan_to_num(residual, nan=0.0) / scale)
+
+
 @dataclass
 class Mpi:
     """One multiplane image: its PlaneGrid, (D, H, W, 4) uint8 premultiplied RGBA and
-    (D, H, W) uint8 confidence (reference_confidence times 255; None: every plane pixel
-    alike, the MPIs blended by view cost alone)."""
+    (D, H, W) uint8 confidence (reference_confidence times residual_trust, times 255;
+    None: every plane pixel alike, the MPIs blended by view cost alone)."""
 
     grid: PlaneGrid
     planes: np.ndarray
     confidence: np.ndarray | None = None
 
     @classmethod
-    def from_rgba(cls, grid: PlaneGrid, rgba: np.ndarray, pad: int | None = None) -> "Mpi":
+    def from_rgba(cls, grid: PlaneGrid, rgba: np.ndarray, pad: int | None = None, trust: np.ndarray | None = None) -> "Mpi":
         """From (D, 4, H, W) float RGBA in [0, 1] (straight alpha); with the confidence of
-        its reference where `pad` (the grid's widening, pixels each side) is given."""
+        its reference where `pad` (the grid's widening, pixels each side) is given, times
+        `trust` (D, H, W) in [0, 1] where given (residual_trust)."""
         a = rgba[:, 3:4]
         pre = np.concatenate([rgba[:, :3] * a, a], axis=1).transpose(0, 2, 3, 1)
-        conf = None if pad is None else np.clip(np.round(reference_confidence(rgba[:, 3], pad) * 255), 0, 255).astype(np.uint8)
+        conf = None
+        if pad is not None:
+            c = reference_confidence(rgba[:, 3], pad) * (1.0 if trust is None else trust)
+            conf = np.clip(np.round(c * 255), 0, 255).astype(np.uint8)
         return cls(grid, np.clip(np.round(pre * 255), 0, 255).astype(np.uint8), conf)

@@ -6,8 +6,9 @@ corners' images) holds no alpha, looked up in a summed-area table of the plane's
 blocks. With several MPIs the nearest two (pipeline.render.view_costs) are rendered and
 blended per pixel: each by its inverse cost times its confidence where the pixel's
 transmittance falls below one half (how surely its reference saw the surface the pixel
-mostly shows, Mpi.confidence), so that where one MPI shows what its reference could not
-see (behind a foreground edge, beyond its frame) the other's view of it wins.
+mostly shows and how well the MPI reproduced its training views there, Mpi.confidence),
+so that where one MPI shows what its reference could not see (behind a foreground edge,
+beyond its frame) or fits badly, the other's view of it wins.
 
 Two kernels draw the same images: the C++ one of pipeline.methods.mpi.render_cpp
 (vectorized over pixels; used where it builds) and the numba one here (the fallback and

@@ -13,8 +13,10 @@ than `max_spread_deg` from their mean direction is not forward-facing: the stage
 and names the methods made for it.
 
 Output: `mpi_<k>.npz` per MPI with planes (D, H, W, 4) uint8 premultiplied RGBA, depths
-(D,) and confidence (D, H, W) uint8 (planes.reference_confidence: how surely the reference
-saw each plane pixel, which the renderer's blend weighs); `mpi.json` with the reference
+(D,) and confidence (D, H, W) uint8, which the renderer's blend weighs: how surely the
+reference saw each plane pixel (planes.reference_confidence) times how well the fitted MPI
+reproduces its training views there (fit.plane_residuals, falling by 1/e per
+`residual_scale` of error); `mpi.json` with the reference
 cameras (widened grid), the training views each used and the fit's losses;
 `planes/mpi_<k>/plane_<i>.png` (straight-alpha RGBA, exported to out/mpi/planes/) with
 `planes/mpi_<k>/planes.json` (each plane's depth).
@@ -52,6 +54,7 @@ class MpiParams(Params):
     lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
     lambda_tv: float = param(0.01, "weight of the total variation of alpha (smooth layers)", ge=0)
     lambda_sparsity: float = param(0.002, "weight of a (1 - a): alpha near 0 or 1 (no fog)", ge=0)
+    residual_scale: float = param(0.02, "a plane pixel's blend confidence falls by 1/e per this much of its MPI's fit residual there (mean absolute error of its training views, RGB in [0, 1]; 0: not used)", ge=0)
     prune_alpha: float = param(0.1, "plane pixels fainter than this alpha two thirds into the fit are made transparent and the fit goes on without them (faster rendering; 0: none)", ge=0, lt=1)
     max_spread_deg: float = param(35.0, "views turning more than this from their mean direction make the capture not forward-facing (a warning)", gt=0)
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
@@ -72,8 +75,8 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     reference sees too few SfM points to bound the planes. progress(step, loss) per step."""
     import torch
 
-    from .fit import FitOptions, MpiModel, fit, plane_sweep_init, working_camera
-    from .planes import Mpi, PlaneGrid, plane_bounds
+    from .fit import FitOptions, MpiModel, fit, plane_residuals, plane_sweep_init, working_camera
+    from .planes import Mpi, PlaneGrid, plane_bounds, residual_trust
 
     xyz = sfm.points[0]
     ref = working_camera(cams[r], p.max_size)
@@ -89,11 +92,12 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
                       lambda_sparsity=p.lambda_sparsity, prune_alpha=p.prune_alpha, seed=seed)
     model = MpiModel(grid, plane_sweep_init(grid, views, opts.init_temperature, opts.init_window))
     losses = fit(model, views, background, opts, progress=progress)
+    trust = residual_trust(plane_residuals(model, views, background), p.residual_scale)
     with torch.no_grad():
         rgba = model.rgba().numpy()
     info = {"reference": ref.name, "camera": grid.camera.to_json(), "near": bounds[0], "far": bounds[1], "views": names,
             "final_loss": float(np.mean(losses[-50:])) if losses else None, "losses": losses[:: max(1, len(losses) // 200)]}
-    return Mpi.from_rgba(grid, rgba, pad), rgba, info
+    return Mpi.from_rgba(grid, rgba, pad, trust), rgba, info
 
 
 def _export_planes(folder, mpi, rgba: np.ndarray) -> None:
@@ -173,7 +177,7 @@ def space_needed(inputs, params: MpiParams, source) -> int:
 
 STAGE = Stage(
     name="mpi",
-    version="2",
+    version="3",
     params=MpiParams,
     needs=("sfm", "split", "ingest"),
     run=run,
