@@ -115,9 +115,9 @@ def _warp(planes: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
 
 
 def _onto_planes(grid: PlaneGrid, cam: Camera, img: np.ndarray):
-    """Per plane (nearest first), an (h, w) image of `cam` (h', w', C) float32 or (h', w')
-    warped onto the plane's pixels: (inside (H, W) uint8, 1 where the plane pixel is in
-    the image; warped (H, W, ...) float32, 0 outside)."""
+    """`img`, a (h, w, C) or (h, w) float32 image in `cam`, warped onto each plane in turn
+    (nearest first): yields (inside, warped), inside (H, W) uint8 (1 where the plane pixel
+    is in the image) and warped (H, W, C) or (H, W) float32 (0 outside)."""
     import cv2
 
     W, H = grid.camera.width, grid.camera.height
@@ -134,7 +134,7 @@ def _onto_planes(grid: PlaneGrid, cam: Camera, img: np.ndarray):
         yield inside, warped
 
 
-def plane_residuals(model: "MpiModel", views: list[tuple[Camera, np.ndarray]], background: np.ndarray) -> np.ndarray:
+def plane_residuals(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray) -> np.ndarray:
     """(D, H, W) how badly the fitted MPI reproduces its own training views at each plane
     pixel: the views' absolute error (mean over RGB in [0, 1]) carried onto every plane and
     averaged over the views that see the plane pixel; NaN where none does. On the plane a
