@@ -403,9 +403,8 @@ def test_plane_residuals_mark_where_the_fitted_mpi_misses_its_photos():
     grid = PlaneGrid.around(REF, 2.0, 20.0, 6, pad=8)
     truth = Mpi(grid, _textured_plane(grid, 3, seed=4))
     bg = np.zeros(3, np.float32)
-    a = truth.planes[..., 3:4].astype(np.float32) / 255
-    rgba = np.concatenate([truth.planes[..., :3] / np.maximum(a * 255, 1e-6) * a, a], -1).transpose(0, 3, 1, 2)
-    model = MpiModel(grid, np.clip(rgba, 0, 1).astype(np.float32))
+    # every alpha is 0 or 1, so the premultiplied planes are the straight RGBA the model takes
+    model = MpiModel(grid, truth.planes.transpose(0, 3, 1, 2).astype(np.float32) / 255)
     views = []
     for k, eye in enumerate([(0, 0, 0), (0.2, 0, 0), (0, 0.2, 0)]):
         cam = _camera(eye, name=f"v{k}")

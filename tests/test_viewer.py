@@ -7,7 +7,6 @@ import shutil
 import socket
 import urllib.request
 
-import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
