@@ -46,7 +46,7 @@ def parse(config: str):
     for item in filter(None, sets.split(",")):
         key, value = item.split("=")
         default = getattr(MpiParams(), key)
-        overrides[key] = type(default)(value)
+        overrides[key] = value.lower() in ("1", "true", "yes") if isinstance(default, bool) else type(default)(value)
     assert set(overrides) <= set(fields)
     return name, dataclasses.replace(MpiParams(), **overrides)
 
