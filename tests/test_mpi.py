@@ -249,6 +249,21 @@ def test_plane_sweep_init_puts_a_textured_plane_on_its_depth():
     assert (centre == 5).mean() > 0.8
 
 
+def test_plane_sweep_init_extends_the_photos_edges_onto_plane_pixels_none_sees():
+    """The reference photo alone on a grid padded by 8 pixels: the pad, which no photo
+    sees, takes the colour of the nearest pixel the photo sees on each plane (its frame's
+    edge), not a flat grey; inside the frame every plane holds the photo."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 4, pad=8)
+    rng = np.random.default_rng(5)
+    photo = rng.uniform(0, 1, (H, W, 3)).astype(np.float32)
+    colour = plane_sweep_init(grid, [(REF, photo)], temperature=0.0003, window=5)[:, :3].transpose(0, 2, 3, 1)
+    for i in range(len(grid.depths)):
+        np.testing.assert_allclose(colour[i, 8:-8, 8:-8], photo, atol=1e-5)
+        np.testing.assert_allclose(colour[i, 0, 0], photo[0, 0], atol=1e-5)  # the corner: the photo's corner
+        np.testing.assert_allclose(colour[i, 8 + 20, :8], np.repeat(photo[20, :1], 8, 0), atol=1e-5)  # left of row 20
+        np.testing.assert_allclose(colour[i, -1, 8 + 30], photo[-1, 30], atol=1e-5)  # below column 30
+
+
 def test_pruned_plane_pixels_stay_transparent_and_the_fit_still_fits():
     """Pruning two thirds into the fit clears the faint plane pixels for good (0 in the
     stored uint8 after the remaining steps) and keeps the opaque ones: the fitted MPI still
@@ -396,7 +411,7 @@ def test_mpi_stage_warns_on_a_capture_that_is_not_forward_facing(small_depth_run
 def test_plane_residuals_mark_where_the_fitted_mpi_misses_its_photos():
     """An MPI whose opaque plane 3 reproduces its views but for a square that the photos
     show brighter: on plane 3 the residual is high where the square's rays meet it and
-    about 0 elsewhere; trust falls there and stays 1 where no view looks."""
+    about 0 elsewhere; trust falls there, and is 0 where no view looks (made up)."""
     from pipeline.methods.mpi.fit import plane_residuals
     from pipeline.methods.mpi.planes import residual_trust
 
@@ -420,5 +435,5 @@ def test_plane_residuals_mark_where_the_fitted_mpi_misses_its_photos():
     assert np.nanmax(rest) < 0.02
     trust = residual_trust(res, 0.02)
     assert trust[3, 8 + 36, 8 + 48] < 0.01 and trust[3, 8 + 10, 8 + 10] > 0.5
-    assert np.isnan(res[3, 0, 0]) and trust[3, 0, 0] == 1.0  # the pad's corner: no view sees it
+    assert np.isnan(res[3, 0, 0]) and trust[3, 0, 0] == 0.0  # the pad's corner: no view sees it
     assert (residual_trust(res, 0.0) == 1).all()

@@ -157,7 +157,8 @@ def plane_residuals(model: MpiModel, views: list[tuple[Camera, np.ndarray]], bac
 def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], temperature: float, window: int = 5) -> np.ndarray:
     """(D, 4, H, W) initial RGBA: the mean of the photos warped onto each plane, and
     alphas whose front-to-back weights are a softmax over the planes of minus the photos'
-    disagreement (colour variance) there."""
+    disagreement (colour variance) there. A plane pixel no photo sees takes the colour of
+    the nearest one a photo sees on its plane."""
     import cv2
 
     D = len(grid.depths)
@@ -189,8 +190,23 @@ def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], te
         alpha[i] = np.clip(wts[i] / np.maximum(left, 1e-6), 0, 1)
         left = left - wts[i]
     alpha[-1] = np.maximum(alpha[-1], 0.99)  # the farthest plane closes the stack
-    fill = np.where(seen[..., None], mu, 0.5)
-    return np.concatenate([fill.transpose(0, 3, 1, 2), alpha[:, None]], axis=1)
+    return np.concatenate([_extend_seen(mu, seen).transpose(0, 3, 1, 2), alpha[:, None]], axis=1)
+
+
+def _extend_seen(colour: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """(D, H, W, 3) plane colours with each plane pixel no photo saw (seen (D, H, W) False)
+    given the colour of the nearest one that a photo saw on its plane (grey where none
+    did): the edges of the photos extended, not a flat colour the fit cannot reach."""
+    from scipy.ndimage import distance_transform_edt
+
+    out = np.full_like(colour, 0.5)
+    for i in range(len(colour)):
+        if seen[i].all():
+            out[i] = colour[i]
+        elif seen[i].any():
+            iy, ix = distance_transform_edt(~seen[i], return_distances=False, return_indices=True)
+            out[i] = colour[i][iy, ix]
+    return out
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:

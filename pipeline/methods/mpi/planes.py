@@ -96,11 +96,12 @@ def reference_confidence(alpha: np.ndarray, pad: int) -> np.ndarray:
 
 def residual_trust(residual: np.ndarray, scale: float) -> np.ndarray:
     """(D, H, W) in (0, 1]: exp(-residual / scale), from an MPI's fit residual at each
-    plane pixel (fit.plane_residuals: mean absolute error, RGB in [0, 1]; NaN, where no
-    training view sees the pixel, is trusted as 1). scale 0: 1 everywhere."""
+    plane pixel (fit.plane_residuals: mean absolute error, RGB in [0, 1]). NaN, where no
+    training view sees the pixel, is trusted as 0: what the MPI holds there is made up, and
+    another MPI that saw it wins the blend. scale 0: 1 everywhere."""
     if scale <= 0:
         return np.ones_like(residual)
-    return np.exp(-np.nan_to_num(residual, nan=0.0) / scale)
+    return np.exp(-np.nan_to_num(residual, nan=np.inf) / scale)
 
 
 @dataclass

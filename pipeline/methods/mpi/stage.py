@@ -177,7 +177,7 @@ def space_needed(inputs, params: MpiParams, source) -> int:
 
 STAGE = Stage(
     name="mpi",
-    version="3",
+    version="4",
     params=MpiParams,
     needs=("sfm", "split", "ingest"),
     run=run,
