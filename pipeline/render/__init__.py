@@ -21,7 +21,10 @@ BACKGROUND = np.array([0.5, 0.5, 0.5], np.float32)  # neutral grey where no prox
 # background, detected at ingest, else grey), a colour, or random (Gaussian training only:
 # a new colour each step; rendered as auto).
 BackgroundChoice = Literal["auto", "white", "black", "grey", "random"]
-BACKGROUND_HELP = "colour where the proxy covers nothing: auto (the plain background detected in the photos, else grey), white, black, grey"
+BACKGROUND_HELP = (
+    "colour where the proxy covers nothing: auto (the plain background detected in the photos, else grey; planar, mesh "
+    "and ldi then carry the covered pixels' colours into the empty ones, pipeline.render.empty), white, black, grey"
+)
 NAMED_BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.5, 0.5, 0.5)}
 
 

@@ -10,6 +10,7 @@ from .stage import STAGE
 
 def load(artifacts):
     from ...render import background_rgb
+    from ...render.empty import with_empty_extended
     from ...stages.ingest import read_manifest
     from ...stages.sfm import read_sfm
     from .render import LayeredDepthImage, LdiRenderer
@@ -17,8 +18,9 @@ def load(artifacts):
 
     params, refs = read_ldis(artifacts["ldi"])
     ldis = [LayeredDepthImage(r.camera, r.offsets, r.depth, r.color, params.layers, r.support) for r in refs]
-    background = background_rgb(params.background, read_manifest(artifacts["ingest"]).background)
-    return LdiRenderer(ldis, read_sfm(artifacts["sfm"]).radius, background=background)
+    detected = read_manifest(artifacts["ingest"]).background
+    background = background_rgb(params.background, detected)
+    return with_empty_extended(LdiRenderer(ldis, read_sfm(artifacts["sfm"]).radius, background=background), params.background, detected)
 
 
 MAX_PREVIEW_POINTS = 200_000
@@ -48,7 +50,7 @@ METHOD = Method(
     name="ldi",
     proxy=STAGE,
     load=load,
-    renderer_version="3",
+    renderer_version="4",
     render_inputs=("sfm", "ingest"),
     help="layered depth images: depth maps warped into a few references, surfaces behind the front kept as layers",
     preview=preview,

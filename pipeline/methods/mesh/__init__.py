@@ -12,6 +12,7 @@ from .stage import STAGE
 
 def load(artifacts):
     from ...render import background_rgb
+    from ...render.empty import with_empty_extended
     from ...stages.ingest import read_manifest
     from ...stages.sfm import read_sfm
     from ...stages.split import read_split
@@ -21,14 +22,17 @@ def load(artifacts):
     params = STAGE.params_of(artifacts["mesh"])
     mesh = read_mesh(artifacts["mesh"], with_atlas=params.blend == "baked")
     sfm = read_sfm(artifacts["sfm"])
-    background = background_rgb(params.background, read_manifest(artifacts["ingest"]).background)
+    detected = read_manifest(artifacts["ingest"]).background
+    background = background_rgb(params.background, detected)
     if params.blend == "baked" and mesh.texture is not None:
         grey = np.full((len(mesh.atlas_vertices), 3), 0.5, np.float32)
-        return MeshRenderer(mesh.atlas_vertices, mesh.atlas_faces, grey, "baked", [], sfm.radius, uvs=mesh.uvs,
-                            texture=mesh.texture, background=background)
+        renderer = MeshRenderer(mesh.atlas_vertices, mesh.atlas_faces, grey, "baked", [], sfm.radius, uvs=mesh.uvs,
+                                texture=mesh.texture, background=background)
+        return with_empty_extended(renderer, params.background, detected)
     sources = sfm.views(read_split(artifacts["split"]).train, max_size=params.photo_max_size) if params.blend == "ulr" else []
-    return MeshRenderer(mesh.vertices, mesh.faces, mesh.colors, params.blend, sources, sfm.radius,
-                        backdrop=params.backdrop, background=background)
+    renderer = MeshRenderer(mesh.vertices, mesh.faces, mesh.colors, params.blend, sources, sfm.radius,
+                            backdrop=params.backdrop, background=background)
+    return with_empty_extended(renderer, params.background, detected)
 
 
 def preview(artifacts):
@@ -44,7 +48,7 @@ METHOD = Method(
     name="mesh",
     proxy=STAGE,
     load=load,
-    renderer_version="7",
+    renderer_version="8",
     render_inputs=("sfm", "split", "ingest"),
     help="fused mesh (TSDF + Poisson) with view-dependent texture mapping from the photos",
     preview=preview,

@@ -9,6 +9,7 @@ from .stage import STAGE
 
 def load(artifacts):
     from ...render import background_rgb
+    from ...render.empty import with_empty_extended
     from ...stages.ingest import read_manifest
     from ...stages.sfm import read_sfm
     from .render import PlanarRenderer, PlanarView
@@ -19,8 +20,9 @@ def load(artifacts):
     planes = {v["name"]: v for v in read_planes(artifacts["planar"])}
     views = [PlanarView.of(cam, planes[cam.name]["normal"], planes[cam.name]["offset"], img)
              for cam, img in sfm.iter_views(list(planes), max_size=params.photo_max_size)]
-    background = background_rgb(params.background, read_manifest(artifacts["ingest"]).background)
-    return PlanarRenderer(views, sfm.radius, background=background)
+    detected = read_manifest(artifacts["ingest"]).background
+    background = background_rgb(params.background, detected)
+    return with_empty_extended(PlanarRenderer(views, sfm.radius, background=background), params.background, detected)
 
 
 def preview(artifacts):
@@ -53,7 +55,7 @@ METHOD = Method(
     name="planar",
     proxy=STAGE,
     load=load,
-    renderer_version="2",
+    renderer_version="3",
     render_inputs=("sfm", "ingest"),
     help="Photo Tourism planes: a plane per photo, the nearest photos warped and blended (fast, flat)",
     preview=preview,
