@@ -75,6 +75,8 @@ def test_the_wrapper_fills_every_render_and_passes_the_rest_through():
     wrapped = with_empty_extended(_Blender(), "auto", None)
     assert isinstance(wrapped, EmptyExtended)
     assert wrapped.sources == 3
+    wrapped.sources = 2  # settings reach the wrapped renderer
+    assert wrapped.renderer.sources == 2 and "sources" not in vars(wrapped)
     w = 60
     assert wrapped.render(None).rgb[0, -1, 0] != 0.5
     assert wrapped.render_without(None, "v0").rgb[0, -1, 0] != 0.5

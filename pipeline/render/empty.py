@@ -43,10 +43,14 @@ def extend_into_empty(result: RenderResult) -> RenderResult:
 
 class EmptyExtended:
     """A renderer whose empty pixels are filled by extend_into_empty; everything else
-    (render_without where the renderer has it, its attributes) is the wrapped renderer's."""
+    (render_without where the renderer has it, its attributes, read or set) is the wrapped
+    renderer's."""
 
     def __init__(self, renderer):
-        self.renderer = renderer
+        object.__setattr__(self, "renderer", renderer)
+
+    def __setattr__(self, name, value):
+        setattr(self.renderer, name, value)  # a setting of the renderer (the mesh's blend, ...)
 
     def render(self, camera) -> RenderResult:
         return extend_into_empty(self.renderer.render(camera))
