@@ -17,7 +17,6 @@ benchmarks/results/mpi_ablation.json with the fit time of each.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -38,17 +37,15 @@ CONFIGS = [
 
 
 def parse(config: str):
+    """'NAME:param=value,param=value' -> (NAME, MpiParams): the values read and checked as
+    `ibr run --set mpi.param=value` reads them."""
+    from pipeline.core.config import parse_set
+    from pipeline.core.params import build_params
     from pipeline.methods.mpi.stage import MpiParams
 
     name, _, sets = config.partition(":")
-    fields = {f.name: f.type for f in dataclasses.fields(MpiParams)}
-    overrides = {}
-    for item in filter(None, sets.split(",")):
-        key, value = item.split("=")
-        default = getattr(MpiParams(), key)
-        overrides[key] = value.lower() in ("1", "true", "yes") if isinstance(default, bool) else type(default)(value)
-    assert set(overrides) <= set(fields)
-    return name, dataclasses.replace(MpiParams(), **overrides)
+    overrides = {param: value for _, param, value in (parse_set(f"mpi.{item}") for item in filter(None, sets.split(",")))}
+    return name, build_params("mpi", MpiParams, overrides)
 
 
 def main() -> None:
