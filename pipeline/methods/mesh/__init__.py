@@ -28,10 +28,10 @@ def load(artifacts):
         grey = np.full((len(mesh.atlas_vertices), 3), 0.5, np.float32)
         renderer = MeshRenderer(mesh.atlas_vertices, mesh.atlas_faces, grey, "baked", [], sfm.radius, uvs=mesh.uvs,
                                 texture=mesh.texture, background=background)
-        return with_empty_extended(renderer, params.background, detected)
-    sources = sfm.views(read_split(artifacts["split"]).train, max_size=params.photo_max_size) if params.blend == "ulr" else []
-    renderer = MeshRenderer(mesh.vertices, mesh.faces, mesh.colors, params.blend, sources, sfm.radius,
-                            backdrop=params.backdrop, background=background)
+    else:
+        sources = sfm.views(read_split(artifacts["split"]).train, max_size=params.photo_max_size) if params.blend == "ulr" else []
+        renderer = MeshRenderer(mesh.vertices, mesh.faces, mesh.colors, params.blend, sources, sfm.radius,
+                                backdrop=params.backdrop, background=background)
     return with_empty_extended(renderer, params.background, detected)
 
 
