@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, fill_holes, splat
+from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.references import choose_references, coverage_quality, facility_location, view_samples
 from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo
@@ -109,6 +109,37 @@ def test_splat_keeps_the_nearest_surface_and_fill_uses_the_background():
     zb[:, 3:], col[:, 3:] = 9.0, (0, 0, 1)
     zb, col = fill_holes(zb, col, 1)
     assert (zb[:, 2] == 9.0).all() and (col[:, 2] == (0, 0, 1)).all()
+
+
+def test_splat_keeps_a_receding_surface_in_place():
+    """A row of samples one pixel apart whose depth grows along the row (a wall seen
+    obliquely), coloured by their column: each pixel shows its own sample's colour. The
+    nearest sample alone would win every pixel its square overlaps and shift the row by a
+    pixel towards the far side."""
+    n = 40
+    u = np.arange(n, dtype=np.float32) + 0.5
+    v = np.full(n, 5.5, np.float32)
+    z = (10.0 * (1.0 + 0.002 * np.arange(n))).astype(np.float32)  # 0.2 % deeper a pixel
+    size = np.full(n, 1.05, np.float32)
+    color = np.repeat((np.arange(n, dtype=np.float32) / n)[:, None], 3, 1)
+    zbuf, rgb, shown = splat(u, v, z, size, color, n, 11)
+    inner = np.arange(1, n - 1)
+    np.testing.assert_allclose(rgb[5, inner, 0], inner / n, atol=1e-4)
+    assert (shown[5, inner] == inner).all(), "each pixel is weighted most by its own sample"
+    assert (zbuf[5, inner] == z[inner - 1]).all(), "the depth is the nearest sample's"
+
+
+def test_blend_pair_blends_agreeing_surfaces_and_keeps_the_nearest_references_otherwise():
+    inf = np.inf
+    z1 = np.array([[2.0, 2.0, inf, 2.0]], np.float32)
+    z2 = np.array([[2.02, 5.0, 3.0, 5.0]], np.float32)
+    rgb1, rgb2 = np.zeros((1, 4, 3), np.float32), np.ones((1, 4, 3), np.float32)
+    lay1, lay2 = np.array([[1, 0, -1, 0]], np.int32), np.array([[0, 2, 1, 1]], np.int32)
+    inf1, inf2 = np.array([[False, False, False, True]]), np.zeros((1, 4), bool)
+    blend_pair(z1, rgb1, lay1, inf1, z2, rgb2, lay2, inf2, 0.75)
+    np.testing.assert_allclose(rgb1[0, :, 0], [0.25, 0.0, 1.0, 1.0])
+    np.testing.assert_allclose(z1[0], [2.0, 2.0, 3.0, 5.0])
+    assert lay1.tolist() == [[0, 0, 1, 1]]
 
 
 def _plane_scene():

@@ -4,7 +4,9 @@ For a novel camera, the one or two reference LDIs nearest it (pipeline.render.vi
 are warped: every layer sample is unprojected from its reference pixel and projected into
 the novel camera, then splatted as a square whose side is the sample's footprint (the
 reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
-z-buffer, so the nearest surface wins and no cracks open. The references are blended by
+z-buffer, so the nearest surface wins and no cracks open; the samples of that surface
+that reach a pixel blend there, weighted by their distance to it, so the surface stays
+where its samples are (splat). The references are blended by
 proximity where they see the same surface (depths within DEPTH_AGREE); where they
 disagree the nearest reference's surface stays, unless the ldi stage inferred it (support
 0, filled where no depth sample landed) and the other's is observed. Every reference is
@@ -27,34 +29,69 @@ from ...render import BACKGROUND, RenderResult, view_costs
 
 DEPTH_AGREE = 0.03  # relative depth within which two references show the same surface
 FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
+BLEND_DEPTH = 0.02  # relative depth behind a pixel's nearest sample within which samples blend there
 FALLBACK_MIN_EMPTY = 0.01  # farther references are warped while this share of the frame is empty
 
 
 @njit(cache=True)
 def splat(u, v, z, size, color, width, height):
-    """Z-buffered square splats. u, v (N,) pixel coordinates, z (N,) depth, size (N,)
-    side in pixels, color (N, 3). Returns depth (H, W) (inf = empty), rgb (H, W, 3), and
-    the index of the sample shown (H, W) int32 (-1 = empty)."""
+    """Z-buffered square splats, blended. u, v (N,) pixel coordinates, z (N,) depth,
+    size (N,) side in pixels, color (N, 3). A sample covers every pixel its square
+    overlaps; a pixel shows the samples within BLEND_DEPTH (relative) of its nearest,
+    weighted by a tent around each sample's centre (one pass: a sample nearer than that
+    starts the pixel afresh). Returns depth (H, W) of the nearest (inf = empty), rgb
+    (H, W, 3), and the index of the sample weighted most (H, W) int32 (-1 = empty)."""
     zbuf = np.full((height, width), np.inf, np.float32)
-    rgb = np.zeros((height, width, 3), np.float32)
+    acc = np.zeros((height, width, 3), np.float32)
+    wsum = np.zeros((height, width), np.float32)
+    best = np.zeros((height, width), np.float32)
     shown = np.full((height, width), -1, np.int32)
+    near = 1.0 / (1.0 + BLEND_DEPTH)
+    # The nearest sample alone would let every near sample's square overwrite its farther
+    # neighbours' on a surface that recedes across the view, shifting the surface towards
+    # its far side; weighting the samples of the front surface by their centres' distance
+    # to the pixel centre keeps it in place (and antialiases).
     for k in range(u.shape[0]):
-        if not z[k] > 0:
+        zk = z[k]
+        if not zk > 0:
             continue
         h = 0.5 * size[k]
+        r = 1.0 / (h + 0.5)
         x0 = max(0, int(np.floor(u[k] - h)))
         x1 = min(width, int(np.floor(u[k] + h)) + 1)
         y0 = max(0, int(np.floor(v[k] - h)))
         y1 = min(height, int(np.floor(v[k] + h)) + 1)
+        c0, c1, c2 = color[k, 0], color[k, 1], color[k, 2]
         for y in range(y0, y1):
+            wy = max(1e-3, 1.0 - abs(y + 0.5 - v[k]) * r)
             for x in range(x0, x1):
-                if z[k] < zbuf[y, x]:
-                    zbuf[y, x] = z[k]
-                    rgb[y, x, 0] = color[k, 0]
-                    rgb[y, x, 1] = color[k, 1]
-                    rgb[y, x, 2] = color[k, 2]
+                zp = zbuf[y, x]
+                if zk * near > zp:
+                    continue  # behind the surface shown here
+                w = wy * max(1e-3, 1.0 - abs(x + 0.5 - u[k]) * r)
+                if zk < zp * near:  # in front of it: the pixel starts afresh
+                    acc[y, x, 0] = 0.0
+                    acc[y, x, 1] = 0.0
+                    acc[y, x, 2] = 0.0
+                    wsum[y, x] = 0.0
+                    best[y, x] = 0.0
+                if zk < zp:
+                    zbuf[y, x] = zk
+                acc[y, x, 0] += w * c0
+                acc[y, x, 1] += w * c1
+                acc[y, x, 2] += w * c2
+                wsum[y, x] += w
+                if w > best[y, x]:
+                    best[y, x] = w
                     shown[y, x] = k
-    return zbuf, rgb, shown
+    for y in range(height):
+        for x in range(width):
+            if wsum[y, x] > 0:
+                s = 1.0 / wsum[y, x]
+                acc[y, x, 0] *= s
+                acc[y, x, 1] *= s
+                acc[y, x, 2] *= s
+    return zbuf, acc, shown
 
 
 @njit(cache=True, parallel=True)
@@ -112,6 +149,32 @@ def fill_holes(zbuf, rgb, passes):
         if changed == 0:
             break
     return zbuf, rgb
+
+
+@njit(cache=True)
+def blend_pair(z1, rgb1, lay1, inf1, z2, rgb2, lay2, inf2, a):
+    """The two nearest references' warps composited into the first's arrays, in place
+    (depth (H, W), rgb (H, W, 3), layer (H, W), inferred (H, W) as LayeredDepthImage.warp
+    returns): where both show the same surface (depths within DEPTH_AGREE) their colours
+    blend with weight a for the first; where they disagree the first's surface stays,
+    unless it is inferred and the second's observed; where only the second has a surface
+    it is taken."""
+    h, w = z1.shape
+    for y in range(h):
+        for x in range(w):
+            d1, d2 = z1[y, x], z2[y, x]
+            f1, f2 = np.isfinite(d1), np.isfinite(d2)
+            if not f2:
+                continue
+            if f1 and abs(d1 - d2) <= DEPTH_AGREE * min(d1, d2):
+                for c in range(3):
+                    rgb1[y, x, c] = a * rgb1[y, x, c] + (1.0 - a) * rgb2[y, x, c]
+                lay1[y, x] = min(lay1[y, x], lay2[y, x])
+            elif not f1 or (inf1[y, x] and not inf2[y, x]):
+                for c in range(3):
+                    rgb1[y, x, c] = rgb2[y, x, c]
+                z1[y, x] = d2
+                lay1[y, x] = lay2[y, x]
 
 
 class LayeredDepthImage:
@@ -178,17 +241,8 @@ class LdiRenderer:
         w = 1.0 / np.maximum(costs[order], 1e-6)
         zbuf, rgb, lay, inf = warps[0]
         if len(warps) > 1:
-            z2, rgb2, lay2, inf2 = warps[1]
-            f1, f2 = np.isfinite(zbuf), np.isfinite(z2)
-            both = f1 & f2
-            with np.errstate(invalid="ignore"):
-                same = both & (np.abs(zbuf - z2) <= DEPTH_AGREE * np.minimum(zbuf, z2))
-            a = w[0] / (w[0] + w[1])
-            rgb[same] = a * rgb[same] + (1 - a) * rgb2[same]
-            # where they disagree the nearest stays, unless only the second's surface is observed
-            take2 = (f2 & ~f1) | (both & ~same & inf & ~inf2)
-            rgb[take2], zbuf[take2], lay[take2] = rgb2[take2], z2[take2], lay2[take2]
-            lay[same] = np.minimum(lay[same], lay2[same])
+            a = float(w[0] / (w[0] + w[1]))
+            blend_pair(zbuf, rgb, lay, inf, *warps[1], a)
         for i in ranked[self.blend:]:
             # what the nearest references do not see, a farther one may: it fills only that
             empty = ~np.isfinite(zbuf)
