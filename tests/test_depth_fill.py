@@ -78,3 +78,25 @@ def test_a_small_island_off_the_surface_is_a_floater_and_one_on_it_is_kept():
     assert s2[o2[floater]] == 0 and abs(d2[o2[floater]] - 2.0) < 1e-6 and (c2[o2[floater]] == 0.25).all()
     assert s2[o2[on_surface]] > 0 and d2[o2[on_surface]] == np.float64(2.05).astype(d2.dtype)
     assert (np.diff(o2) == 1).all()
+
+
+def test_the_fill_takes_large_islands_of_unconfirmed_depth_and_interpolates_elsewhere():
+    """Rows 0-9 hold confirmed samples at depth 2; the reference's own unconfirmed depths
+    put a 10x10 block at depth 1 (a surface too few views confirm) and a lone pixel at 1
+    (speckle): the block keeps its depth as inferred samples, the speckle is interpolated."""
+    h, w = 50, 50
+    rgb = np.full((h, w, 3), 0.25)
+    pix = np.arange(10 * w)
+    z = np.full(len(pix), 2.0)
+    offsets, depth, col, support = merge_layers(pix, z, np.ones((len(pix), 3)), np.ones(len(pix)), h * w, 0.02, 4, 0.5)
+    weak = np.zeros((h, w), np.float32)
+    weak[30:40, 10:20] = 1.0
+    weak[45, 45] = 1.0
+    o2, d2, _, s2 = complete_front_layer(offsets, depth, col, support, rgb, weak)
+    front = d2[o2[:-1]].reshape(h, w)
+    np.testing.assert_allclose(front[30:40, 10:20], 1.0)
+    assert (s2[o2[:-1]].reshape(h, w)[30:40, 10:20] == 0).all(), "inferred, not observed"
+    assert front[45, 45] > 1.2, "a speckle of unconfirmed depth does not pin the fill"
+    np.testing.assert_allclose(front[:10], 2.0)
+    o3, d3, _, _ = complete_front_layer(offsets, depth, col, support, rgb)
+    np.testing.assert_allclose(d3[o3[:-1]], 2.0, err_msg="without them the fill is the confirmed plane")

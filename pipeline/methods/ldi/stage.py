@@ -16,7 +16,12 @@ and an LDI built from them alone renders those parts as background. With `fill_u
 a reference pixel that no depth sample reaches gets one front sample: the reference
 photo's own colour at a depth filled from the covered pixels around it (harmonic in
 inverse depth, depth_fill.py: exact inside a plane, never beyond the nearest and
-farthest surfaces seen), marked by support 0 (inferred, not observed).
+farthest surfaces seen), marked by support 0 (inferred, not observed). With
+`fill_from_unconfirmed` the reference's own depths that passed the depth stage but too
+few views confirm to be samples (`min_consistent`) give the fill its depth where they
+form islands of at least MIN_ANCHOR_SHARE of the image: on a surface only a few views see
+well (a capture's edge, a wide baseline) they beat an interpolation from elsewhere, and
+speckles of them are too often wrong.
 
 With `front_from_photo` each pixel's front layer takes its colour from the reference's
 own photo rather than the mean of the samples merged into it: along each reference ray
@@ -55,7 +60,7 @@ from .references import choose_references
 VIEWS_PER_REFERENCE = 4
 MIN_REFERENCES = 8
 MAX_REFERENCES = 32  # every reference is held in memory while rendering
-MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth needs to pin the fill
+MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth (confirmed or not) needs to pin the fill
 FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
 
 
@@ -73,6 +78,7 @@ class LdiParams(Params):
     min_consistent: int = param(4, "depths fewer neighbouring views confirm are left out (every kept sample is warped into the new views, so a wrong one is a visible floater; the depth stage keeps what depth.min_consistent views confirm)", ge=1)
     max_seen_through: int = param(0, "depths that more neighbouring views see through (each sees a surface beyond the point: it floats in space they see empty) are left out", ge=0)
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
+    fill_from_unconfirmed: bool = param(True, "the fill takes the reference's own depths that fewer than min_consistent views confirm where it has them, and interpolates only where it has none")
     front_from_photo: bool = param(True, "each pixel's front layer takes the reference photo's colour (sharp) instead of the mean of the views' samples")
     background: BackgroundChoice = param("auto", BACKGROUND_HELP)
 
@@ -119,14 +125,16 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
     )
 
 
-def complete_front_layer(offsets, depth, color, support, rgb):
+def complete_front_layer(offsets, depth, color, support, rgb, weak=None):
     """Give each pixel of the reference without a layer one front sample: colour from the
     reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
     the covered pixels' front layers, support 0. Arrays as from merge_layers (offsets
     (H*W + 1,), depth (M,), color (M, 3), support (M,)); returns new ones, in the same order
     per pixel, with the original samples unchanged, except those of floaters: pixels of a
     small island of depth (under MIN_ANCHOR_SHARE of the image) whose front depth is off
-    the filled surface by more than FLOATER_GAP, which get an inferred sample instead."""
+    the filled surface by more than FLOATER_GAP, which get an inferred sample instead.
+    weak (H, W): the reference's unconfirmed depths (0 = none); where given, its islands
+    of at least MIN_ANCHOR_SHARE of the image are kept by the fill as they are."""
     from scipy.ndimage import label
 
     from .depth_fill import harmonic_fill
@@ -145,6 +153,16 @@ def complete_front_layer(offsets, depth, color, support, rgb):
     anchor = covered & (sizes[islands.ravel()] >= MIN_ANCHOR_SHARE * h * w)
     if not anchor.any():
         anchor = covered
+    if weak is not None:
+        # the reference's own depths that too few views confirm to be samples still beat
+        # an interpolation where it has nothing else
+        known_weak = ~covered & (weak.ravel() > 0)
+        parts, n = label(known_weak.reshape(h, w), structure=np.ones((3, 3)))
+        big = np.bincount(parts.ravel(), minlength=n + 1) >= MIN_ANCHOR_SHARE * h * w
+        big[0] = False
+        known_weak &= big[parts.ravel()]
+        inv[known_weak] = 1.0 / weak.ravel()[known_weak]
+        anchor = anchor | known_weak
     filled = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
     # an island that also disagrees with the surface filled around it is a floater: its
     # samples are replaced by an inferred one
@@ -197,7 +215,8 @@ def run(ctx: StageContext) -> dict:
             continue
         offsets, depth, color, support = res
         if p.fill_uncovered:
-            offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2])
+            weak = dmaps.confirmed(names[r], 1, p.max_seen_through) if p.fill_from_unconfirmed else None
+            offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2], weak)
         if p.front_from_photo:
             color = front_colour_from_photo(offsets, color, views[r][2])
         per_pixel = np.diff(offsets)
@@ -229,7 +248,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="8",
+    version="10",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
