@@ -125,8 +125,7 @@ def test_splat_keeps_a_receding_surface_in_place():
     zbuf, rgb, shown = splat(u, v, z, size, color, n, 11)
     inner = np.arange(1, n - 1)
     np.testing.assert_allclose(rgb[5, inner, 0], inner / n, atol=1e-4)
-    assert (shown[5, inner] == inner).all(), "each pixel is weighted most by its own sample"
-    assert (zbuf[5, inner] == z[inner - 1]).all(), "the depth is the nearest sample's"
+    assert (zbuf[5, inner] == z[inner - 1]).all() and (shown[5, inner] == inner - 1).all(), "depth and index: the nearest sample's"
 
 
 def test_blend_pair_blends_agreeing_surfaces_and_keeps_the_nearest_references_otherwise():

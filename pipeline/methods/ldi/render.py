@@ -40,54 +40,53 @@ def splat(u, v, z, size, color, width, height):
     overlaps; a pixel shows the samples within BLEND_DEPTH (relative) of its nearest,
     weighted by a tent around each sample's centre (one pass: a sample nearer than that
     starts the pixel afresh). Returns depth (H, W) of the nearest (inf = empty), rgb
-    (H, W, 3), and the index of the sample weighted most (H, W) int32 (-1 = empty)."""
-    zbuf = np.full((height, width), np.inf, np.float32)
-    acc = np.zeros((height, width, 3), np.float32)
-    wsum = np.zeros((height, width), np.float32)
-    best = np.zeros((height, width), np.float32)
-    shown = np.full((height, width), -1, np.int32)
-    near = 1.0 / (1.0 + BLEND_DEPTH)
+    (H, W, 3), and the index of the nearest sample (H, W) int32 (-1 = empty)."""
     # The nearest sample alone would let every near sample's square overwrite its farther
     # neighbours' on a surface that recedes across the view, shifting the surface towards
     # its far side; weighting the samples of the front surface by their centres' distance
     # to the pixel centre keeps it in place (and antialiases).
+    zbuf = np.full((height, width), np.inf, np.float32)
+    acc = np.zeros((height, width, 3), np.float32)
+    wsum = np.zeros((height, width), np.float32)
+    shown = np.full((height, width), -1, np.int32)
+    near = np.float32(1.0 / (1.0 + BLEND_DEPTH))
     for k in range(u.shape[0]):
         zk = z[k]
         if not zk > 0:
             continue
-        h = 0.5 * size[k]
-        r = 1.0 / (h + 0.5)
-        x0 = max(0, int(np.floor(u[k] - h)))
-        x1 = min(width, int(np.floor(u[k] + h)) + 1)
-        y0 = max(0, int(np.floor(v[k] - h)))
-        y1 = min(height, int(np.floor(v[k] + h)) + 1)
+        uk, vk = u[k], v[k]
+        h = np.float32(0.5) * size[k]
+        r = np.float32(1.0) / (h + np.float32(0.5))
+        x0 = max(0, int(np.floor(uk - h)))
+        x1 = min(width, int(np.floor(uk + h)) + 1)
+        y0 = max(0, int(np.floor(vk - h)))
+        y1 = min(height, int(np.floor(vk + h)) + 1)
         c0, c1, c2 = color[k, 0], color[k, 1], color[k, 2]
         for y in range(y0, y1):
-            wy = max(1e-3, 1.0 - abs(y + 0.5 - v[k]) * r)
+            wy = max(np.float32(1e-3), np.float32(1.0) - abs(np.float32(y) + np.float32(0.5) - vk) * r)
             for x in range(x0, x1):
                 zp = zbuf[y, x]
                 if zk * near > zp:
                     continue  # behind the surface shown here
-                w = wy * max(1e-3, 1.0 - abs(x + 0.5 - u[k]) * r)
+                w = wy * max(np.float32(1e-3), np.float32(1.0) - abs(np.float32(x) + np.float32(0.5) - uk) * r)
                 if zk < zp * near:  # in front of it: the pixel starts afresh
-                    acc[y, x, 0] = 0.0
-                    acc[y, x, 1] = 0.0
-                    acc[y, x, 2] = 0.0
-                    wsum[y, x] = 0.0
-                    best[y, x] = 0.0
+                    acc[y, x, 0] = w * c0
+                    acc[y, x, 1] = w * c1
+                    acc[y, x, 2] = w * c2
+                    wsum[y, x] = w
+                else:
+                    acc[y, x, 0] += w * c0
+                    acc[y, x, 1] += w * c1
+                    acc[y, x, 2] += w * c2
+                    wsum[y, x] += w
                 if zk < zp:
                     zbuf[y, x] = zk
-                acc[y, x, 0] += w * c0
-                acc[y, x, 1] += w * c1
-                acc[y, x, 2] += w * c2
-                wsum[y, x] += w
-                if w > best[y, x]:
-                    best[y, x] = w
                     shown[y, x] = k
     for y in range(height):
         for x in range(width):
-            if wsum[y, x] > 0:
-                s = 1.0 / wsum[y, x]
+            s = wsum[y, x]
+            if s > 0:
+                s = np.float32(1.0) / s
                 acc[y, x, 0] *= s
                 acc[y, x, 1] *= s
                 acc[y, x, 2] *= s
