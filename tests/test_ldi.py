@@ -3,6 +3,8 @@ filling from the background only, the stage end to end and a camera far outside.
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, fill_holes, splat
@@ -126,6 +128,30 @@ def test_splat_keeps_a_receding_surface_in_place():
     inner = np.arange(1, n - 1)
     np.testing.assert_allclose(rgb[5, inner, 0], inner / n, atol=1e-4)
     assert (zbuf[5, inner] == z[inner - 1]).all() and (shown[5, inner] == inner - 1).all(), "depth and index: the nearest sample's"
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 300))
+def test_splat_shows_the_nearest_surface_as_a_mix_of_its_own_samples(seed, n):
+    """Random samples on two surfaces far apart in depth (z in [1, 1.01] and [3, 3.03]),
+    the near ones red-ish, the far ones blue-ish: every covered pixel's depth is the nearest
+    sample reaching it, and its colour a mix of only the samples within BLEND_DEPTH of that."""
+    rng = np.random.default_rng(seed)
+    u, v = (rng.random(n) * 12).astype(np.float32), (rng.random(n) * 10).astype(np.float32)
+    far = rng.random(n) < 0.5
+    z = np.where(far, 3.0 + 0.03 * rng.random(n), 1.0 + 0.01 * rng.random(n)).astype(np.float32)
+    size = (1.0 + 2.0 * rng.random(n)).astype(np.float32)
+    color = np.where(far[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]).astype(np.float32)
+    color[:, 1] = rng.random(n)
+    zbuf, rgb, shown = splat(u, v, z, size, color, 12, 10)
+    covered = np.isfinite(zbuf)
+    assert ((shown >= 0) == covered).all()
+    assert (zbuf[covered] == z[shown[covered]]).all(), "the depth is the nearest sample's"
+    near = zbuf < 2.0
+    assert np.allclose(rgb[near][:, 0], 1.0, atol=1e-5) and np.allclose(rgb[near][:, 2], 0.0, atol=1e-5)
+    assert np.allclose(rgb[covered & ~near][:, 0], 0.0, atol=1e-5) and np.allclose(rgb[covered & ~near][:, 2], 1.0, atol=1e-5)
+    assert (rgb[covered, 1] >= color[:, 1].min() - 1e-5).all() and (rgb[covered, 1] <= color[:, 1].max() + 1e-5).all()
+    assert (rgb[~covered] == 0).all()
 
 
 def test_blend_pair_blends_agreeing_surfaces_and_keeps_the_nearest_references_otherwise():
