@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, fill_holes, splat
+from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, close_cracks, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.references import choose_references, coverage_quality, facility_location, view_samples
 from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo
@@ -152,6 +152,26 @@ def test_splat_shows_the_nearest_surface_as_a_mix_of_its_own_samples(seed, n):
     assert np.allclose(rgb[covered & ~near][:, 0], 0.0, atol=1e-5) and np.allclose(rgb[covered & ~near][:, 2], 1.0, atol=1e-5)
     assert (rgb[covered, 1] >= color[:, 1].min() - 1e-5).all() and (rgb[covered, 1] <= color[:, 1].max() + 1e-5).all()
     assert (rgb[~covered] == 0).all()
+
+
+def test_close_cracks_closes_a_crack_in_a_near_surface_and_keeps_an_edge():
+    """A near surface (z 1, red) over the left 6 columns with a one-pixel crack through
+    which the far surface (z 3, blue) shows, and one empty pixel; the far surface on the
+    right: the crack and the empty pixel take the near surface, the edge stays."""
+    z = np.full((8, 10), 3.0, np.float32)
+    z[:, :6] = 1.0
+    rgb = np.zeros((8, 10, 3), np.float32)
+    rgb[:, :6, 0], rgb[:, 6:, 2] = 1.0, 1.0
+    shown = np.arange(80, dtype=np.int32).reshape(8, 10)
+    z[3, 2], rgb[3, 2] = 3.0, (0, 0, 1)  # the crack
+    z[5, 3], rgb[5, 3], shown[5, 3] = np.inf, 0, -1  # a pixel no sample reached
+    before = z.copy()
+    close_cracks(z, rgb, shown)
+    assert z[3, 2] == 1.0 and tuple(rgb[3, 2]) == (1, 0, 0) and shown[3, 2] >= 0
+    assert z[5, 3] == 1.0 and tuple(rgb[5, 3]) == (1, 0, 0) and shown[5, 3] >= 0
+    changed = before != z
+    changed[3, 2] = changed[5, 3] = False
+    assert not changed.any(), "the edge between the surfaces is no crack"
 
 
 def test_blend_pair_blends_agreeing_surfaces_and_keeps_the_nearest_references_otherwise():

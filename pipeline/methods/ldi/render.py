@@ -4,9 +4,11 @@ For a novel camera, the one or two reference LDIs nearest it (pipeline.render.vi
 are warped: every layer sample is unprojected from its reference pixel and projected into
 the novel camera, then splatted as a square whose side is the sample's footprint (the
 reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
-z-buffer, so the nearest surface wins and no cracks open; the samples of that surface
-that reach a pixel blend there, weighted by their distance to it, so the surface stays
-where its samples are (splat). The references are blended by
+z-buffer, so the nearest surface wins; the samples of that surface that reach a pixel
+blend there, weighted by their distance to it, so the surface stays where its samples are
+(splat). A pixel of a warp whose neighbours are nearer nearly all round is a crack in
+their surface (samples spread wider than their squares, at a limb seen more frontally than
+from the reference) and takes that surface (close_cracks). The references are blended by
 proximity where they see the same surface (depths within DEPTH_AGREE); where they
 disagree the nearest reference's surface stays, unless the ldi stage inferred it (support
 0, filled where no depth sample landed) and the other's is observed. Every reference is
@@ -30,6 +32,8 @@ from ...render import BACKGROUND, RenderResult, view_costs
 DEPTH_AGREE = 0.03  # relative depth within which two references show the same surface
 FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
 BLEND_DEPTH = 0.02  # relative depth behind a pixel's nearest sample within which samples blend there
+CRACK_GAP = 0.05  # relative depth by which a crack's neighbours are nearer than it
+CRACK_NEIGHBOURS = 6  # of the 8 neighbours, at least this many nearer make a pixel a crack
 FALLBACK_MIN_EMPTY = 0.01  # farther references are warped while this share of the frame is empty
 
 
@@ -176,6 +180,47 @@ def blend_pair(z1, rgb1, lay1, inf1, z2, rgb2, lay2, inf2, a):
                 lay1[y, x] = lay2[y, x]
 
 
+@njit(cache=True)
+def close_cracks(zbuf, rgb, shown):
+    """Pixels of a warp that show a farther surface (or none) through a crack in a nearer
+    one: at least CRACK_NEIGHBOURS of their 8 neighbours are nearer by more than CRACK_GAP
+    (relative). Each takes the mean colour and depth of those neighbours and the nearest
+    one's sample index, in place; zbuf (H, W) (inf = empty), rgb (H, W, 3), shown (H, W)."""
+    h, w = zbuf.shape
+    z0 = zbuf.copy()  # cracks are judged against the warp as splatted
+    keep = np.float32(1.0 - CRACK_GAP)
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            limit = z0[y, x] * keep
+            n = 0
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    if z0[y + dy, x + dx] < limit:
+                        n += 1
+            if n < CRACK_NEIGHBOURS:
+                continue
+            sz = 0.0
+            r = 0.0
+            g = 0.0
+            b = 0.0
+            best = np.inf
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    zn = z0[y + dy, x + dx]
+                    if zn < limit:
+                        sz += zn
+                        r += rgb[y + dy, x + dx, 0]
+                        g += rgb[y + dy, x + dx, 1]
+                        b += rgb[y + dy, x + dx, 2]
+                        if zn < best:
+                            best = zn
+                            shown[y, x] = shown[y + dy, x + dx]
+            zbuf[y, x] = sz / n
+            rgb[y, x, 0] = r / n
+            rgb[y, x, 1] = g / n
+            rgb[y, x, 2] = b / n
+
+
 class LayeredDepthImage:
     """One reference LDI: its camera and flat layer arrays (see pipeline.stages.ldi)."""
 
@@ -201,6 +246,7 @@ class LayeredDepthImage:
         f_ratio = float(np.sqrt(abs(np.linalg.det(target.K[:2, :2]) / np.linalg.det(self.camera.K[:2, :2]))))
         u, v, z, size = project_footprints(self.points, self.depth, target.R, target.t, target.K, f_ratio)
         zbuf, rgb, shown = splat(u, v, z, size, self.color, target.width, target.height)
+        close_cracks(zbuf, rgb, shown)
         empty = shown < 0
         layer = np.where(empty, -1, self.layer[shown])
         inferred = ~empty & self.inferred[shown]
