@@ -125,32 +125,40 @@ def project_footprints(points, ref_depth, R, t, K, f_ratio):
 
 @njit(cache=True)
 def fill_holes(zbuf, rgb, passes):
-    """Fill empty pixels (zbuf = inf) from their farthest valid 8-neighbour, `passes` times."""
+    """Fill empty pixels (zbuf = inf) from their farthest valid 8-neighbour, `passes` times
+    (each pass reads the image as the pass before left it); in place, and returned."""
     h, w = zbuf.shape
+    ys, xs = np.nonzero(~np.isfinite(zbuf))
+    n = ys.shape[0]
+    src_y = np.empty(n, np.int64)
+    src_x = np.empty(n, np.int64)
     for _ in range(passes):
-        nz = zbuf.copy()
-        nrgb = rgb.copy()
-        changed = 0
-        for y in range(h):
-            for x in range(w):
-                if np.isfinite(zbuf[y, x]):
-                    continue
-                best = -1.0
-                by, bx = -1, -1
-                for dy in range(-1, 2):
-                    for dx in range(-1, 2):
-                        yy, xx = y + dy, x + dx
-                        if 0 <= yy < h and 0 <= xx < w and np.isfinite(zbuf[yy, xx]) and zbuf[yy, xx] > best:
-                            best = zbuf[yy, xx]
-                            by, bx = yy, xx
-                if by >= 0:
-                    nz[y, x] = best
-                    nrgb[y, x] = rgb[by, bx]
-                    changed += 1
-        zbuf[:] = nz
-        rgb[:] = nrgb
-        if changed == 0:
+        # the neighbour each still-empty pixel takes, all chosen before any is filled
+        filled = 0
+        for i in range(n):
+            best = -1.0
+            by, bx = -1, -1
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    yy, xx = ys[i] + dy, xs[i] + dx
+                    if 0 <= yy < h and 0 <= xx < w and np.isfinite(zbuf[yy, xx]) and zbuf[yy, xx] > best:
+                        best = zbuf[yy, xx]
+                        by, bx = yy, xx
+            src_y[i], src_x[i] = by, bx
+            if by >= 0:
+                filled += 1
+        if filled == 0:
             break
+        remaining = 0
+        for i in range(n):
+            if src_y[i] >= 0:
+                zbuf[ys[i], xs[i]] = zbuf[src_y[i], src_x[i]]
+                for c in range(3):
+                    rgb[ys[i], xs[i], c] = rgb[src_y[i], src_x[i], c]
+            else:
+                ys[remaining], xs[remaining] = ys[i], xs[i]
+                remaining += 1
+        n = remaining
     return zbuf, rgb
 
 
