@@ -125,6 +125,17 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
     )
 
 
+def in_large_islands(mask: np.ndarray, min_pixels: float) -> np.ndarray:
+    """(H, W) bool: the pixels of `mask` (H, W) bool whose 8-connected island holds at
+    least `min_pixels` pixels."""
+    from scipy.ndimage import label
+
+    islands, count = label(mask, structure=np.ones((3, 3)))
+    large = np.bincount(islands.ravel(), minlength=count + 1) >= min_pixels
+    large[0] = False  # the background of the labelling
+    return large[islands]
+
+
 def complete_front_layer(offsets, depth, color, support, rgb, weak=None):
     """Give each pixel of the reference without a layer one front sample: colour from the
     reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
@@ -135,8 +146,6 @@ def complete_front_layer(offsets, depth, color, support, rgb, weak=None):
     the filled surface by more than FLOATER_GAP, which get an inferred sample instead.
     weak (H, W): the reference's unconfirmed depths (0 = none); where given, its islands
     of at least MIN_ANCHOR_SHARE of the image are kept by the fill as they are."""
-    from scipy.ndimage import label
-
     from .depth_fill import harmonic_fill
 
     h, w = rgb.shape[:2]
@@ -148,19 +157,13 @@ def complete_front_layer(offsets, depth, color, support, rgb, weak=None):
     inv[covered] = 1.0 / depth[offsets[:-1][covered]]
     # small islands of depth are mostly floaters (a wrong depth that passed the filters):
     # not trusted to pin the fill
-    islands, count = label(covered.reshape(h, w), structure=np.ones((3, 3)))
-    sizes = np.bincount(islands.ravel(), minlength=count + 1)
-    anchor = covered & (sizes[islands.ravel()] >= MIN_ANCHOR_SHARE * h * w)
+    anchor = in_large_islands(covered.reshape(h, w), MIN_ANCHOR_SHARE * h * w).ravel()
     if not anchor.any():
         anchor = covered
     if weak is not None:
         # the reference's own depths that too few views confirm to be samples still beat
         # an interpolation where it has nothing else
-        known_weak = ~covered & (weak.ravel() > 0)
-        parts, n = label(known_weak.reshape(h, w), structure=np.ones((3, 3)))
-        big = np.bincount(parts.ravel(), minlength=n + 1) >= MIN_ANCHOR_SHARE * h * w
-        big[0] = False
-        known_weak &= big[parts.ravel()]
+        known_weak = in_large_islands((~covered & (weak.ravel() > 0)).reshape(h, w), MIN_ANCHOR_SHARE * h * w).ravel()
         inv[known_weak] = 1.0 / weak.ravel()[known_weak]
         anchor = anchor | known_weak
     filled = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
