@@ -312,3 +312,13 @@ def test_the_number_of_references_follows_the_capture_unless_given():
     assert reference_count(auto, 62) == 16
     assert reference_count(auto, 400) == MAX_REFERENCES
     assert reference_count(LdiParams(references=3), 400) == 3
+
+
+def test_the_renderer_blends_one_or_two_references_and_refuses_more():
+    cam = cam_at((0.0, 0.0, -5.0))
+    n = cam.width * cam.height
+    ldi = LayeredDepthImage(cam, np.arange(n + 1), np.full(n, 4.0, np.float32), np.full((n, 3), 200, np.uint8))
+    for blend in (1, 2):
+        assert LdiRenderer([ldi, ldi], radius=1.0, blend=blend).render(cam).alpha.min() == 1.0
+    with pytest.raises(ValueError, match="one or two"):
+        LdiRenderer([ldi, ldi, ldi], radius=1.0, blend=3)

@@ -263,9 +263,13 @@ class LayeredDepthImage:
 
 class LdiRenderer:
     """Warps the reference LDIs nearest the target camera and composites them.
-    radius: the scene radius (scene units) that scales camera distances in view_costs."""
+    radius: the scene radius (scene units) that scales camera distances in view_costs.
+    blend: 2, the two nearest references composited by blend_pair; 1, the nearest alone
+    (farther ones then fill only what it leaves empty, as with 2)."""
 
     def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = 2, background=BACKGROUND):
+        if blend not in (1, 2):
+            raise ValueError(f"LdiRenderer blends the nearest one or two references, not {blend}")
         self.ldis = ldis
         self.radius = radius
         self.blend = blend
