@@ -258,3 +258,54 @@ def test_confirmed_asks_no_more_views_than_there_are():
     assert np.array_equal(maps.confirmed("a", 4) > 0, counts >= 2)
     assert np.array_equal(maps.confirmed("a", 1) > 0, counts >= 1)
     assert np.array_equal(DepthMaps(None, {}, {"a": d}, None).confirmed("a", 4), d)
+
+
+FRONT_Z = 3.5  # a square in front of the plane: x, y in [-0.6, 0.6]
+
+
+def _render_two_planes(cam: Camera, back: np.ndarray, front: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) RGB in [0, 1] and the true z-depth of the plane z = PLANE_Z (textured
+    `back`, tinted blue) behind a square at z = FRONT_Z (textured `front`, tinted red)."""
+    rays = cam.pixel_rays()
+    c = cam.center
+
+    def hit(z, extent, tex):
+        t = (z - c[2]) / rays[..., 2]
+        p = c + rays * t[..., None]
+        u = ((p[..., 0] / extent + 0.5) * tex.shape[1] - 0.5).astype(np.float32)
+        v = ((p[..., 1] / extent + 0.5) * tex.shape[0] - 0.5).astype(np.float32)
+        return p, cv2.remap(tex, u, v, cv2.INTER_LINEAR)
+
+    pb, gb = hit(PLANE_Z, 8.0, back)
+    pf, gf = hit(FRONT_Z, 1.2, front)
+    on_front = (np.abs(pf[..., 0]) < 0.6) & (np.abs(pf[..., 1]) < 0.6)
+    rgb = np.where(on_front[..., None], gf[..., None] * [1.0, 0.35, 0.3], gb[..., None] * [0.3, 0.45, 1.0])
+    p = np.where(on_front[..., None], pf, pb)
+    z = ((p - c) @ cam.R.T)[..., 2]
+    return rgb.astype(np.float32), z
+
+
+def test_the_edge_pass_keeps_a_foreground_from_spreading_onto_the_background():
+    """A square window straddling the square's outline matches at the square's depth, so
+    the sweep puts the background pixels beside it at the square's depth (a band about
+    half a window wide); the edge pass, weighing each window by colour likeness to its
+    centre, gives most of them back."""
+    back, front = _texture(1), _texture(2)
+    front[200:320, 200:320] = front[:120, :120]  # no textureless patch on the square
+    cams = [_cam(x) for x in (0.0, -0.6, 0.6, -1.2, 1.2)]
+    shots = [_render_two_planes(c, back, front) for c in cams]
+    gray = [cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) for rgb, _ in shots]
+    (rgb, true_z), ref = shots[0], cams[0]
+    sources = list(zip(cams[1:], gray[1:]))
+
+    def widened(edges: bool):
+        opt = SweepOptions(num_depths=96, levels=1, edges=edges)
+        depth, _ = plane_sweep(ref, gray[0], sources, (2.5, 8.0), opt, guide=rgb)
+        behind = (true_z > 4.5) & (depth > 0)
+        # background pixels given the square's depth, and how much of the map is right
+        return np.count_nonzero(behind & (np.abs(depth - true_z) > 0.1 * true_z)), np.mean(np.abs(depth - true_z)[depth > 0] < 0.01 * true_z[depth > 0])
+
+    (spread_before, right_before), (spread_after, right_after) = widened(False), widened(True)
+    assert spread_before > 40, spread_before  # the sweep does widen the square
+    assert spread_after < 0.3 * spread_before, (spread_before, spread_after)
+    assert right_after >= right_before - 0.005, (right_before, right_after)

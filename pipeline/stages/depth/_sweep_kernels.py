@@ -95,3 +95,93 @@ def mean_of_smallest_stack(costs, n, out):
             for m in range(drop):
                 acc -= largest[m, j]
             out[i, j] = acc / np.float32(n)
+
+
+@njit(cache=True, nogil=True)
+def weighted_ncc_cost(ref, guide, src, A, e, us, vs, cand, radius, step, sigma, out):
+    """out[b, c] = 1 - NCC in [0, 2] of the (2 radius + 1)^2 window of `ref` (H, W) around
+    the pixel (vs[b], us[b]) (integer indices) against `src`, every window pixel at the
+    inverse depth cand[b, c] (1/m) along its own ray (a fronto-parallel patch). Each window
+    pixel weighs exp(-d / sigma), d its largest channel difference from the centre in
+    `guide` (H, W, C) (adaptive support: a window straddling a depth edge counts mostly the
+    side its centre lies on). 2 where the centre's point falls outside the source or behind
+    it, or the weighted window has no intensity spread. A, e as in warp_at_inverse_depths.
+    The window takes every `step`-th pixel; a candidate equal to cand[b, 0] copies its cost."""
+    H, W = ref.shape
+    Hs, Ws = src.shape
+    B, C = cand.shape
+    n = 2 * (radius // step) + 1
+    wts = np.empty(n * n, np.float32)
+    rv = np.empty(n * n, np.float32)
+    for b in range(B):
+        i0, j0 = vs[b], us[b]
+        k = 0
+        for di in range(-(radius // step) * step, radius + 1, step):
+            ii = min(max(i0 + di, 0), H - 1)
+            for dj in range(-(radius // step) * step, radius + 1, step):
+                jj = min(max(j0 + dj, 0), W - 1)
+                rv[k] = ref[ii, jj]
+                d = 0.0
+                for ch in range(guide.shape[2]):
+                    d = max(d, abs(guide[ii, jj, ch] - guide[i0, j0, ch]))
+                wts[k] = np.exp(-d / sigma)
+                k += 1
+        for c in range(C):
+            q = cand[b, c]
+            if c > 0 and q == cand[b, 0]:
+                out[b, c] = out[b, 0]  # the same hypothesis: no need to score it again
+                continue
+            zc = A[2, 0] * (j0 + 0.5) + A[2, 1] * (i0 + 0.5) + A[2, 2] + q * e[2]
+            if q <= 0.0 or zc <= 0.0:
+                out[b, c] = 2.0
+                continue
+            uc = (A[0, 0] * (j0 + 0.5) + A[0, 1] * (i0 + 0.5) + A[0, 2] + q * e[0]) / zc
+            vc = (A[1, 0] * (j0 + 0.5) + A[1, 1] * (i0 + 0.5) + A[1, 2] + q * e[1]) / zc
+            if uc < 0.0 or uc >= Ws or vc < 0.0 or vc >= Hs:
+                out[b, c] = 2.0
+                continue
+            sw = 0.0
+            sr = 0.0
+            ss = 0.0
+            srr = 0.0
+            sss = 0.0
+            srs = 0.0
+            k = 0
+            for di in range(-(radius // step) * step, radius + 1, step):
+                v = i0 + di + 0.5
+                for dj in range(-(radius // step) * step, radius + 1, step):
+                    u = j0 + dj + 0.5
+                    z = A[2, 0] * u + A[2, 1] * v + A[2, 2] + q * e[2]
+                    if z <= 0.0:
+                        k += 1
+                        continue
+                    x = min(max((A[0, 0] * u + A[0, 1] * v + A[0, 2] + q * e[0]) / z - 0.5, 0.0), Ws - 1.0)
+                    y = min(max((A[1, 0] * u + A[1, 1] * v + A[1, 2] + q * e[1]) / z - 0.5, 0.0), Hs - 1.0)
+                    x0 = min(int(x), Ws - 2) if Ws > 1 else 0
+                    y0 = min(int(y), Hs - 2) if Hs > 1 else 0
+                    fx = x - x0
+                    fy = y - y0
+                    x1 = min(x0 + 1, Ws - 1)
+                    y1 = min(y0 + 1, Hs - 1)
+                    s = (src[y0, x0] * (1.0 - fx) + src[y0, x1] * fx) * (1.0 - fy) + (src[y1, x0] * (1.0 - fx) + src[y1, x1] * fx) * fy
+                    w = wts[k]
+                    r = rv[k]
+                    sw += w
+                    sr += w * r
+                    ss += w * s
+                    srr += w * r * r
+                    sss += w * s * s
+                    srs += w * r * s
+                    k += 1
+            if sw <= 0.0:
+                out[b, c] = 2.0
+                continue
+            mr = sr / sw
+            ms = ss / sw
+            var_r = max(srr / sw - mr * mr, 0.0)
+            var_s = max(sss / sw - ms * ms, 0.0)
+            den = np.sqrt(var_r * var_s)
+            if den < 1e-8:
+                out[b, c] = 2.0
+                continue
+            out[b, c] = min(max(1.0 - (srs / sw - mr * ms) / den, 0.0), 2.0)

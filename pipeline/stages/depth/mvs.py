@@ -18,6 +18,12 @@ inverse depth (the source sampled per pixel, `_sweep_kernels.warp_at_inverse_dep
 then again around the good matches near each poor one (`reseed_windows`), keeping per
 pixel the best minimum that lies inside its search.
 
+A square window straddling a foreground's outline matches at the foreground's depth, which
+widens the foreground onto the background beside it by up to half a window. With
+`edges`, the pixels whose window holds a depth edge then choose again between their own
+depth and the window's nearest and farthest, each scored with the window weighted by colour
+likeness to its centre (adaptive support weights, Yoon and Kweon 2006; `refine_depth_edges`).
+
 The sweep keeps a running minimum over the hypotheses (and the costs either side of it for
 the parabola), so its memory is a few images, not one cost volume; the hypotheses are
 scored a few at a time on a thread pool (OpenCV and the numba kernels release the GIL).
@@ -35,7 +41,7 @@ import cv2
 import numpy as np
 
 from ...geometry.camera import Camera
-from ._sweep_kernels import mean_of_smallest_stack, ncc_cost, warp_at_inverse_depths
+from ._sweep_kernels import mean_of_smallest_stack, ncc_cost, warp_at_inverse_depths, weighted_ncc_cost
 
 
 @dataclass(frozen=True)
@@ -57,6 +63,8 @@ class SweepOptions:
     """at a finer level, the sides in pixels of the neighbourhoods whose good matches
     start another search (where the coarse level matched wrongly, a blob of poor matches
     amid good ones, its surroundings usually have the answer)"""
+    edges: bool = False
+    """re-decide the pixels whose window holds a depth edge (refine_depth_edges)"""
 
     def hypotheses(self, height: int, width: int) -> int:
         """How many hypotheses a sweep of an image this size scores (its progress units)."""
@@ -265,22 +273,83 @@ def plane_sweep(
     depth_range: tuple[float, float],
     opt: SweepOptions,
     progress=None,
+    guide: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Depth (H, W) and NCC score (H, W) of `ref`; depth 0 where filtered out.
 
     With opt.levels > 0 the sweep runs coarse to fine: the full set of hypotheses only at
-    the coarsest level, each finer level searching around the coarser answer."""
+    the coarsest level, each finer level searching around the coarser answer. guide
+    (H, W, C) float32 in [0, 1], the reference photo in colour: what the edge pass
+    (opt.edges) weighs its windows by; ref_img where None."""
     inv = np.linspace(1.0 / depth_range[0], 1.0 / depth_range[1], opt.num_depths)
     workers = os.cpu_count() or 1
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # the hypotheses run in parallel already; OpenCV's own threads only add overhead
     try:
         q, ncc, interior, std_r = _inverse_depth(ref, ref_img, sources, inv, opt, workers, progress)
+        if opt.edges:
+            refine_depth_edges(ref, ref_img, ref_img if guide is None else guide, sources, q, ncc, interior, opt, workers)
     finally:
         cv2.setNumThreads(cv_threads)
     keep = (ncc >= opt.min_ncc) & (std_r >= opt.min_texture_std) & interior & (q > 0)
     depth = np.where(keep, 1.0 / np.where(q > 0, q, 1.0), 0.0)
     return depth.astype(np.float32), ncc.astype(np.float32)
+
+
+EDGE_GAP = 0.1  # a window whose good inverse depths span more than this (relative) holds a depth edge
+# the weighted window reaches one pixel beyond the matching window and takes every other
+# pixel (25 of 9 x 9 for a 7-pixel window): as accurate as all 49 of 7 x 7, at half the cost
+EDGE_STEP = 2
+EDGE_SIGMA = 0.05  # colour difference (0..1, largest channel) at which a window pixel's weight falls by 1/e
+
+
+def refine_depth_edges(ref: Camera, ref_img, guide, sources, q, ncc, interior, opt: SweepOptions, workers: int) -> int:
+    """Re-decide, in place, the inverse depth q (H, W) (and ncc, interior) of every pixel
+    whose window holds a depth edge among the good matches (NCC >= min_ncc, interior).
+
+    A square window straddling a foreground edge matches at the foreground's depth, so the
+    sweep widens the foreground by up to half a window onto the background behind it. Here
+    each such pixel scores its own inverse depth, the window's nearest and its farthest
+    with a window weighted by colour likeness to its centre in `guide` (H, W, C)
+    (weighted_ncc_cost), and takes the best (mean of the best half of the sources, as the
+    sweep). Returns how many pixels changed."""
+    rad = opt.window // 2 + 1  # the weighted window's half side (EDGE_STEP)
+    good = (ncc >= opt.min_ncc) & interior & (q > 0)
+    kernel = np.ones((opt.window, opt.window), np.uint8)
+    near = cv2.dilate(np.where(good, q, 0.0).astype(np.float32), kernel)
+    far = cv2.erode(np.where(good, q, np.float32(1e30)).astype(np.float32), kernel)
+    vs, us = np.nonzero((far < 1e29) & (near > far * (1.0 + EDGE_GAP)))
+    if len(vs) == 0:
+        return 0
+    own = q[vs, us]
+    cand = np.stack([own, near[vs, us], far[vs, us]], 1).astype(np.float32)
+    # a pixel at its window's nearest or farthest depth already (within a fifth of the gap)
+    # has one candidate fewer to score (the kernel copies a candidate equal to its own)
+    cand = np.where(np.abs(cand - own[:, None]) <= 0.2 * EDGE_GAP * own[:, None], own[:, None], cand).astype(np.float32)
+    r = np.ascontiguousarray(ref_img, np.float32)
+    g = np.ascontiguousarray(guide if guide.ndim == 3 else guide[..., None], np.float32)
+    srcs = [_Source(ref, cam, img) for cam, img in sources]
+    costs = np.empty((len(srcs),) + cand.shape, np.float32)  # (S, B, C)
+    chunks = np.array_split(np.arange(len(vs)), workers)
+
+    def score(task) -> None:
+        s, idx = task
+        out = np.empty((len(idx), cand.shape[1]), np.float32)
+        weighted_ncc_cost(r, g, srcs[s].img, srcs[s].A, srcs[s].e, us[idx].astype(np.int64), vs[idx].astype(np.int64),
+                          np.ascontiguousarray(cand[idx]), rad, EDGE_STEP, np.float32(EDGE_SIGMA), out)
+        costs[s, idx] = out
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(score, [(s, idx) for s in range(len(srcs)) for idx in chunks]))
+    n_best = max(1, (len(srcs) + 1) // 2)
+    agg = np.sort(costs, axis=0)[:n_best].mean(0)  # (B, C)
+    best = np.argmin(agg, axis=1)
+    moved = best > 0
+    vs, us, best = vs[moved], us[moved], best[moved]
+    q[vs, us] = cand[moved, best]
+    ncc[vs, us] = 1.0 - agg[moved, best]
+    interior[vs, us] = True
+    return int(moved.sum())
 
 
 def views_required(asked: int, others: int) -> int:

@@ -48,6 +48,7 @@ class DepthParams(Params):
     levels: int = param(1, "coarse-to-fine levels: each coarser level sweeps half the depths at half the resolution, each finer one searches only around its answer (0 = one sweep of every depth at full resolution)", ge=0, le=4)
     refine_radius: int = param(3, "at a finer level, hypotheses searched either side of each starting depth (the coarser answer, the good matches nearby)", ge=1)
     window: int = param(7, "NCC window side in pixels (odd)", ge=3)
+    edges: bool = param(True, "cpu backend: re-decide the pixels whose window holds a depth edge with a window weighted by colour likeness to its centre (no foreground widened onto the background beside it)")
     num_sources: int = param(5, "source views per reference view", ge=1)
     min_triangulation_deg: float = param(2.0, "sources that see the shared SfM points at a smaller median angle are not used", ge=0)
     min_ncc: float = param(0.3, "photometric filter: lowest matching NCC kept", ge=-1, le=1)
@@ -111,6 +112,11 @@ def colorize(depth: np.ndarray) -> np.ndarray:
 
 def _gray(path) -> np.ndarray:
     return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
+
+
+def _colour(path) -> np.ndarray:
+    """(H, W, 3) float32 RGB in [0, 1]."""
+    return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
 
 def _write_workspace(ctx: StageContext, rec, names: list[str], p: DepthParams) -> dict[str, Camera]:
@@ -177,7 +183,7 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
     from .mvs import SweepOptions, consistency_neighbours, geometric_filter, plane_sweep
 
     opt = SweepOptions(num_depths=p.num_depths, window=p.window, min_ncc=p.min_ncc, min_texture_std=p.min_texture_std,
-                       levels=p.levels, refine_radius=p.refine_radius)
+                       levels=p.levels, refine_radius=p.refine_radius, edges=p.edges)
     needed = set(names).union(*(sources[n] for n in names))
     grays = {n: _gray(ctx.out / "images" / n) for n in sorted(needed)}
     photometric = {}
@@ -190,7 +196,8 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
             info[n] = {"sources": sources[n], "skipped": True}
             task.advance(per_view[n])
             continue
-        d, _ = plane_sweep(cams[n], grays[n], [(cams[s], grays[s]) for s in sources[n]], rng, opt, progress=task.advance)
+        guide = _colour(ctx.out / "images" / n) if p.edges else None
+        d, _ = plane_sweep(cams[n], grays[n], [(cams[s], grays[s]) for s in sources[n]], rng, opt, progress=task.advance, guide=guide)
         photometric[n] = d
         info[n] = {"sources": sources[n], "depth_range": list(rng)}
     task.done()
@@ -334,7 +341,7 @@ def space_needed(inputs, params: DepthParams, source) -> int:
 
 STAGE = Stage(
     name="depth",
-    version="4",
+    version="5",
     params=DepthParams,
     needs=("sfm", "split"),
     run=run,
