@@ -11,6 +11,25 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
+def bilinear(src, us, vs):
+    """`src` (Hs, Ws) at the point (us, vs) in COLMAP pixel coordinates (centres at +0.5),
+    bilinear, the coordinates clamped to the image (OpenCV's BORDER_REPLICATE)."""
+    Hs, Ws = src.shape
+    # OpenCV pixel coordinates (centres at integers), clamped
+    x = min(max(us - 0.5, 0.0), Ws - 1.0)
+    y = min(max(vs - 0.5, 0.0), Hs - 1.0)
+    x0 = min(int(x), Ws - 2) if Ws > 1 else 0
+    y0 = min(int(y), Hs - 2) if Hs > 1 else 0
+    fx = x - x0
+    fy = y - y0
+    x1 = min(x0 + 1, Ws - 1)
+    y1 = min(y0 + 1, Hs - 1)
+    top = src[y0, x0] * (1.0 - fx) + src[y0, x1] * fx
+    bottom = src[y1, x0] * (1.0 - fx) + src[y1, x1] * fx
+    return top * (1.0 - fy) + bottom * fy
+
+
+@njit(cache=True, nogil=True)
 def warp_at_inverse_depths(src, A, e, q, out, outside):
     """Sample `src` (Hs, Ws) where each reference pixel's point lands, the point being at
     its own inverse depth q[i, j] (1/m) along the reference ray.
@@ -37,18 +56,7 @@ def warp_at_inverse_depths(src, A, e, q, out, outside):
             us = (A[0, 0] * u + A[0, 1] * v + A[0, 2] + qi * e[0]) / z
             vs = (A[1, 0] * u + A[1, 1] * v + A[1, 2] + qi * e[1]) / z
             outside[i, j] = 1 if (us < 0.0 or us >= Ws or vs < 0.0 or vs >= Hs) else 0
-            # OpenCV pixel coordinates (centres at integers), clamped
-            x = min(max(us - 0.5, 0.0), Ws - 1.0)
-            y = min(max(vs - 0.5, 0.0), Hs - 1.0)
-            x0 = min(int(x), Ws - 2) if Ws > 1 else 0
-            y0 = min(int(y), Hs - 2) if Hs > 1 else 0
-            fx = x - x0
-            fy = y - y0
-            x1 = min(x0 + 1, Ws - 1)
-            y1 = min(y0 + 1, Hs - 1)
-            top = src[y0, x0] * (1.0 - fx) + src[y0, x1] * fx
-            bottom = src[y1, x0] * (1.0 - fx) + src[y1, x1] * fx
-            out[i, j] = top * (1.0 - fy) + bottom * fy
+            out[i, j] = bilinear(src, us, vs)
 
 
 @njit(cache=True, nogil=True)
@@ -155,15 +163,8 @@ def weighted_ncc_cost(ref, guide, src, A, e, us, vs, cand, radius, step, sigma, 
                     if z <= 0.0:
                         k += 1
                         continue
-                    x = min(max((A[0, 0] * u + A[0, 1] * v + A[0, 2] + q * e[0]) / z - 0.5, 0.0), Ws - 1.0)
-                    y = min(max((A[1, 0] * u + A[1, 1] * v + A[1, 2] + q * e[1]) / z - 0.5, 0.0), Hs - 1.0)
-                    x0 = min(int(x), Ws - 2) if Ws > 1 else 0
-                    y0 = min(int(y), Hs - 2) if Hs > 1 else 0
-                    fx = x - x0
-                    fy = y - y0
-                    x1 = min(x0 + 1, Ws - 1)
-                    y1 = min(y0 + 1, Hs - 1)
-                    s = (src[y0, x0] * (1.0 - fx) + src[y0, x1] * fx) * (1.0 - fy) + (src[y1, x0] * (1.0 - fx) + src[y1, x1] * fx) * fy
+                    s = bilinear(src, (A[0, 0] * u + A[0, 1] * v + A[0, 2] + q * e[0]) / z,
+                                 (A[1, 0] * u + A[1, 1] * v + A[1, 2] + q * e[1]) / z)
                     w = wts[k]
                     r = rv[k]
                     sw += w

@@ -150,6 +150,12 @@ class _Source:
         return _ncc_against(warped, outside, r, mu_r, std_r, k)
 
 
+def best_half(sources: int) -> int:
+    """How many of a pixel's per-source costs are averaged: the best half (robust to the
+    sources that do not see the point), at least one."""
+    return max(1, (sources + 1) // 2)
+
+
 def mean_of_smallest(costs: list[np.ndarray], n: int) -> np.ndarray:
     """Per pixel, the mean of the n smallest of S (H, W) arrays."""
     out = np.empty(costs[0].shape, np.float32)
@@ -219,7 +225,7 @@ def _inverse_depth(ref, ref_img, sources, inv: np.ndarray, opt: SweepOptions, wo
     r = np.ascontiguousarray(ref_img, np.float32)
     mu_r = _box(r, k)
     std_r = np.sqrt(np.maximum(_box(r * r, k) - mu_r * mu_r, 0))
-    n_best = max(1, (len(sources) + 1) // 2)
+    n_best = best_half(len(sources))
     srcs = [_Source(ref, cam, img) for cam, img in sources]
     step = inv[1] - inv[0] if len(inv) > 1 else 0.0
     coarse = opt.coarse(H, W)
@@ -341,8 +347,7 @@ def refine_depth_edges(ref: Camera, ref_img, guide, sources, q, ncc, interior, o
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
         list(pool.map(score, [(s, idx) for s in range(len(srcs)) for idx in chunks]))
-    n_best = max(1, (len(srcs) + 1) // 2)
-    agg = np.sort(costs, axis=0)[:n_best].mean(0)  # (B, C)
+    agg = mean_of_smallest(list(costs), best_half(len(srcs)))  # (B, C)
     best = np.argmin(agg, axis=1)
     moved = best > 0
     vs, us, best = vs[moved], us[moved], best[moved]
