@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, close_cracks, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
-from pipeline.methods.ldi.references import choose_references, coverage_quality, facility_location, view_samples
+from pipeline.methods.ldi.references import choose_references, coverage, coverage_quality, facility_location, improve_by_swaps, view_samples
 from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo
 
 
@@ -92,6 +92,32 @@ def test_facility_location_adds_what_the_chosen_do_not_cover():
     ])
     assert facility_location(quality, 2) == [0, 2]
     assert facility_location(quality, 4) == [0, 2], "once 0 and 2 are chosen, rows 1 and 3 add nothing"
+
+
+def test_a_swap_finds_the_set_the_greedy_order_misses():
+    quality = np.array([
+        [0.6, 0.6, 0.6, 0.6],  # the best single row, a poor partner for either other
+        [1.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 1.0],
+    ])
+    greedy = facility_location(quality, 2)
+    assert sorted(greedy) == [0, 1] and coverage(quality, greedy) == pytest.approx(3.2)
+    assert sorted(improve_by_swaps(quality, greedy)) == [1, 2]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 6))
+def test_swaps_keep_the_count_and_never_lower_the_coverage(seed, k):
+    quality = np.random.default_rng(seed).random((8, 30)) ** 3
+    greedy = facility_location(quality, k)
+    swapped = improve_by_swaps(quality, greedy)
+    assert len(swapped) == len(set(swapped)) == len(greedy)
+    assert coverage(quality, swapped) >= coverage(quality, greedy)
+    # no single swap raises it further
+    left = [c for c in range(8) if c not in swapped]
+    for i in range(len(swapped)):
+        for c in left:
+            assert coverage(quality, swapped[:i] + [c] + swapped[i + 1:]) <= coverage(quality, swapped) * (1 + 1e-9) + 1e-12
 
 
 def test_splat_keeps_the_nearest_surface_and_fill_uses_the_background():

@@ -12,7 +12,9 @@ it samples the point for the frame (1 when its pixel footprint there is no large
 the frame's, else the ratio). References are then picked greedily to maximise the summed
 best quality over all cells (facility location: submodular, so the greedy choice is
 within 1 - 1/e of the best), so each new reference goes where the path sees what the
-chosen ones cover poorly or not at all.
+chosen ones cover poorly or not at all; then one chosen view is swapped for one left out
+while a swap raises the sum (the greedy order can take the lesser of two neighbouring
+views, and which one becomes a reference moves a nearby view's render by decibels).
 """
 
 from __future__ import annotations
@@ -94,6 +96,38 @@ def facility_location(quality: np.ndarray, k: int) -> list[int]:
     return chosen
 
 
+def coverage(quality: np.ndarray, rows: list[int]) -> float:
+    """The facility-location objective: the sum over the columns of quality (C, M) of the
+    best value among `rows`."""
+    return float(quality[rows].max(axis=0).sum()) if rows else 0.0
+
+
+def improve_by_swaps(quality: np.ndarray, chosen: list[int], max_rounds: int = 32) -> list[int]:
+    """`chosen` rows of quality (C, M) after swaps of one chosen row for one left out, the
+    best swap each round while one raises the objective (`coverage`) by more than 1e-9 of
+    it. The greedy choice is within 1 - 1/e of the best but can miss it by a hair that
+    decides between two neighbouring views; a swap finds such a set."""
+    chosen = list(chosen)
+    left = [c for c in range(quality.shape[0]) if c not in chosen]
+    if len(chosen) < 2 or not left:
+        return chosen
+    value = coverage(quality, chosen)
+    for _ in range(max_rounds):
+        best_gain, best_swap = 1e-9 * value, None
+        for i in range(len(chosen)):
+            without = quality[chosen[:i] + chosen[i + 1:]].max(axis=0)  # (M,)
+            values = np.maximum(without[None], quality[left]).sum(axis=1)  # (L,)
+            j = int(np.argmax(values))
+            if values[j] - value > best_gain:
+                best_gain, best_swap = values[j] - value, (i, j)
+        if best_swap is None:
+            break
+        i, j = best_swap
+        chosen[i], left[j] = left[j], chosen[i]
+        value += best_gain
+    return chosen
+
+
 def choose_references(cams: list[Camera], depths: list[np.ndarray], k: int, how: str, path: list[Camera] | None = None) -> list[int]:
     """Indices (sorted) of min(k, C) of the cameras to hold reference LDIs: `how` = "spread"
     over the capture, or "path": those that best cover the frames of `path` (see the module
@@ -103,7 +137,7 @@ def choose_references(cams: list[Camera], depths: list[np.ndarray], k: int, how:
     if how == "path" and path:
         frames = [path[i] for i in np.linspace(0, len(path) - 1, min(PATH_FRAMES, len(path))).round().astype(int)]
         quality = coverage_quality(cams, [view_samples(c, d) for c, d in zip(cams, depths)], frames)
-        chosen = facility_location(quality, k)
+        chosen = improve_by_swaps(quality, facility_location(quality, k))
     for i in spread_cameras(cams, len(cams)):
         if len(chosen) >= k:
             break

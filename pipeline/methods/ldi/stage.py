@@ -251,7 +251,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="10",
+    version="11",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
