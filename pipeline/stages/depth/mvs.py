@@ -216,17 +216,17 @@ def _parabola(best, lo, hi, interior) -> np.ndarray:
     return np.clip(offset, -0.5, 0.5)
 
 
-def _inverse_depth(ref, ref_img, sources, inv: np.ndarray, opt: SweepOptions, workers: int, progress=None):
+def _inverse_depth(ref, ref_img, srcs: list[_Source], inv: np.ndarray, opt: SweepOptions, workers: int, progress=None):
     """The best inverse depth (H, W) float32 of every pixel over the hypotheses `inv`
-    (1/m, uniform), its NCC, whether it is interior to the hypotheses searched (a minimum
-    at the edge of a search is no minimum), and the window's intensity spread."""
+    (1/m, uniform) against the sources `srcs` (built for `ref`), its NCC, whether it is
+    interior to the hypotheses searched (a minimum at the edge of a search is no minimum),
+    and the window's intensity spread."""
     H, W = ref_img.shape
     k = opt.window
     r = np.ascontiguousarray(ref_img, np.float32)
     mu_r = _box(r, k)
     std_r = np.sqrt(np.maximum(_box(r * r, k) - mu_r * mu_r, 0))
-    n_best = best_half(len(sources))
-    srcs = [_Source(ref, cam, img) for cam, img in sources]
+    n_best = best_half(len(srcs))
     step = inv[1] - inv[0] if len(inv) > 1 else 0.0
     coarse = opt.coarse(H, W)
     if coarse is None:
@@ -241,8 +241,9 @@ def _inverse_depth(ref, ref_img, sources, inv: np.ndarray, opt: SweepOptions, wo
     # the coarser level's answer (its inverse depth, bilinear: a slanted surface stays
     # slanted), then searches around it and around the good matches near poor ones
     copt, h, w = coarse
-    small = [(c.scaled(w, h), cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)) for c, img in sources]
-    q_coarse, _, _, _ = _inverse_depth(ref.scaled(w, h), cv2.resize(r, (w, h), interpolation=cv2.INTER_AREA), small,
+    ref_small = ref.scaled(w, h)
+    small = [_Source(ref_small, s.cam.scaled(w, h), cv2.resize(s.img, (w, h), interpolation=cv2.INTER_AREA)) for s in srcs]
+    q_coarse, _, _, _ = _inverse_depth(ref_small, cv2.resize(r, (w, h), interpolation=cv2.INTER_AREA), small,
                                        np.linspace(inv[0], inv[-1], copt.num_depths), copt, workers, progress)
     lo_q, hi_q = min(inv[0], inv[-1]), max(inv[0], inv[-1])
     rad = opt.refine_radius
@@ -292,9 +293,10 @@ def plane_sweep(
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # the hypotheses run in parallel already; OpenCV's own threads only add overhead
     try:
-        q, ncc, interior, std_r = _inverse_depth(ref, ref_img, sources, inv, opt, workers, progress)
+        srcs = [_Source(ref, cam, img) for cam, img in sources]
+        q, ncc, interior, std_r = _inverse_depth(ref, ref_img, srcs, inv, opt, workers, progress)
         if opt.edges:
-            refine_depth_edges(ref, ref_img, ref_img if guide is None else guide, sources, q, ncc, interior, opt, workers)
+            refine_depth_edges(ref_img, ref_img if guide is None else guide, srcs, q, ncc, interior, opt, workers)
     finally:
         cv2.setNumThreads(cv_threads)
     keep = (ncc >= opt.min_ncc) & (std_r >= opt.min_texture_std) & interior & (q > 0)
@@ -309,7 +311,7 @@ EDGE_STEP = 2
 EDGE_SIGMA = 0.05  # colour difference (0..1, largest channel) at which a window pixel's weight falls by 1/e
 
 
-def refine_depth_edges(ref: Camera, ref_img, guide, sources, q, ncc, interior, opt: SweepOptions, workers: int) -> int:
+def refine_depth_edges(ref_img, guide, srcs: list[_Source], q, ncc, interior, opt: SweepOptions, workers: int) -> int:
     """Re-decide, in place, the inverse depth q (H, W) (and ncc, interior) of every pixel
     whose window holds a depth edge among the good matches (NCC >= min_ncc, interior).
 
@@ -317,8 +319,8 @@ def refine_depth_edges(ref: Camera, ref_img, guide, sources, q, ncc, interior, o
     sweep widens the foreground by up to half a window onto the background behind it. Here
     each such pixel scores its own inverse depth, the window's nearest and its farthest
     with a window weighted by colour likeness to its centre in `guide` (H, W, C)
-    (weighted_ncc_cost), and takes the best (mean of the best half of the sources, as the
-    sweep). Returns how many pixels changed."""
+    (weighted_ncc_cost), and takes the best (mean of the best half of the sources `srcs`,
+    built for the reference, as the sweep). Returns how many pixels changed."""
     rad = opt.window // 2 + 1  # the weighted window's half side (EDGE_STEP)
     good = (ncc >= opt.min_ncc) & interior & (q > 0)
     kernel = np.ones((opt.window, opt.window), np.uint8)
@@ -334,7 +336,6 @@ def refine_depth_edges(ref: Camera, ref_img, guide, sources, q, ncc, interior, o
     cand = np.where(np.abs(cand - own[:, None]) <= 0.2 * EDGE_GAP * own[:, None], own[:, None], cand).astype(np.float32)
     r = np.ascontiguousarray(ref_img, np.float32)
     g = np.ascontiguousarray(guide if guide.ndim == 3 else guide[..., None], np.float32)
-    srcs = [_Source(ref, cam, img) for cam, img in sources]
     costs = np.empty((len(srcs),) + cand.shape, np.float32)  # (S, B, C)
     chunks = np.array_split(np.arange(len(vs)), workers)
 
