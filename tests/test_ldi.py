@@ -330,12 +330,12 @@ def test_a_farther_reference_fills_only_what_the_nearest_two_miss():
 
 
 def test_the_number_of_references_follows_the_capture_unless_given():
-    from pipeline.methods.ldi.stage import MAX_REFERENCES, MIN_REFERENCES, reference_count
+    from pipeline.methods.ldi.stage import MAX_REFERENCES, reference_count
 
     auto = LdiParams()
-    assert reference_count(auto, 7) == MIN_REFERENCES  # choose_references then takes all 7
-    assert reference_count(auto, 28) == MIN_REFERENCES
-    assert reference_count(auto, 62) == 16
+    assert reference_count(auto, 7) == 7
+    assert reference_count(auto, 28) == 28
+    assert reference_count(auto, 62) == MAX_REFERENCES
     assert reference_count(auto, 400) == MAX_REFERENCES
     assert reference_count(LdiParams(references=3), 400) == 3
 

@@ -1,4 +1,4 @@
-"""ldi: layered depth images (Shade et al. 1998) in a few reference cameras, built from the
+"""ldi: layered depth images (Shade et al. 1998) in reference cameras, built from the
 filtered depth maps (stage.py, layers.py, depth_fill.py) and rendered by z-buffered
 forward splatting of the nearest references (render.py)."""
 
@@ -52,6 +52,6 @@ METHOD = Method(
     load=load,
     renderer_version="9",
     render_inputs=("sfm", "ingest"),
-    help="layered depth images: depth maps warped into a few references, surfaces behind the front kept as layers",
+    help="layered depth images: depth maps warped into reference views, surfaces behind the front kept as layers",
     preview=preview,
 )

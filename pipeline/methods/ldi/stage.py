@@ -1,7 +1,8 @@
 """ldi: layered depth images (Shade et al. 1998) built from the filtered depth maps.
 
-A few reference cameras are chosen among the training views: by default those that best
-cover the fly-through's frames (references.py), or spread over the capture. Every
+The reference cameras are the training views, at most MAX_REFERENCES of them; of a larger
+capture, by default those that best cover the fly-through's frames (references.py), or
+spread over the capture. Every
 training view's depth map (the depths that `min_consistent` neighbouring views confirm
 and no more than `max_seen_through` see through) is unprojected with its colours and
 projected into each reference; per reference pixel the samples are sorted by depth and
@@ -55,11 +56,12 @@ from ...stages.split import read_split
 from .references import choose_references
 
 
-# With references = 0 their number follows the capture's density: the renderer draws each
-# frame from its two nearest references, whose samples stretch the farther they are.
-VIEWS_PER_REFERENCE = 4
-MIN_REFERENCES = 8
-MAX_REFERENCES = 32  # every reference is held in memory while rendering
+# With references = 0 every training view is a reference, up to MAX_REFERENCES: the
+# renderer draws each frame from its two nearest references, whose samples stretch and
+# whose disocclusions widen the farther they are, so each added reference helps the views
+# near it (BENCHMARKS.md, "The LDI's references"), at the cost of the stage's time (each
+# reference gathers every view's samples) and the renderer's memory (it holds them all).
+MAX_REFERENCES = 32
 MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth (confirmed or not) needs to pin the fill
 FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
 
@@ -67,7 +69,7 @@ FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small
 @dataclass(frozen=True)
 class LdiParams(Params):
     references: int = param(
-        0, f"reference LDIs; 0: one per {VIEWS_PER_REFERENCE} training views, at least {MIN_REFERENCES} and at most {MAX_REFERENCES}", ge=0
+        0, f"reference LDIs; 0: every training view, at most {MAX_REFERENCES}", ge=0
     )
     choose_references: Literal["path", "spread"] = param(
         "path", "path: the training views that best cover the fly-through's frames (their depth samples seen from the path); spread: spread over the capture"
@@ -87,7 +89,7 @@ def reference_count(p: LdiParams, training_views: int) -> int:
     """How many reference LDIs to build for a capture of `training_views`."""
     if p.references:
         return p.references
-    return int(np.clip(np.ceil(training_views / VIEWS_PER_REFERENCE), MIN_REFERENCES, MAX_REFERENCES))
+    return min(training_views, MAX_REFERENCES)
 
 
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
@@ -242,7 +244,7 @@ def run(ctx: StageContext) -> dict:
     lay = np.mean([r["layered"] for r in info["references"]])
     fill = np.mean([r["filled"] for r in info["references"]])
     ctx.info(
-        f"{len(info['references'])} reference LDIs ({'covering the path' if path else 'spread over the capture'}) for "
+        f"{len(info['references'])} reference LDIs ({'every view' if len(refs) == len(cams) else 'covering the path' if path else 'spread over the capture'}) for "
         f"{len(cams)} training views: {cov:.0%} of pixels covered by depth samples"
         + (f", {fill:.0%} filled" if p.fill_uncovered else "") + f", {lay:.0%} with more than one layer"
     )
@@ -251,11 +253,11 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="11",
+    version="12",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
-    summary="layered depth images in a few reference cameras from the filtered depth maps",
+    summary="layered depth images in reference cameras from the filtered depth maps",
 )
 
 
