@@ -36,6 +36,7 @@ from ...geometry.camera import Camera, cameras_from_reconstruction, depth_percen
 from ...io.colmap import model_points, point_visibility, read_model
 from ...io.colmap_dense import read_colmap_array, write_colmap_array
 from ...io.glog import info_dropped
+from ...io.images import read_rgb_float
 from ..sfm import read_sfm
 from ..split import read_split
 
@@ -112,11 +113,6 @@ def colorize(depth: np.ndarray) -> np.ndarray:
 
 def _gray(path) -> np.ndarray:
     return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
-
-
-def _colour(path) -> np.ndarray:
-    """(H, W, 3) float32 RGB in [0, 1]."""
-    return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
 
 def _write_workspace(ctx: StageContext, rec, names: list[str], p: DepthParams) -> dict[str, Camera]:
@@ -196,7 +192,7 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
             info[n] = {"sources": sources[n], "skipped": True}
             task.advance(per_view[n])
             continue
-        guide = _colour(ctx.out / "images" / n) if p.edges else None
+        guide = read_rgb_float(ctx.out / "images" / n) if p.edges else None
         d, _ = plane_sweep(cams[n], grays[n], [(cams[s], grays[s]) for s in sources[n]], rng, opt, progress=task.advance, guide=guide)
         photometric[n] = d
         info[n] = {"sources": sources[n], "depth_range": list(rng)}
