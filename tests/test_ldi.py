@@ -60,7 +60,7 @@ def test_references_are_spread_over_the_capture():
     assert 0 in refs and 10 in refs, "then the two ends"
 
 
-def test_path_references_are_the_views_that_see_what_the_path_sees():
+def test_path_references_are_the_views_that_see_what_the_path_sees(monkeypatch):
     # a row of cameras facing a wall at z = 0; the path flies past the left end only
     cams = [cam_at((x, 0.0, -3.0), target=(x, 0.0, 0.0)) for x in np.linspace(-4, 4, 9)]
     depths = [_wall_depth(c) for c in cams]
@@ -69,6 +69,12 @@ def test_path_references_are_the_views_that_see_what_the_path_sees():
     assert refs == [0, 1], refs
     spread = choose_references(cams, depths, 2, "spread", path)
     assert spread != refs
+    # as many references as cameras: all of them, without measuring the path's coverage
+    import pipeline.methods.ldi.references as references
+
+    monkeypatch.setattr(references, "coverage_quality", None)
+    assert choose_references(cams, depths, 9, "path", path) == choose_references(cams, depths, 12, "path", path) == list(range(9))
+    monkeypatch.undo()
     # a path that sees none of what the views saw: the references spread instead
     away = [cam_at((0.0, 0.0, -3.0), target=(0.0, 0.0, -10.0))]
     assert choose_references(cams, depths, 3, "path", away) == choose_references(cams, depths, 3, "spread")

@@ -132,7 +132,8 @@ def choose_references(cams: list[Camera], depths: list[np.ndarray], k: int, how:
     """Indices (sorted) of min(k, C) of the cameras to hold reference LDIs: `how` = "spread"
     over the capture, or "path": those that best cover the frames of `path` (see the module
     docstring), completed by spreading where the path asks for fewer than k."""
-    k = min(k, len(cams))
+    if k >= len(cams):
+        return list(range(len(cams)))  # every camera: nothing to choose, no coverage to measure
     chosen: list[int] = []
     if how == "path" and path:
         frames = [path[i] for i in np.linspace(0, len(path) - 1, min(PATH_FRAMES, len(path))).round().astype(int)]
