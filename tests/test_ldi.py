@@ -316,6 +316,39 @@ def test_where_references_disagree_the_nearest_stays_unless_only_the_other_obser
     assert (out.rgb[..., 2] > 0.99).all() and (out.depth == 4.0).all()
 
 
+def test_layers_behind_show_only_where_no_reference_front_reaches():
+    """A band of the nearest reference's pixels holds a red front at z 2 and a blue layer
+    behind at z 4; seen from a camera beside it the band's front shifts farther than its
+    back, so a few pixels see only the back. Alone, the reference shows its layer behind
+    there (a disocclusion it fills); with a second reference whose green front reaches those
+    pixels, that front shows instead: a reference's layers behind its front do not show in
+    front of the other reference's front surface."""
+    def parallel(x):
+        return cam_at((x, 0.0, -5.0), target=(x, 0.0, 0.0))
+
+    ref, target, other = parallel(0.0), parallel(0.25), parallel(0.8)
+    w, h = ref.width, ref.height
+    band = np.zeros((h, w), bool)
+    band[:, 10:20] = True
+    counts = np.where(band.ravel(), 2, 0)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    k = int(band.sum())
+    depth = np.tile(np.array([2.0, 4.0], np.float32), k)
+    color = np.tile(np.array([[255, 0, 0], [0, 0, 255]], np.uint8), (k, 1))
+    layered = LayeredDepthImage(ref, offsets, depth, color, support=np.ones(2 * k, np.float32))
+    n = w * h
+    green = LayeredDepthImage(other, np.arange(n + 1), np.full(n, 2.0, np.float32), np.tile(np.array([0, 255, 0], np.uint8), (n, 1)),
+                              support=np.ones(n, np.float32))
+
+    alone, shown = LdiRenderer([layered], radius=1.0).render_with_layers(target)
+    behind = shown == 1
+    assert behind.sum() >= h, "some pixels see only the layer behind"
+    assert (alone.rgb[behind][:, 2] > 0.99).all() and (alone.depth[behind] > 3.5).all()
+    pair, shown_pair = LdiRenderer([layered, green], radius=1.0).render_with_layers(target)
+    assert (pair.rgb[behind][:, 1] > 0.99).all() and (shown_pair[behind] == 0).all(), "the other reference's front"
+    assert np.allclose(pair.depth[behind], 2.0, rtol=0.05)
+
+
 def test_a_farther_reference_fills_only_what_the_nearest_two_miss():
     target = cam_at((0.0, 0.0, -5.0))
     w, h = target.width, target.height

@@ -15,6 +15,11 @@ disagree the nearest reference's surface stays, unless the ldi stage inferred it
 built from all the views' depth samples in its frame, so the second reference shows no
 surface the nearest lacks there: where they disagree, the second's is its own
 resampling error (a foreground edge fattened by its larger splats, seen more obliquely).
+The two references' front layers are warped and blended first, and their layers behind
+the front (warped and blended the same way) show only where neither front reaches the
+pixel: a disocclusion. Where a reference's front layer misses a surface it sees (its
+samples thin out at the outlines of objects), its layers behind would otherwise show
+through there in front of the other reference's front.
 While more than 1 % of the frame
 is still empty, the next references in order fill what they can of it (only that). Small
 holes left over are filled from the farthest (background) valid neighbour, repeatedly,
@@ -22,6 +27,8 @@ never from the foreground; what stays empty gets the background colour and alpha
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import numpy as np
 from numba import njit, prange
@@ -237,27 +244,38 @@ class LayeredDepthImage:
         counts = np.diff(offsets)
         pixel = np.repeat(np.arange(len(counts)), counts)
         index = np.arange(len(depth)) - offsets[pixel]  # layer index within its pixel
-        keep = index < max_layers if max_layers else np.ones(len(depth), bool)
-        y, x = np.divmod(pixel[keep], camera.width)
+        kept = np.nonzero(index < max_layers if max_layers else np.ones(len(depth), bool))[0]
+        # the front samples first, then those behind: the renderer warps them apart
+        kept = kept[np.argsort(index[kept] > 0, kind="stable")]
+        self.front_count = int(np.sum(index[kept] == 0))
+        y, x = np.divmod(pixel[kept], camera.width)
         uv = np.stack([x + 0.5, y + 0.5], axis=1)
-        self.points = camera.unproject(uv, depth[keep].astype(np.float64))
-        self.depth = depth[keep].astype(np.float64)
-        self.color = color[keep].astype(np.float32) / 255.0
-        self.layer = index[keep].astype(np.int32)
+        self.points = camera.unproject(uv, depth[kept].astype(np.float64))
+        self.depth = depth[kept].astype(np.float64)
+        self.color = color[kept].astype(np.float32) / 255.0
+        self.layer = index[kept].astype(np.int32)
         # support 0: a front sample the ldi stage inferred where no depth sample landed
-        self.inferred = (support[keep] == 0) if support is not None else np.zeros(int(keep.sum()), bool)
+        self.inferred = (support[kept] == 0) if support is not None else np.zeros(len(kept), bool)
         self.nbytes = int(offsets.nbytes + depth.nbytes + color.nbytes)
 
-    def warp(self, target: Camera):
-        """-> depth (H, W) (inf = empty), rgb (H, W, 3), layer index (H, W) (-1 = empty),
-        inferred (H, W) bool (the pixel shows an inferred sample)."""
+    @property
+    def has_layers_behind(self) -> bool:
+        return self.front_count < len(self.depth)
+
+    def warp(self, target: Camera, part: Literal["all", "front", "behind"] = "all"):
+        """Warp the samples of `part` (every layer, the front layer, or the layers behind
+        it) into `target` -> depth (H, W) (inf = empty), rgb (H, W, 3), layer index (H, W)
+        (-1 = empty), inferred (H, W) bool (the pixel shows an inferred sample)."""
+        s = {"all": slice(None), "front": slice(None, self.front_count), "behind": slice(self.front_count, None)}[part]
         f_ratio = float(np.sqrt(abs(np.linalg.det(target.K[:2, :2]) / np.linalg.det(self.camera.K[:2, :2]))))
-        u, v, z, size = project_footprints(self.points, self.depth, target.R, target.t, target.K, f_ratio)
-        zbuf, rgb, shown = splat(u, v, z, size, self.color, target.width, target.height)
+        u, v, z, size = project_footprints(self.points[s], self.depth[s], target.R, target.t, target.K, f_ratio)
+        zbuf, rgb, shown = splat(u, v, z, size, self.color[s], target.width, target.height)
         close_cracks(zbuf, rgb, shown)
-        empty = shown < 0
-        layer = np.where(empty, -1, self.layer[shown])
-        inferred = ~empty & self.inferred[shown]
+        seen = shown >= 0
+        layer = np.full(shown.shape, -1, np.int32)
+        layer[seen] = self.layer[s][shown[seen]]
+        inferred = np.zeros(shown.shape, bool)
+        inferred[seen] = self.inferred[s][shown[seen]]
         return zbuf, rgb, layer, inferred
 
 
@@ -294,12 +312,13 @@ class LdiRenderer:
             empty = RenderResult(np.broadcast_to(self.background, (camera.height, camera.width, 3)).astype(np.float32),
                                  np.zeros((camera.height, camera.width), np.float32), np.zeros((camera.height, camera.width), np.float32))
             return empty, np.full((camera.height, camera.width), -1, np.int32)
-        warps = [self.ldis[i].warp(camera) for i in order]
         w = 1.0 / np.maximum(costs[order], 1e-6)
-        zbuf, rgb, lay, inf = warps[0]
-        if len(warps) > 1:
-            a = float(w[0] / (w[0] + w[1]))
-            blend_pair(zbuf, rgb, lay, inf, *warps[1], a)
+        a = float(w[0] / (w[0] + w[1])) if len(order) > 1 else 1.0
+        zbuf, rgb, lay, _ = self._warp_blended(camera, order, "front", a)
+        if any(self.ldis[i].has_layers_behind for i in order):
+            zb, rgbb, layb, _ = self._warp_blended(camera, order, "behind", a)
+            take = ~np.isfinite(zbuf) & np.isfinite(zb)  # no front reaches the pixel
+            rgb[take], zbuf[take], lay[take] = rgbb[take], zb[take], layb[take]
         for i in ranked[self.blend:]:
             # what the nearest references do not see, a farther one may: it fills only that
             empty = ~np.isfinite(zbuf)
@@ -315,3 +334,11 @@ class LdiRenderer:
         rgb[~filled] = self.background
         depth = np.where(filled, zbuf, 0.0).astype(np.float32)
         return RenderResult(rgb.astype(np.float32), filled.astype(np.float32), depth), shown_layer
+
+    def _warp_blended(self, camera: Camera, order, part: str, a: float):
+        """The `part` of the references `order` (one or two) warped into `camera` and,
+        for two, composited by blend_pair with weight a for the first."""
+        first = self.ldis[order[0]].warp(camera, part)
+        if len(order) > 1:
+            blend_pair(*first, *self.ldis[order[1]].warp(camera, part), a)
+        return first
