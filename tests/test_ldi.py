@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, close_cracks, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
+from pipeline.methods.ldi.samples import order_by_pixel_and_depth, samples_in_reference
 from pipeline.methods.ldi.references import choose_references, coverage, coverage_quality, facility_location, improve_by_swaps, view_samples
 from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo
 
@@ -33,6 +34,41 @@ def test_merge_layers_separates_surfaces_and_averages_one_surface():
     # one layer: only the front surface stays (Chen & Williams)
     offsets1, depth1, _, _ = merge_layers(pix, z, color, w, 3, 0.02, 1, 0.5)
     assert offsets1.tolist() == [0, 1, 1, 2] and depth1[0] == pytest.approx(2.015)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_samples_in_reference_are_the_views_pixels_unprojected_and_projected(seed):
+    """The fused kernel against Camera.unproject, project and in_frame: random depths (some
+    missing) of a view seen by a reference turned and moved beside it."""
+    rng = np.random.default_rng(seed)
+    src = cam_at((0.0, 0.0, -5.0))
+    ref = cam_at((rng.uniform(-2, 2), rng.uniform(-1, 1), rng.uniform(-6, -4)), w=32, h=24, f=30.0)
+    depth = rng.uniform(3.0, 7.0, (src.height, src.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0.0
+    rgb = rng.random((src.height, src.width, 3)).astype(np.float32)
+    pix, z, color, weight = samples_in_reference(depth, rgb, np.linalg.inv(src.K), src.R, src.t, ref.R, ref.t, ref.K, ref.width, ref.height)
+    i, j = np.nonzero(depth > 0)
+    pts = src.unproject(np.stack([j + 0.5, i + 0.5], 1), depth[i, j].astype(np.float64))
+    uv, zr = ref.project(pts)
+    inside = ref.in_frame(uv, zr)
+    assert len(pix) == len(i) and ((pix >= 0) == inside).all()
+    px = np.floor(uv[inside]).astype(np.int64)
+    assert (pix[inside] == px[:, 1] * ref.width + px[:, 0]).all()
+    np.testing.assert_allclose(z[inside], zr[inside], rtol=1e-12)
+    np.testing.assert_array_equal(color[inside], rgb[i[inside], j[inside]])
+    a, b = pts[inside] - src.center, pts[inside] - ref.center
+    cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    np.testing.assert_allclose(weight[inside], np.clip(cos, 0.05, 1.0), rtol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(0, 400), n_pixels=st.integers(1, 50))
+def test_samples_are_ordered_by_pixel_then_depth_as_lexsort_orders_them(seed, n, n_pixels):
+    rng = np.random.default_rng(seed)
+    pix = rng.integers(0, n_pixels, n).astype(np.int64)
+    z = rng.choice([1.0, 2.0, 2.5, 3.0], n) if seed % 2 else rng.random(n)  # ties, or none
+    np.testing.assert_array_equal(order_by_pixel_and_depth(pix, z, n_pixels), np.lexsort((z, pix)))
 
 
 def test_the_front_layer_takes_the_reference_photo_colour_the_layers_behind_keep_theirs():

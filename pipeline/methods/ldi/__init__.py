@@ -1,5 +1,5 @@
 """ldi: layered depth images (Shade et al. 1998) in reference cameras, built from the
-filtered depth maps (stage.py, layers.py, depth_fill.py) and rendered by z-buffered
+filtered depth maps (stage.py, samples.py, layers.py, depth_fill.py) and rendered by z-buffered
 forward splatting of the nearest references (render.py)."""
 
 from __future__ import annotations

@@ -94,33 +94,25 @@ def reference_count(p: LdiParams, training_views: int) -> int:
 
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
     """One LDI for `ref` from views = [(camera, depth (H, W), rgb float (H, W, 3))]."""
+    # numba: imported when an LDI is built, not with the registry
+    from .layers import merge_layers
+    from .samples import order_by_pixel_and_depth, samples_in_reference
+
     pix_all, z_all, c_all, w_all = [], [], [], []
     for cam, depth, rgb in views:
-        ok = depth > 0
-        if not ok.any():
-            continue
-        i, j = np.nonzero(ok)
-        uv = np.stack([j + 0.5, i + 0.5], axis=1)
-        pts = cam.unproject(uv, depth[ok].astype(np.float64))
-        uvr, zr = ref.project(pts)
-        inside = ref.in_frame(uvr, zr)
-        if not inside.any():
-            continue
-        pts, uvr, zr = pts[inside], uvr[inside], zr[inside]
-        d_src = pts - cam.center
-        d_ref = pts - ref.center
-        cos = np.sum(d_src * d_ref, axis=1) / (np.linalg.norm(d_src, axis=1) * np.linalg.norm(d_ref, axis=1) + 1e-12)
-        px = np.floor(uvr).astype(np.int64)
-        pix_all.append(px[:, 1] * ref.width + px[:, 0])
-        z_all.append(zr)
-        c_all.append(rgb[i[inside], j[inside]])
-        w_all.append(np.clip(cos, 0.05, 1.0))
+        pix, z, color, weight = samples_in_reference(
+            depth, rgb, np.linalg.inv(cam.K), cam.R, cam.t, ref.R, ref.t, ref.K, ref.width, ref.height
+        )
+        inside = pix >= 0
+        if inside.any():
+            pix_all.append(pix[inside])
+            z_all.append(z[inside])
+            c_all.append(color[inside])
+            w_all.append(weight[inside])
     if not pix_all:
         return None
-    from .layers import merge_layers  # numba: imported when an LDI is built, not with the registry
-
     pix, z = np.concatenate(pix_all), np.concatenate(z_all)
-    order = np.lexsort((z, pix))
+    order = order_by_pixel_and_depth(pix, z, ref.width * ref.height)
     return merge_layers(
         pix[order], z[order], np.concatenate(c_all)[order], np.concatenate(w_all)[order],
         ref.width * ref.height, p.depth_tolerance, p.layers, p.min_support,

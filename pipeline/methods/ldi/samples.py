@@ -1,0 +1,99 @@
+"""The ldi stage's sample-gathering kernels (numba; kept out of the stage module so that
+importing the stage registry does not import numba): one view's depth samples carried into
+a reference camera, and their order by reference pixel and depth for merge_layers."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(cache=True, parallel=True)
+def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, width, height):
+    """Every pixel of a view with a depth, unprojected (Camera.unproject) and projected into
+    the reference (Camera.project, Camera.in_frame), fused.
+
+    depth (H, W) z-depth (0 = none), rgb (H, W, 3) float; k_inv (3, 3) the view's inverse
+    intrinsics, r_src (3, 3), t_src (3,) its world-to-camera pose; r_ref, t_ref, k_ref the
+    reference's, width, height its size in pixels. Returns, for the view's pixels with a
+    depth in row-major order: pix (N,) int64 the reference pixel (row * width + column; -1
+    outside its frame or behind it), z (N,) the depth there, color (N, 3) float32, and
+    weight (N,) the cosine between the view's and the reference's rays to the point,
+    clipped to [0.05, 1]."""
+    h, w = depth.shape
+    start = np.zeros(h + 1, np.int64)  # the first sample of each row
+    for i in range(h):
+        c = 0
+        for j in range(w):
+            if depth[i, j] > 0:
+                c += 1
+        start[i + 1] = start[i] + c
+    n = start[h]
+    pix = np.full(n, -1, np.int64)
+    z = np.zeros(n)
+    color = np.zeros((n, 3), np.float32)
+    weight = np.zeros(n)
+    c_src = -(r_src.T @ t_src)
+    c_ref = -(r_ref.T @ t_ref)
+    for i in prange(h):
+        k = start[i]
+        for j in range(w):
+            d = depth[i, j]
+            if not d > 0:
+                continue
+            u, v = j + 0.5, i + 0.5
+            # the camera-frame point (K^-1 [u, v, 1] d) minus t, rotated to the world: R^T (x - t)
+            x0 = (k_inv[0, 0] * u + k_inv[0, 1] * v + k_inv[0, 2]) * d - t_src[0]
+            x1 = (k_inv[1, 0] * u + k_inv[1, 1] * v + k_inv[1, 2]) * d - t_src[1]
+            x2 = (k_inv[2, 0] * u + k_inv[2, 1] * v + k_inv[2, 2]) * d - t_src[2]
+            px = x0 * r_src[0, 0] + x1 * r_src[1, 0] + x2 * r_src[2, 0]
+            py = x0 * r_src[0, 1] + x1 * r_src[1, 1] + x2 * r_src[2, 1]
+            pz = x0 * r_src[0, 2] + x1 * r_src[1, 2] + x2 * r_src[2, 2]
+            cx = r_ref[0, 0] * px + r_ref[0, 1] * py + r_ref[0, 2] * pz + t_ref[0]
+            cy = r_ref[1, 0] * px + r_ref[1, 1] * py + r_ref[1, 2] * pz + t_ref[1]
+            cz = r_ref[2, 0] * px + r_ref[2, 1] * py + r_ref[2, 2] * pz + t_ref[2]
+            if cz > 0:
+                uu = cx / cz * k_ref[0, 0] + k_ref[0, 2] + k_ref[0, 1] * cy / cz
+                vv = cy / cz * k_ref[1, 1] + k_ref[1, 2]
+                if uu >= 0 and uu < width and vv >= 0 and vv < height:
+                    pix[k] = np.int64(np.floor(vv)) * width + np.int64(np.floor(uu))
+                    z[k] = cz
+                    color[k, 0] = rgb[i, j, 0]
+                    color[k, 1] = rgb[i, j, 1]
+                    color[k, 2] = rgb[i, j, 2]
+                    a0, a1, a2 = px - c_src[0], py - c_src[1], pz - c_src[2]
+                    b0, b1, b2 = px - c_ref[0], py - c_ref[1], pz - c_ref[2]
+                    cos = (a0 * b0 + a1 * b1 + a2 * b2) / (
+                        np.sqrt(a0 * a0 + a1 * a1 + a2 * a2) * np.sqrt(b0 * b0 + b1 * b1 + b2 * b2) + 1e-12
+                    )
+                    weight[k] = min(max(cos, 0.05), 1.0)
+            k += 1
+    return pix, z, color, weight
+
+
+@njit(cache=True, parallel=True)
+def order_by_pixel_and_depth(pix, z, n_pixels):
+    """The permutation that sorts samples by pixel, then depth, ties in their given order
+    (np.lexsort((z, pix))): pix (N,) int64 in [0, n_pixels), z (N,). A counting sort by
+    pixel, then each pixel's few samples sorted by z in place (insertion sort, stable)."""
+    n = pix.shape[0]
+    start = np.zeros(n_pixels + 1, np.int64)
+    for k in range(n):
+        start[pix[k] + 1] += 1
+    for p in range(n_pixels):
+        start[p + 1] += start[p]
+    fill = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for k in range(n):
+        order[fill[pix[k]]] = k
+        fill[pix[k]] += 1
+    for p in prange(n_pixels):
+        for a in range(start[p] + 1, start[p + 1]):
+            cur = order[a]
+            zc = z[cur]
+            b = a - 1
+            while b >= start[p] and z[order[b]] > zc:
+                order[b + 1] = order[b]
+                b -= 1
+            order[b + 1] = cur
+    return order
