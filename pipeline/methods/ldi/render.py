@@ -260,6 +260,7 @@ class LayeredDepthImage:
 
     @property
     def has_layers_behind(self) -> bool:
+        """Whether any pixel holds a layer behind its front (never with layers = 1)."""
         return self.front_count < len(self.depth)
 
     def warp(self, target: Camera, part: Literal["all", "front", "behind"] = "all"):
