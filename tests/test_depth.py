@@ -191,13 +191,16 @@ def test_depth_maps_say_how_many_views_confirm_each_depth(small_depth_run):
     """read_depth carries the consistency counts; `confirmed` keeps the depths that at
     least that many views confirm (what the LDI asks for), and every kept depth has the
     stage's own minimum."""
-    from pipeline.core.cache import Cache
+    from conftest import SMALL_DEPTH
+    from pipeline.core.config import build_config
+    from pipeline.core.run import run_pipeline
     from pipeline.stages.depth import read_depth
 
-    _, wd = small_depth_run
-    cache = Cache(wd)
-    key = next(s["key"] for s in json.loads((wd / "out" / "run.json").read_text())["stages"] if s["stage"] == "depth")
-    maps = read_depth(cache.load("depth", key))
+    # the depth artifact as the fixture made it (cached), not the workdir's last run: other
+    # modules' tests run other methods in the same workdir
+    photos, wd = small_depth_run
+    _, arts = run_pipeline(photos, wd, build_config(None, SMALL_DEPTH, {}), until="depth", show_progress=False)
+    maps = read_depth(arts["depth"])
     assert maps.consistent is not None and set(maps.consistent) == set(maps.depths)
     assert maps.seen_through is not None and set(maps.seen_through) == set(maps.depths)
     for n, d in maps.depths.items():
