@@ -26,14 +26,19 @@ def test_merge_layers_separates_surfaces_and_averages_one_surface():
     z = np.array([2.0, 2.02, 3.0, 5.0])
     color = np.array([[1.0, 0, 0], [0.0, 0, 1], [0, 1, 0], [1, 1, 1]])
     w = np.array([1.0, 3.0, 1.0, 1.0])
-    offsets, depth, col, support = merge_layers(pix, z, color, w, 3, 0.02, 4, 0.5)
+    offsets, depth, col, support = merge_layers(pix, z, color, w, np.arange(len(pix)), 3, 0.02, 4, 0.5)
     assert offsets.tolist() == [0, 2, 2, 3]
     np.testing.assert_allclose(depth, [(2.0 + 3 * 2.02) / 4, 3.0, 5.0], rtol=1e-6)
     np.testing.assert_allclose(col[0], [0.25, 0, 0.75], rtol=1e-6)
     np.testing.assert_allclose(support, [4, 1, 1])
     # one layer: only the front surface stays (Chen & Williams)
-    offsets1, depth1, _, _ = merge_layers(pix, z, color, w, 3, 0.02, 1, 0.5)
+    offsets1, depth1, _, _ = merge_layers(pix, z, color, w, np.arange(len(pix)), 3, 0.02, 1, 0.5)
     assert offsets1.tolist() == [0, 1, 1, 2] and depth1[0] == pytest.approx(2.015)
+    # the same samples stored in another order and visited through it: the same layers
+    stored = np.array([3, 1, 0, 2])
+    again = merge_layers(pix[stored], z[stored], color[stored], w[stored], np.argsort(stored), 3, 0.02, 4, 0.5)
+    for a, b in zip(again, (offsets, depth, col, support)):
+        np.testing.assert_array_equal(a, b)
 
 
 @settings(max_examples=20, deadline=None)

@@ -8,9 +8,11 @@ from numba import njit
 
 
 @njit(cache=True)
-def merge_layers(pix, z, color, weight, n_pixels, tol, max_layers, min_support):
-    """Samples sorted by (pixel, z) -> layers. pix (N,) int64, z (N,), color (N, 3),
-    weight (N,). Returns offsets (n_pixels + 1,), depth (M,), color (M, 3), support (M,)."""
+def merge_layers(pix, z, color, weight, order, n_pixels, tol, max_layers, min_support):
+    """Samples visited in `order` (N,) int64, which sorts them by pixel, then z -> layers.
+    pix (N,) int64, z (N,), color (N, 3), weight (N,). Returns offsets (n_pixels + 1,),
+    depth (M,), color (M, 3), support (M,). The order, not sorted copies: a reference of a
+    large capture gathers tens of millions of samples."""
     n = pix.shape[0]
     out_d = np.empty(n, np.float32)
     out_c = np.empty((n, 3), np.float32)
@@ -19,24 +21,25 @@ def merge_layers(pix, z, color, weight, n_pixels, tol, max_layers, min_support):
     m = 0
     i = 0
     while i < n:
-        p = pix[i]
+        p = pix[order[i]]
         j = i
         kept = 0
-        while j < n and pix[j] == p:
+        while j < n and pix[order[j]] == p:
             # one layer: samples within tol of its front sample
-            front = z[j]
+            front = z[order[j]]
             sw = 0.0
             sz = 0.0
             s0 = 0.0
             s1 = 0.0
             s2 = 0.0
-            while j < n and pix[j] == p and z[j] <= front * (1.0 + tol):
-                w = weight[j]
+            while j < n and pix[order[j]] == p and z[order[j]] <= front * (1.0 + tol):
+                k = order[j]
+                w = weight[k]
                 sw += w
-                sz += w * z[j]
-                s0 += w * color[j, 0]
-                s1 += w * color[j, 1]
-                s2 += w * color[j, 2]
+                sz += w * z[k]
+                s0 += w * color[k, 0]
+                s1 += w * color[k, 1]
+                s2 += w * color[k, 2]
                 j += 1
             if kept < max_layers and sw >= min_support and sw > 0:
                 out_d[m] = sz / sw

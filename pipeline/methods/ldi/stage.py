@@ -111,12 +111,18 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
             w_all.append(weight[inside])
     if not pix_all:
         return None
-    pix, z = np.concatenate(pix_all), np.concatenate(z_all)
+    # one array at a time, each view's parts let go as it is joined: a reference of a large
+    # capture gathers tens of millions of samples (36 bytes each)
+    pix, z, color, weight = (_joined(parts) for parts in (pix_all, z_all, c_all, w_all))
     order = order_by_pixel_and_depth(pix, z, ref.width * ref.height)
-    return merge_layers(
-        pix[order], z[order], np.concatenate(c_all)[order], np.concatenate(w_all)[order],
-        ref.width * ref.height, p.depth_tolerance, p.layers, p.min_support,
-    )
+    return merge_layers(pix, z, color, weight, order, ref.width * ref.height, p.depth_tolerance, p.layers, p.min_support)
+
+
+def _joined(parts: list[np.ndarray]) -> np.ndarray:
+    """np.concatenate(parts), emptying the list."""
+    out = np.concatenate(parts)
+    parts.clear()
+    return out
 
 
 def in_large_islands(mask: np.ndarray, min_pixels: float) -> np.ndarray:
