@@ -316,18 +316,14 @@ class LdiRenderer:
         w = 1.0 / np.maximum(costs[order], 1e-6)
         a = float(w[0] / (w[0] + w[1])) if len(order) > 1 else 1.0
         zbuf, rgb, lay, _ = self._warp_blended(camera, order, "front", a)
-        if any(self.ldis[i].has_layers_behind for i in order):
-            zb, rgbb, layb, _ = self._warp_blended(camera, order, "behind", a)
-            take = ~np.isfinite(zbuf) & np.isfinite(zb)  # no front reaches the pixel
-            rgb[take], zbuf[take], lay[take] = rgbb[take], zb[take], layb[take]
+        if any(self.ldis[i].has_layers_behind for i in order) and not np.isfinite(zbuf).all():
+            # the layers behind, where no front reaches the pixel
+            _fill_empty(zbuf, rgb, lay, *self._warp_blended(camera, order, "behind", a)[:3])
         for i in ranked[self.blend:]:
             # what the nearest references do not see, a farther one may: it fills only that
-            empty = ~np.isfinite(zbuf)
-            if empty.mean() < FALLBACK_MIN_EMPTY:
+            if np.mean(~np.isfinite(zbuf)) < FALLBACK_MIN_EMPTY:
                 break
-            z3, rgb3, lay3, _ = self.ldis[i].warp(camera)
-            take = empty & np.isfinite(z3)
-            rgb[take], zbuf[take], lay[take] = rgb3[take], z3[take], lay3[take]
+            _fill_empty(zbuf, rgb, lay, *self.ldis[i].warp(camera)[:3])
         covered = np.isfinite(zbuf)
         shown_layer = np.where(covered, lay, -1)
         zbuf, rgb = fill_holes(zbuf, rgb, FILL_PASSES)
@@ -343,3 +339,10 @@ class LdiRenderer:
         if len(order) > 1:
             blend_pair(*first, *self.ldis[order[1]].warp(camera, part), a)
         return first
+
+
+def _fill_empty(zbuf, rgb, lay, z_other, rgb_other, lay_other) -> None:
+    """Where zbuf (H, W) is empty (inf) and z_other is not, take the other warp's depth,
+    colour (H, W, 3) and layer index (H, W), in place."""
+    take = ~np.isfinite(zbuf) & np.isfinite(z_other)
+    rgb[take], zbuf[take], lay[take] = rgb_other[take], z_other[take], lay_other[take]
