@@ -359,6 +359,79 @@ def test_blend_weighs_each_mpi_by_its_confidence_per_pixel(kernels):
     np.testing.assert_allclose(near_a.alpha, 1.0, atol=2e-3)
 
 
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 1000), st.sampled_from(KERNELS))
+def test_gate_scales_each_pixels_weight_and_skips_closed_tiles(seed, kernel):
+    """A gated draw adds gate times the ungated draw to every accumulator, pixel by pixel;
+    where the gate is 0 nothing is added."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 5, pad=10)
+    rng = np.random.default_rng(seed)
+    planes = _sparse_planes(grid, 5, rng)
+    planes[-1, ..., 3] = 255
+    confidence = rng.integers(0, 256, planes.shape[:3]).astype(np.uint8)
+    target = _camera((rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), 0.0))
+    gate = rng.uniform(0, 1, (H, W)).astype(np.float32)
+    gate[:, : W // 3] = 0  # whole tiles closed
+    gate[rng.uniform(size=(H, W)) < 0.2] = 0  # closed pixels in open tiles
+    draw = _Planes(Mpi(grid, planes, confidence), kernel)
+    full = [np.zeros((H, W, 3), np.float32)] + [np.zeros((H, W), np.float32) for _ in range(3)]
+    gated = [np.zeros_like(a) for a in full]
+    draw.draw(target, 0.7, *full)
+    draw.draw(target, 0.7, *gated, gate=gate)
+    assert full[3].min() > 0
+    for f, g in zip(full, gated):
+        expect = f * (gate[..., None] if f.ndim == 3 else gate)
+        np.testing.assert_allclose(g, expect, rtol=1e-5, atol=1e-7)
+    assert not gated[3][gate == 0].any()
+    surest = np.full((H, W), 0.0, np.float32)
+    draw.draw(target, 0.7, *[np.zeros_like(a) for a in full], surest=surest)
+    np.testing.assert_allclose(surest, full[3] / 0.7, rtol=1e-5)  # the confidence drawn at each pixel
+
+
+def test_unsure_gate_ramps_with_the_confidence_and_closes_sparse_blocks():
+    from pipeline.methods.mpi.render import GATE_BLOCK, GATE_MIN_OPEN, UNSURE_HI, UNSURE_LO, unsure_gate
+
+    b = GATE_BLOCK
+    surest = np.ones((2 * b, 3 * b), np.float32)
+    surest[:b, :b] = UNSURE_LO / 2  # an unsure block: full gate
+    surest[:b, b : 2 * b] = (UNSURE_LO + UNSURE_HI) / 2  # half way: half the gate
+    surest[b, 2 * b : 2 * b + GATE_MIN_OPEN - 1] = 0.0  # too few open pixels: closed
+    gate = np.empty_like(surest)
+    assert unsure_gate(surest, np.float32(0.5), gate) == 2 * b * b
+    np.testing.assert_allclose(gate[:b, :b], 0.5)
+    np.testing.assert_allclose(gate[:b, b : 2 * b], 0.25, rtol=1e-5)
+    assert not gate[:, 2 * b :].any() and not gate[b:].any()
+
+
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_the_next_mpi_joins_only_where_the_nearest_are_unsure(kernels):
+    """Three MPIs: the two nearest (red, blue) unsure of the left half of the view, the
+    third (green) sure everywhere. From between them, on the left the green MPI's colour
+    shows; on the right, where the two nearest are sure, the render is their blend alone.
+    From red's reference the render is the two's blend everywhere."""
+    grid_a, grid_b, red, blue = _red_and_blue_mpis()
+    far = _camera((0.5, 1.2, 0.0), (0.5, 1.2, 10.0), name="far")
+    grid_c = PlaneGrid.around(far, 2.0, 20.0, 4, pad=8)
+    green = np.zeros((4, grid_c.camera.height, grid_c.camera.width, 4), np.uint8)
+    green[3] = (0, 255, 0, 255)
+    unsure_left = np.full(red.shape[:3], 255, np.uint8)
+    unsure_left[..., : grid_a.camera.width // 2] = 0
+    mpis = [Mpi(grid_a, red, unsure_left), Mpi(grid_b, blue, unsure_left.copy()),
+            Mpi(grid_c, green, np.full(green.shape[:3], 255, np.uint8))]
+    target = _camera((0.5, 0.0, 0.0), (0.5, 0.0, 10.0))
+    with_next = MpiRenderer(mpis, radius=5.0, blend=2, kernels=kernels).render(target)
+    two = MpiRenderer(mpis, radius=5.0, blend=2, kernels=kernels, backup=False).render(target)
+    rows = slice(H // 2 - 5, H // 2 + 5)
+    left, right = (slice(5, W // 2 - 12), slice(W // 2 + 12, W - 5))
+    assert with_next.rgb[rows, left][..., 1].min() > 0.95  # green: the only MPI sure there
+    assert two.rgb[rows, left][..., 1].max() < 0.05
+    np.testing.assert_allclose(with_next.rgb[rows, right], two.rgb[rows, right], atol=1e-6)
+    # at a reference, its MPI all but reproduces the view: the next one stays out
+    at_red = _camera((0.01, 0.0, 0.0), (0.01, 0.0, 10.0))
+    np.testing.assert_allclose(MpiRenderer(mpis, radius=5.0, blend=2, kernels=kernels).render(at_red).rgb,
+                               MpiRenderer(mpis, radius=5.0, blend=2, kernels=kernels, backup=False).render(at_red).rgb, atol=1e-6)
+
+
 def test_reference_confidence_falls_behind_the_first_surface_and_outside_the_frame():
     from pipeline.methods.mpi.planes import OUTSIDE_CONFIDENCE, reference_confidence
 

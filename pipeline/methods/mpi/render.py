@@ -8,7 +8,8 @@ blended per pixel: each by its inverse cost times its confidence where the pixel
 transmittance falls below one half (how surely its reference saw the surface the pixel
 mostly shows and how well the MPI reproduced its training views there, Mpi.confidence),
 so that where one MPI shows what its reference could not see (behind a foreground edge,
-beyond its frame) or fits badly, the other's view of it wins.
+beyond its frame) or fits badly, the other's view of it wins; where neither is sure, the
+third nearest joins the blend there.
 
 Two kernels draw the same images: the C++ one of pipeline.methods.mpi.render_cpp
 (vectorized over pixels; used where it builds) and the numba one here (the fallback and
@@ -78,7 +79,8 @@ def bilinear_tap(image, x0, y0, fx, fy):
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, use_confidence, weight, rgb, cover, depth, wsum):
+def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, use_confidence, gate, use_gate, weight,
+                  rgb, cover, depth, wsum, surest, use_surest):
     """Warp and composite, front to back, per TILE x TILE tile of target pixels, stopping
     where a pixel is opaque and skipping a plane where the tile sees none of its alpha.
 
@@ -88,10 +90,13 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
     is num[i] / (den_coeffs . (u, v, 1)). Adds the composite to the accumulators, weighted
     by `weight` (where use_confidence, times CONF_FLOOR plus the confidence (D, PH, PW)
     uint8 of the plane where the pixel's transmittance falls below one half, the surface
-    it mostly shows): rgb (H, W, 3) the premultiplied colour, cover (H, W) the coverage,
-    depth (H, W) coverage times the expected depth and wsum (H, W) the weights
-    (finish_composite turns them into an image). Sampling is bilinear with transparent
-    black outside the planes; the skipping changes no pixel."""
+    it mostly shows; where use_gate, times the pixel of `gate` (H, W), and pixels whose
+    gate is 0 are not drawn): rgb (H, W, 3) the premultiplied colour, cover (H, W)
+    the coverage, depth (H, W) coverage times the expected depth and wsum (H, W) the
+    weights (finish_composite turns them into an image); where use_surest, surest (H, W)
+    keeps each drawn pixel's largest confidence (plus CONF_FLOOR; 1 without confidence).
+    Sampling is bilinear with transparent black outside the planes; the skipping changes
+    no pixel."""
     D, PH, PW, _ = planes.shape
     H, W = cover.shape
     GH = occupancy.shape[1] - 1
@@ -114,6 +119,13 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
         Z = np.zeros(n)
         Cf = np.zeros(n)
         active = n
+        if use_gate:  # pixels the gate closes start (and stay) finished
+            for k in range(n):
+                if not gate[ya + k // tw, xa + k - (k // tw) * tw] > 0.0:
+                    T[k] = 0.0
+                    active -= 1
+            if active == 0:
+                continue
         for i in range(D):
             if active == 0:
                 break
@@ -217,8 +229,15 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
         for k in range(n):
             y = ya + k // tw
             x = xa + k - (k // tw) * tw
+            if use_gate and not gate[y, x] > 0.0:
+                continue
             c = 1.0 - T[k]
-            wk = weight * (Cf[k] + CONF_FLOOR) if use_confidence else weight
+            conf = Cf[k] + CONF_FLOOR if use_confidence else 1.0
+            wk = weight * conf
+            if use_gate:
+                wk *= gate[y, x]
+            if use_surest:
+                surest[y, x] = max(surest[y, x], conf)
             rgb[y, x, 0] += wk * R[k]
             rgb[y, x, 1] += wk * G[k]
             rgb[y, x, 2] += wk * Bl[k]
@@ -274,31 +293,35 @@ class _Planes:
             self.confidence = np.zeros((1, 1, 1), np.uint8) if conf is None else np.ascontiguousarray(conf, np.uint8)
         self.use_confidence = conf is not None
 
-    def draw(self, target: Camera, weight: float, rgb, cover, depth, wsum) -> None:
+    def draw(self, target: Camera, weight: float, rgb, cover, depth, wsum, gate: np.ndarray | None = None,
+             surest: np.ndarray | None = None) -> None:
         """Add this MPI's composite seen from `target`, weighted by `weight` (times its
-        confidence there where it has one), to the accumulators."""
+        confidence there where it has one, and times `gate` (H, W) float32 where given),
+        to the accumulators; `surest` (H, W) float32, where given, keeps each pixel's
+        largest confidence drawn."""
         from . import render_cpp
 
         num, den_coeffs = self.grid.depth_in(target)
         homographies = self.grid.homographies(target)
         if self.kernel == "cpp":
             render_cpp.render_planes(self.texels, self.occupancy, BLOCK, homographies, num, den_coeffs, self.confidence,
-                                     weight, rgb, cover, depth, wsum)
+                                     gate, weight, rgb, cover, depth, wsum, surest)
         else:
+            unused = np.ones((1, 1), np.float32)
             render_planes(self.texels, self.occupancy, homographies, num, den_coeffs, self.confidence, self.use_confidence,
-                          weight, rgb, cover, depth, wsum)
+                          unused if gate is None else gate, gate is not None, weight, rgb, cover, depth, wsum,
+                          unused if surest is None else surest, surest is not None)
 
 
-def _composite(planes: list[_Planes], weights, target: Camera, background) -> RenderResult:
-    """The MPIs seen from `target`, their composites blended per pixel with `weights`
-    (times each one's confidence there) before the background (3,) goes under them."""
+def _accumulators(target: Camera) -> tuple[np.ndarray, ...]:
+    """Zeroed rgb (H, W, 3), cover, depth and wsum (H, W) float32 for _Planes.draw."""
     H, W = target.height, target.width
-    rgb = np.zeros((H, W, 3), np.float32)
-    cover = np.zeros((H, W), np.float32)
-    depth = np.zeros((H, W), np.float32)
-    wsum = np.zeros((H, W), np.float32)
-    for p, w in zip(planes, weights):
-        p.draw(target, float(w), rgb, cover, depth, wsum)
+    return (np.zeros((H, W, 3), np.float32), *(np.zeros((H, W), np.float32) for _ in range(3)))
+
+
+def _finish(acc: tuple[np.ndarray, ...], background) -> RenderResult:
+    """The accumulated composites as an image over `background` (3,)."""
+    rgb, cover, depth, wsum = acc
     finish_composite(rgb, cover, depth, wsum, np.asarray(background, np.float64))
     return RenderResult(rgb, cover, depth)
 
@@ -307,23 +330,77 @@ def render_mpi(mpi: Mpi, target: Camera, background: np.ndarray, occupancy: np.n
     """One MPI seen from `target`: colour over `background` (3,), coverage, expected depth.
     occupancy: occupancy_tables(mpi.planes), computed here where not given. kernels: see
     render_kernel."""
-    return _composite([_Planes(mpi, render_kernel(kernels), occupancy)], [1.0], target, background)
+    acc = _accumulators(target)
+    _Planes(mpi, render_kernel(kernels), occupancy).draw(target, 1.0, *acc)
+    return _finish(acc, background)
+
+
+# Where even the surer of the blended MPIs has a pixel's confidence below UNSURE_HI, the
+# next nearest MPI joins the blend there: with its full weight below UNSURE_LO, ramped to
+# none at UNSURE_HI (no seam). A third reference often saw what neither of the two nearest
+# did (behind an edge, beyond their frames); drawn only there (the kernels skip the
+# pixels whose gate is 0), it costs a fraction of a third MPI everywhere. Near one
+# reference, whose MPI then all but reproduces its photo, a farther MPI only blurs what
+# that one fits less well: the next one's weight is also ramped from none where its
+# inverse view cost is NEXT_LO of the nearest's to full at NEXT_HI, so it fades in and out
+# along a path (BENCHMARKS.md, "Multiplane images on a forward-facing capture").
+UNSURE_LO, UNSURE_HI = 0.2, 0.5
+NEXT_LO, NEXT_HI = 0.1, 0.3
+# a block of GATE_BLOCK x GATE_BLOCK pixels (the C++ kernel's tile) with fewer open pixels
+# is closed: the kernel spends about as much on one open pixel of a tile as on all
+GATE_BLOCK, GATE_MIN_OPEN = 8, 8
+
+
+@njit(cache=True)
+def unsure_gate(surest, scale, gate):
+    """Into gate (H, W) float32: scale times the ramp from 1 where surest (H, W), the
+    largest confidence of the blended MPIs, is below UNSURE_LO to 0 at UNSURE_HI, closed in
+    the blocks with fewer than GATE_MIN_OPEN open pixels. Returns how many pixels are open."""
+    H, W = surest.shape
+    total = 0
+    for by in range(0, H, GATE_BLOCK):
+        for bx in range(0, W, GATE_BLOCK):
+            n = 0
+            for y in range(by, min(H, by + GATE_BLOCK)):
+                for x in range(bx, min(W, bx + GATE_BLOCK)):
+                    g = min(max((UNSURE_HI - surest[y, x]) / (UNSURE_HI - UNSURE_LO), 0.0), 1.0) * scale
+                    gate[y, x] = g
+                    n += g > 0.0
+            if n < GATE_MIN_OPEN:
+                gate[by : min(H, by + GATE_BLOCK), bx : min(W, bx + GATE_BLOCK)] = 0.0
+            else:
+                total += n
+    return total
 
 
 class MpiRenderer:
     """The nearest `blend` MPIs of the target, blended per pixel by inverse view cost
-    times confidence. radius: the scene radius (scene units) that scales camera distances
-    in view_costs. kernels: see render_kernel."""
+    times confidence, and with `backup` the next nearest where they are unsure (UNSURE_LO,
+    UNSURE_HI) and the target is not at one reference (NEXT_LO, NEXT_HI). radius: the
+    scene radius (scene units) that scales camera distances in view_costs. kernels: see
+    render_kernel."""
 
-    def __init__(self, mpis: list[Mpi], radius: float, blend: int = 2, background=BACKGROUND, kernels: str = "auto"):
+    def __init__(self, mpis: list[Mpi], radius: float, blend: int = 2, background=BACKGROUND, kernels: str = "auto",
+                 backup: bool = True):
         kernel = render_kernel(kernels)
         self.planes = [_Planes(m, kernel) for m in mpis]
         self.radius = radius
         self.blend = blend
+        self.backup = backup
         self.background = np.asarray(background, np.float32)
 
     def render(self, camera: Camera) -> RenderResult:
         costs = view_costs([p.grid.camera for p in self.planes], camera, self.radius)
-        order = np.argsort(costs)[: self.blend]
+        order = np.argsort(costs)[: self.blend + int(self.backup)]
         w = 1.0 / np.maximum(costs[order], 1e-6)
-        return _composite([self.planes[i] for i in order], w / w.sum(), camera, self.background)
+        w = w / w.sum()
+        acc = _accumulators(camera)
+        surest = np.zeros_like(acc[3])  # per pixel, the largest confidence of the blended MPIs
+        for i, wi in zip(order[: self.blend], w):
+            self.planes[i].draw(camera, float(wi), *acc, surest=surest)
+        near = np.clip((w[-1] / w[0] - NEXT_LO) / (NEXT_HI - NEXT_LO), 0.0, 1.0) if len(order) > self.blend else 0.0
+        if near > 0:
+            gate = np.empty_like(surest)
+            if unsure_gate(surest, np.float32(near), gate):
+                self.planes[order[-1]].draw(camera, float(w[-1]), *acc, gate=gate)
+        return _finish(acc, self.background)

@@ -38,7 +38,7 @@ def library() -> ctypes.CDLL | None:
         log.warning("C++ MPI kernel unavailable, using the slower numba kernel: %s", exc)
         return None
     p, i64 = ctypes.c_void_p, ctypes.c_int64
-    lib.ibr_mpi_render.argtypes = [p] * 6 + [i64] * 8 + [ctypes.c_double, ctypes.c_int] + [p] * 4
+    lib.ibr_mpi_render.argtypes = [p] * 7 + [i64] * 8 + [ctypes.c_double, ctypes.c_int] + [p] * 5
     lib.ibr_mpi_render.restype = ctypes.c_int
     return lib
 
@@ -73,10 +73,11 @@ def _arg(a: np.ndarray, dtype) -> int:
     return a.ctypes.data
 
 
-def render_planes(texels, occupancy, block, homographies, num, den_coeffs, confidence, weight, rgb, cover, depth, wsum) -> None:
+def render_planes(texels, occupancy, block, homographies, num, den_coeffs, confidence, gate, weight, rgb, cover, depth, wsum,
+                  surest=None) -> None:
     """As pipeline.methods.mpi.render.render_planes, from packed_texels(planes), the
-    planes' occupancy tables over `block` x `block` pixel blocks and
-    packed_confidence(confidence) or None."""
+    planes' occupancy tables over `block` x `block` pixel blocks,
+    packed_confidence(confidence) or None, and the gate and surest (H, W) float32 or None."""
     D, PH, PW = texels.shape[0], texels.shape[1] - 2, texels.shape[2] - 2
     H, W = cover.shape
     hom = np.ascontiguousarray(homographies, np.float64)
@@ -88,7 +89,8 @@ def render_planes(texels, occupancy, block, homographies, num, den_coeffs, confi
         raise ValueError("the C++ MPI kernel reads confidence planes of under 2 GB (32-bit offsets)")
     library().ibr_mpi_render(
         _arg(texels, np.uint32), _arg(occupancy, np.int32), hom.ctypes.data, num.ctypes.data, den.ctypes.data,
-        None if confidence is None else _arg(confidence, np.uint8),
+        None if confidence is None else _arg(confidence, np.uint8), None if gate is None else _arg(gate, np.float32),
         D, PH, PW, occupancy.shape[1] - 1, occupancy.shape[2] - 1, block, H, W, float(weight), native.threads(),
         _arg(rgb, np.float32), _arg(cover, np.float32), _arg(depth, np.float32), _arg(wsum, np.float32),
+        None if surest is None else _arg(surest, np.float32),
     )

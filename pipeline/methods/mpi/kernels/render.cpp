@@ -9,7 +9,9 @@
 // whole tile where the tile's footprint on it holds no alpha (the summed-area table of
 // its occupied blocks). With confidence planes, each pixel's composite is added with the
 // weight times the confidence where its transmittance falls below one half (plus
-// CONF_FLOOR), and that weight to `wsum`.
+// CONF_FLOOR), and that weight to `wsum`; with a gate, the weight is also times the
+// gate's pixel, and pixels whose gate is 0 are not drawn. `surest`, where given, keeps
+// each drawn pixel's largest confidence (plus CONF_FLOOR; 1 without confidence planes).
 //
 // Why a second implementation: numba samples one pixel at a time, and every texel read
 // waits on memory (a frame reads tens of megabytes of planes once). Here a tile row is one
@@ -48,12 +50,14 @@ struct Frame {
     const uint8_t* conf;         // (D, PH + 2, PW + 2) confidence bytes, bordered as the
                                  // texels, and 4 bytes of slack (under 2^31 bytes: 32-bit
                                  // gather offsets); nullptr: none
+    const float* gate;           // (H, W) factor of each pixel's weight; nullptr: 1
     int64_t D, PH, PW, GH, GW, block, H, W;
     float weight;
     float* rgb;    // (H, W, 3) accumulated premultiplied colour
     float* cover;  // (H, W) accumulated coverage
     float* depth;  // (H, W) accumulated coverage x expected depth
     float* wsum;   // (H, W) accumulated weights
+    float* surest; // (H, W) largest confidence drawn at each pixel; nullptr: not kept
 
     const uint32_t* plane(int64_t i) const { return planes + i * (PH + 2) * (PW + 2); }
 };
@@ -145,14 +149,16 @@ void render_tile(const Frame& f, int64_t tile) {
         row_live[r] = 0;
         for (int l = 0; l < TILE; ++l) {
             const int p = r * TILE + l;
-            const bool inside = xa + l < xb && ya + r < yb;
-            T[p] = inside ? 1.f : 0.f;  // pixels outside the image start (and stay) finished
+            // pixels outside the image, or closed by the gate, start (and stay) finished
+            const bool inside = xa + l < xb && ya + r < yb && (!f.gate || f.gate[(ya + r) * f.W + xa + l] > 0.f);
+            T[p] = inside ? 1.f : 0.f;
             R[p] = G[p] = B[p] = Z[p] = C[p] = CX[p] = CY[p] = 0.f;
             CK[p] = -1;
             row_live[r] += inside;
         }
         active += row_live[r];
     }
+    if (active == 0) return;  // a tile the gate closes
     int64_t seen[MAX_PLANES];  // the planes this tile samples, found first for the prefetch
     Footprint footprints[MAX_PLANES];
     int n_seen = 0;
@@ -168,7 +174,9 @@ void render_tile(const Frame& f, int64_t tile) {
     const __m128i stride_4 = _mm_set1_epi32(stride);
     for (int j = 0; j < n_seen && active > 0; ++j) {
         const int64_t i = seen[j];
-        if (j + 1 < n_seen && footprints[j + 1].x1 >= footprints[j + 1].x0) prefetch(f, seen[j + 1], footprints[j + 1]);
+        // a gated draw samples a few pixels of the tile: their whole footprints would be
+        // read for nothing
+        if (!f.gate && j + 1 < n_seen && footprints[j + 1].x1 >= footprints[j + 1].x0) prefetch(f, seen[j + 1], footprints[j + 1]);
         const double* h = f.homographies + 9 * i;
         const long long* pairs = reinterpret_cast<const long long*>(f.plane(i));
         const __m256 zi = _mm256_set1_ps(float(f.num[i]));
@@ -260,8 +268,11 @@ void render_tile(const Frame& f, int64_t tile) {
         const int64_t x = xa + p % TILE, y = ya + p / TILE;
         if (x >= xb || y >= yb) continue;
         const int64_t q = y * f.W + x;
+        if (f.gate && !(f.gate[q] > 0.f)) continue;
         const float c = 1.f - T[p];
-        const float w = f.conf ? f.weight * (C[p] + CONF_FLOOR) : f.weight;
+        const float conf = f.conf ? C[p] + CONF_FLOOR : 1.f;
+        const float w = f.weight * conf * (f.gate ? f.gate[q] : 1.f);
+        if (f.surest) f.surest[q] = std::max(f.surest[q], conf);
         f.rgb[3 * q] += w * R[p];
         f.rgb[3 * q + 1] += w * G[p];
         f.rgb[3 * q + 2] += w * B[p];
@@ -276,11 +287,11 @@ void render_tile(const Frame& f, int64_t tile) {
 
 // Returns 0, or -1 where D > MAX_PLANES (nothing drawn).
 extern "C" int ibr_mpi_render(const uint32_t* planes, const int32_t* occupancy, const double* homographies,
-                              const double* num, const double* den, const uint8_t* conf, int64_t D, int64_t PH,
+                              const double* num, const double* den, const uint8_t* conf, const float* gate, int64_t D, int64_t PH,
                               int64_t PW, int64_t GH, int64_t GW, int64_t block, int64_t H, int64_t W, double weight,
-                              int n_threads, float* rgb, float* cover, float* depth, float* wsum) {
+                              int n_threads, float* rgb, float* cover, float* depth, float* wsum, float* surest) {
     if (D > MAX_PLANES) return -1;
-    const Frame f{planes, occupancy, homographies, num, den, conf, D, PH, PW, GH, GW, block, H, W, float(weight), rgb, cover, depth, wsum};
+    const Frame f{planes, occupancy, homographies, num, den, conf, gate, D, PH, PW, GH, GW, block, H, W, float(weight), rgb, cover, depth, wsum, surest};
     const int64_t n = ((W + TILE - 1) / TILE) * ((H + TILE - 1) / TILE);
     ibr::parallel_for(n, n_threads, [&](int64_t k, int) { render_tile(f, k); });
     return 0;
