@@ -51,7 +51,7 @@ def test_samples_in_reference_are_the_views_pixels_unprojected_and_projected(see
     ref = cam_at((rng.uniform(-2, 2), rng.uniform(-1, 1), rng.uniform(-6, -4)), w=32, h=24, f=30.0)
     depth = rng.uniform(3.0, 7.0, (src.height, src.width)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.3] = 0.0
-    rgb = rng.random((src.height, src.width, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (src.height, src.width, 3)).astype(np.uint8)
     pix, z, color, weight = samples_in_reference(depth, rgb, np.linalg.inv(src.K), src.R, src.t, ref.R, ref.t, ref.K, ref.width, ref.height)
     i, j = np.nonzero(depth > 0)
     pts = src.unproject(np.stack([j + 0.5, i + 0.5], 1), depth[i, j].astype(np.float64))
@@ -61,7 +61,8 @@ def test_samples_in_reference_are_the_views_pixels_unprojected_and_projected(see
     px = np.floor(uv[inside]).astype(np.int64)
     assert (pix[inside] == px[:, 1] * ref.width + px[:, 0]).all()
     np.testing.assert_allclose(z[inside], zr[inside], rtol=1e-12)
-    np.testing.assert_array_equal(color[inside], rgb[i[inside], j[inside]])
+    # the photo's colours as io.images.read_rgb_float gives them, to the bit
+    np.testing.assert_array_equal(color[inside], rgb[i[inside], j[inside]].astype(np.float32) / 255.0)
     a, b = pts[inside] - src.center, pts[inside] - ref.center
     cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
     np.testing.assert_allclose(weight[inside], np.clip(cos, 0.05, 1.0), rtol=1e-9)
@@ -274,8 +275,8 @@ def _plane_scene():
         front = (np.abs(p_front[..., 0]) < 0.3) & (np.abs(p_front[..., 1]) < 0.3)
         t_back = (4.0 - c[2]) / rays[..., 2]
         t = np.where(front, t_front, t_back)  # t is z-depth (camera z = 1 rays)
-        rgb = np.where(front[..., None], np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
-        return t.astype(np.float32), rgb.astype(np.float32)
+        rgb = np.where(front[..., None], np.array([255, 0, 0]), np.array([0, 0, 255]))
+        return t.astype(np.float32), rgb.astype(np.uint8)
 
     return ref, side, depth_for
 

@@ -13,11 +13,13 @@ def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, w
     """Every pixel of a view with a depth, unprojected (Camera.unproject) and projected into
     the reference (Camera.project, Camera.in_frame), fused.
 
-    depth (H, W) z-depth (0 = none), rgb (H, W, 3) float; k_inv (3, 3) the view's inverse
-    intrinsics, r_src (3, 3), t_src (3,) its world-to-camera pose; r_ref, t_ref, k_ref the
-    reference's, width, height its size in pixels. Returns, for the view's pixels with a
-    depth in row-major order: pix (N,) int64 the reference pixel (row * width + column; -1
-    outside its frame or behind it), z (N,) the depth there, color (N, 3) float32, and
+    depth (H, W) z-depth (0 = none), rgb (H, W, 3) uint8 (the photo as decoded: a quarter
+    of the float photo's memory, for every view the stage holds); k_inv (3, 3) the view's
+    inverse intrinsics, r_src (3, 3), t_src (3,) its world-to-camera pose; r_ref, t_ref,
+    k_ref the reference's, width, height its size in pixels. Returns, for the view's pixels
+    with a depth in row-major order: pix (N,) int64 the reference pixel (row * width +
+    column; -1 outside its frame or behind it), z (N,) the depth there, color (N, 3) float32
+    in [0, 1] (value / 255 in float32, as io.images.read_rgb_float), and
     weight (N,) the cosine between the view's and the reference's rays to the point,
     clipped to [0.05, 1]."""
     h, w = depth.shape
@@ -58,9 +60,9 @@ def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, w
                 if uu >= 0 and uu < width and vv >= 0 and vv < height:
                     pix[k] = np.int64(np.floor(vv)) * width + np.int64(np.floor(uu))
                     z[k] = cz
-                    color[k, 0] = rgb[i, j, 0]
-                    color[k, 1] = rgb[i, j, 1]
-                    color[k, 2] = rgb[i, j, 2]
+                    color[k, 0] = np.float32(rgb[i, j, 0]) / np.float32(255.0)
+                    color[k, 1] = np.float32(rgb[i, j, 1]) / np.float32(255.0)
+                    color[k, 2] = np.float32(rgb[i, j, 2]) / np.float32(255.0)
                     a0, a1, a2 = px - c_src[0], py - c_src[1], pz - c_src[2]
                     b0, b1, b2 = px - c_ref[0], py - c_ref[1], pz - c_ref[2]
                     cos = (a0 * b0 + a1 * b1 + a2 * b2) / (

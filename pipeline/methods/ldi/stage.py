@@ -48,7 +48,7 @@ from ...core.errors import InputError
 from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
-from ...io.images import read_rgb_float
+from ...io.images import read_rgb
 from ...render import BACKGROUND_HELP, BackgroundChoice
 from ...stages.depth import read_depth
 from ...stages.path import load_path
@@ -93,13 +93,15 @@ def reference_count(p: LdiParams, training_views: int) -> int:
 
 
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
-    """One LDI for `ref` from views = [(camera, depth (H, W), rgb float (H, W, 3))]."""
+    """One LDI for `ref` from views = [(camera, depth (H, W), photo (H, W, 3) uint8)]."""
     # numba: imported when an LDI is built, not with the registry
     from .layers import merge_layers
     from .samples import order_by_pixel_and_depth, samples_in_reference
 
     pix_all, z_all, c_all, w_all = [], [], [], []
     for cam, depth, rgb in views:
+        if rgb.dtype != np.uint8:
+            raise TypeError(f"build_ldi: photos are uint8 as decoded, not {rgb.dtype}")
         pix, z, color, weight = samples_in_reference(
             depth, rgb, np.linalg.inv(cam.K), cam.R, cam.t, ref.R, ref.t, ref.K, ref.width, ref.height
         )
@@ -202,8 +204,8 @@ def run(ctx: StageContext) -> dict:
     names = sorted(n for n in dmaps.depths if n in train)
     if not names:
         raise InputError("ldi: the depth stage produced no depth maps for the training views")
-    # photos at the depth maps' resolution
-    views = [(dmaps.cameras[n], dmaps.confirmed(n, p.min_consistent, p.max_seen_through), read_rgb_float(dmaps.image_path(n))) for n in names]
+    # photos at the depth maps' resolution, as decoded (uint8: every view's is held)
+    views = [(dmaps.cameras[n], dmaps.confirmed(n, p.min_consistent, p.max_seen_through), read_rgb(dmaps.image_path(n))) for n in names]
     cams = [v[0] for v in views]
     path = load_path(ctx.inputs["path"])[0] if p.choose_references == "path" else None
     task = ctx.progress.task("choosing the references that cover the path" if path else "choosing the references", None)
@@ -217,11 +219,12 @@ def run(ctx: StageContext) -> dict:
             ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
             continue
         offsets, depth, color, support = res
+        photo = views[r][2].astype(np.float32) / 255.0  # as io.images.read_rgb_float
         if p.fill_uncovered:
             weak = dmaps.confirmed(names[r], 1, p.max_seen_through) if p.fill_from_unconfirmed else None
-            offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, views[r][2], weak)
+            offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, photo, weak)
         if p.front_from_photo:
-            color = front_colour_from_photo(offsets, color, views[r][2])
+            color = front_colour_from_photo(offsets, color, photo)
         per_pixel = np.diff(offsets)
         front = offsets[:-1][per_pixel > 0]  # each covered pixel's front sample
         observed = float(np.sum(support[front] > 0)) / len(per_pixel)
