@@ -34,6 +34,11 @@ def read_rgb(path) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def rgb_float(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> float32 in [0, 1] (value / 255 in float32)."""
+    return rgb.astype(np.float32) / 255.0
+
+
 def read_rgb_float(path) -> np.ndarray:
     """(H, W, 3) float32 RGB in [0, 1] of an image file."""
-    return read_rgb(path).astype(np.float32) / 255.0
+    return rgb_float(read_rgb(path))

@@ -19,7 +19,7 @@ def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, w
     k_ref the reference's, width, height its size in pixels. Returns, for the view's pixels
     with a depth in row-major order: pix (N,) int64 the reference pixel (row * width +
     column; -1 outside its frame or behind it), z (N,) the depth there, color (N, 3) float32
-    in [0, 1] (value / 255 in float32, as io.images.read_rgb_float), and
+    in [0, 1] (value / 255 in float32, as io.images.rgb_float), and
     weight (N,) the cosine between the view's and the reference's rays to the point,
     clipped to [0.05, 1]."""
     h, w = depth.shape

@@ -48,7 +48,7 @@ from ...core.errors import InputError
 from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
-from ...io.images import read_rgb
+from ...io.images import read_rgb, rgb_float
 from ...render import BACKGROUND_HELP, BackgroundChoice
 from ...stages.depth import read_depth
 from ...stages.path import load_path
@@ -219,7 +219,7 @@ def run(ctx: StageContext) -> dict:
             ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
             continue
         offsets, depth, color, support = res
-        photo = views[r][2].astype(np.float32) / 255.0  # as io.images.read_rgb_float
+        photo = rgb_float(views[r][2])
         if p.fill_uncovered:
             weak = dmaps.confirmed(names[r], 1, p.max_seen_through) if p.fill_from_unconfirmed else None
             offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, photo, weak)

@@ -394,11 +394,12 @@ class MpiRenderer:
         order = np.argsort(costs)[: self.blend + int(self.backup)]
         w = 1.0 / np.maximum(costs[order], 1e-6)
         w = w / w.sum()
+        near = np.clip((w[-1] / w[0] - NEXT_LO) / (NEXT_HI - NEXT_LO), 0.0, 1.0) if len(order) > self.blend else 0.0
         acc = _accumulators(camera)
-        surest = np.zeros_like(acc[3])  # per pixel, the largest confidence of the blended MPIs
+        # per pixel, the largest confidence of the blended MPIs: kept only where the next may join
+        surest = np.zeros_like(acc[3]) if near > 0 else None
         for i, wi in zip(order[: self.blend], w):
             self.planes[i].draw(camera, float(wi), *acc, surest=surest)
-        near = np.clip((w[-1] / w[0] - NEXT_LO) / (NEXT_HI - NEXT_LO), 0.0, 1.0) if len(order) > self.blend else 0.0
         if near > 0:
             gate = np.empty_like(surest)
             if unsure_gate(surest, np.float32(near), gate):
