@@ -15,10 +15,13 @@
 //
 // Why a second implementation: numba samples one pixel at a time, and every texel read
 // waits on memory (a frame reads tens of megabytes of planes once). Here a tile row is one
-// vector; each texel comes with its right neighbour in one 64-bit gather (the planes carry
+// vector; each texel comes with its right neighbour in one 64-bit load (the planes carry
 // a transparent border, so no sample reads outside them and none needs a bounds test);
-// the next plane's footprint is prefetched while one is composited; and tiles are handed
-// to threads dynamically.
+// the next plane's footprint is prefetched while one is composited, and a tile's
+// accumulator rows before its planes; and tiles are handed to threads dynamically.
+//
+// The texels are read with scalar loads, not AVX2 gathers: on AMD Zen 3 the gathers made
+// whole frames about a fifth slower (BENCHMARKS.md, "Render speed").
 //
 // Built by pipeline/methods/mpi/render_cpp.py (pipeline.native) with -ffast-math.
 
@@ -49,7 +52,7 @@ struct Frame {
     const double* den;           // (3,)
     const uint8_t* conf;         // (D, PH + 2, PW + 2) confidence bytes, bordered as the
                                  // texels, and 4 bytes of slack (under 2^31 bytes: 32-bit
-                                 // gather offsets); nullptr: none
+                                 // offsets); nullptr: none
     const float* gate;           // (H, W) factor of each pixel's weight; nullptr: 1
     int64_t D, PH, PW, GH, GW, block, H, W;
     float weight;
@@ -110,6 +113,42 @@ void prefetch(const Frame& f, int64_t i, const Footprint& q) {
         for (int x = q.x0; x <= q.x1 + 1; x += 16) __builtin_prefetch(p + (y + 1) * stride + x + 1);
 }
 
+// The 8 bytes at each of the 8 byte offsets base + 4 * (at[l] + add) (lanes 0-3, then
+// lanes 4-7): a texel with its right neighbour, or (load4) the 4 bytes at base + at[l] + add.
+inline void load_pairs(const uint32_t* base, const int32_t* at, int32_t add, __m256i& lo, __m256i& hi) {
+    auto ld = [&](int l) {
+        long long v;
+        __builtin_memcpy(&v, base + at[l] + add, 8);
+        return v;
+    };
+    lo = _mm256_setr_epi64x(ld(0), ld(1), ld(2), ld(3));
+    hi = _mm256_setr_epi64x(ld(4), ld(5), ld(6), ld(7));
+}
+
+inline __m256i load4(const uint8_t* base, const int32_t* at, int32_t add) {
+    auto ld = [&](int l) {
+        int v;
+        __builtin_memcpy(&v, base + at[l] + add, 4);
+        return v;
+    };
+    return _mm256_setr_epi32(ld(0), ld(1), ld(2), ld(3), ld(4), ld(5), ld(6), ld(7));
+}
+
+// Ask for a tile's rows of the accumulators (x in [xa, xa + TILE)) before they are
+// written: they are written once per tile, after its planes, and would miss the cache.
+void prefetch_accumulators(const Frame& f, int64_t xa, int64_t ya, int64_t yb) {
+    for (int64_t y = ya; y < yb; ++y) {
+        const int64_t q = y * f.W + xa;
+        for (int c = 0; c < 3 * TILE; c += 16) __builtin_prefetch(f.rgb + 3 * q + c, 1);
+        __builtin_prefetch(f.rgb + 3 * q + 3 * TILE - 1, 1);
+        for (float* a : {f.cover, f.depth, f.wsum, f.surest})
+            if (a) {
+                __builtin_prefetch(a + q, 1);
+                __builtin_prefetch(a + q + TILE - 1, 1);
+            }
+    }
+}
+
 // Texels lo = (4 x [texel, right neighbour]) of lanes 0-3 and hi of lanes 4-7 -> the
 // 8 texels and the 8 right neighbours.
 inline void split_pairs(__m256i lo, __m256i hi, __m256i& left, __m256i& right) {
@@ -133,6 +172,85 @@ struct Bilinear {
         return _mm256_fmadd_ps(w11, c(t11), s);
     }
 };
+
+// A tile's composite: per pixel (row-major, TILE x TILE) the transmittance, the
+// premultiplied colour, the sum of the planes' z-depths times their contributions, and
+// the confidence where the transmittance fell below one half.
+struct Composite {
+    const float *T, *R, *G, *B, *Z, *C;
+};
+
+// Tile pixel p's composite, at image pixel (x, y), added to the accumulators.
+void accumulate_pixel(const Frame& f, const Composite& t, int p, int64_t x, int64_t y) {
+    const int64_t q = y * f.W + x;
+    if (f.gate && !(f.gate[q] > 0.f)) return;
+    const float c = 1.f - t.T[p];
+    const float conf = f.conf ? t.C[p] + CONF_FLOOR : 1.f;
+    const float w = f.weight * conf * (f.gate ? f.gate[q] : 1.f);
+    if (f.surest) f.surest[q] = std::max(f.surest[q], conf);
+    f.rgb[3 * q] += w * t.R[p];
+    f.rgb[3 * q + 1] += w * t.G[p];
+    f.rgb[3 * q + 2] += w * t.B[p];
+    f.cover[q] += w * c;
+    f.wsum[q] += w;
+    const double d = f.den[0] * (double(x) + 0.5) + f.den[1] * (double(y) + 0.5) + f.den[2];
+    if (c > 1e-6f && d > 0) f.depth[q] += float(w * t.Z[p] / d);
+}
+
+// Tile row r's composite, a whole row of TILE pixels from image pixel (xa, y), added to
+// the accumulators as accumulate_pixel does pixel by pixel (closed pixels get weight 0,
+// which adds nothing). Vectorized because the write-back was a sixth of the kernel's time.
+void accumulate_row(const Frame& f, const Composite& t, int r, int64_t xa, int64_t y) {
+    const int64_t q = y * f.W + xa;
+    const int o = r * TILE;
+    const __m256 one = _mm256_set1_ps(1.f), zero = _mm256_setzero_ps();
+    const __m256 c = _mm256_sub_ps(one, _mm256_load_ps(t.T + o));
+    const __m256 conf = f.conf ? _mm256_add_ps(_mm256_load_ps(t.C + o), _mm256_set1_ps(CONF_FLOOR)) : one;
+    __m256 w = _mm256_mul_ps(_mm256_set1_ps(f.weight), conf);
+    __m256 open = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+    if (f.gate) {
+        const __m256 g = _mm256_loadu_ps(f.gate + q);
+        open = _mm256_cmp_ps(g, zero, _CMP_GT_OQ);
+        w = _mm256_and_ps(open, _mm256_mul_ps(w, g));
+    }
+    if (f.surest) {
+        const __m256 s = _mm256_loadu_ps(f.surest + q);
+        _mm256_storeu_ps(f.surest + q, _mm256_blendv_ps(s, _mm256_max_ps(s, conf), open));
+    }
+    // R, G, B of the 8 pixels interleaved into the row's 24 floats: output float 8k + j
+    // is channel (8k + j) % 3 of pixel (8k + j) / 3
+    const __m256 r8 = _mm256_mul_ps(w, _mm256_load_ps(t.R + o)), g8 = _mm256_mul_ps(w, _mm256_load_ps(t.G + o)),
+                 b8 = _mm256_mul_ps(w, _mm256_load_ps(t.B + o));
+    const __m256i pixel[3] = {_mm256_setr_epi32(0, 0, 0, 1, 1, 1, 2, 2), _mm256_setr_epi32(2, 3, 3, 3, 4, 4, 4, 5),
+                              _mm256_setr_epi32(5, 5, 6, 6, 6, 7, 7, 7)};
+    const __m256i channel[3] = {_mm256_setr_epi32(0, 1, 2, 0, 1, 2, 0, 1), _mm256_setr_epi32(2, 0, 1, 2, 0, 1, 2, 0),
+                                _mm256_setr_epi32(1, 2, 0, 1, 2, 0, 1, 2)};
+    for (int k = 0; k < 3; ++k) {
+        const __m256 is_g = _mm256_castsi256_ps(_mm256_cmpeq_epi32(channel[k], _mm256_set1_epi32(1)));
+        const __m256 is_b = _mm256_castsi256_ps(_mm256_cmpeq_epi32(channel[k], _mm256_set1_epi32(2)));
+        __m256 v = _mm256_permutevar8x32_ps(r8, pixel[k]);
+        v = _mm256_blendv_ps(v, _mm256_permutevar8x32_ps(g8, pixel[k]), is_g);
+        v = _mm256_blendv_ps(v, _mm256_permutevar8x32_ps(b8, pixel[k]), is_b);
+        float* out = f.rgb + 3 * q + 8 * k;
+        _mm256_storeu_ps(out, _mm256_add_ps(_mm256_loadu_ps(out), v));
+    }
+    _mm256_storeu_ps(f.cover + q, _mm256_fmadd_ps(w, c, _mm256_loadu_ps(f.cover + q)));
+    _mm256_storeu_ps(f.wsum + q, _mm256_add_ps(_mm256_loadu_ps(f.wsum + q), w));
+    // depth: w Z / d where the pixel is covered and d, the plane-depth denominator, is
+    // positive; in double as accumulate_pixel
+    const __m256 wz = _mm256_mul_ps(w, _mm256_load_ps(t.Z + o));
+    const __m256d lane = _mm256_setr_pd(0.5, 1.5, 2.5, 3.5);
+    const double d0 = f.den[0] * double(xa) + f.den[1] * (double(y) + 0.5) + f.den[2];
+    const __m256d dx = _mm256_set1_pd(f.den[0]);
+    const __m256d d_lo = _mm256_fmadd_pd(lane, dx, _mm256_set1_pd(d0));
+    const __m256d d_hi = _mm256_fmadd_pd(_mm256_add_pd(lane, _mm256_set1_pd(4.0)), dx, _mm256_set1_pd(d0));
+    const __m256 z_lo = _mm256_castps128_ps256(_mm256_cvtpd_ps(_mm256_div_pd(_mm256_cvtps_pd(_mm256_castps256_ps128(wz)), d_lo)));
+    const __m256 z = _mm256_insertf128_ps(z_lo, _mm256_cvtpd_ps(_mm256_div_pd(_mm256_cvtps_pd(_mm256_extractf128_ps(wz, 1)), d_hi)), 1);
+    const __m256 d_pos = _mm256_insertf128_ps(
+        _mm256_castps128_ps256(_mm256_cvtpd_ps(d_lo)), _mm256_cvtpd_ps(d_hi), 1);
+    const __m256 adds = _mm256_and_ps(_mm256_cmp_ps(c, _mm256_set1_ps(1e-6f), _CMP_GT_OQ), _mm256_cmp_ps(d_pos, zero, _CMP_GT_OQ));
+    _mm256_storeu_ps(f.depth + q, _mm256_add_ps(_mm256_loadu_ps(f.depth + q), _mm256_and_ps(adds, z)));
+}
 
 void render_tile(const Frame& f, int64_t tile) {
     const int64_t ntx = (f.W + TILE - 1) / TILE;
@@ -159,6 +277,7 @@ void render_tile(const Frame& f, int64_t tile) {
         active += row_live[r];
     }
     if (active == 0) return;  // a tile the gate closes
+    prefetch_accumulators(f, xa, ya, yb);
     int64_t seen[MAX_PLANES];  // the planes this tile samples, found first for the prefetch
     Footprint footprints[MAX_PLANES];
     int n_seen = 0;
@@ -171,14 +290,13 @@ void render_tile(const Frame& f, int64_t tile) {
     const __m256 half = _mm256_set1_ps(0.5f), t_min = _mm256_set1_ps(T_MIN), inv255 = _mm256_set1_ps(1.f / 255.f);
     const __m256 plane_w = _mm256_set1_ps(float(f.PW)), plane_h = _mm256_set1_ps(float(f.PH));
     const __m256i one_i = _mm256_set1_epi32(1), stride_i = _mm256_set1_epi32(stride);
-    const __m128i stride_4 = _mm_set1_epi32(stride);
     for (int j = 0; j < n_seen && active > 0; ++j) {
         const int64_t i = seen[j];
         // a gated draw samples a few pixels of the tile: their whole footprints would be
         // read for nothing
         if (!f.gate && j + 1 < n_seen && footprints[j + 1].x1 >= footprints[j + 1].x0) prefetch(f, seen[j + 1], footprints[j + 1]);
         const double* h = f.homographies + 9 * i;
-        const long long* pairs = reinterpret_cast<const long long*>(f.plane(i));
+        const uint32_t* texels = f.plane(i);
         const __m256 zi = _mm256_set1_ps(float(f.num[i]));
         const __m256 h0 = _mm256_set1_ps(float(h[0])), h3 = _mm256_set1_ps(float(h[3])), h6 = _mm256_set1_ps(float(h[6]));
         for (int r = 0; r < TILE; ++r) {
@@ -205,10 +323,13 @@ void render_tile(const Frame& f, int64_t tile) {
             const __m256 live = _mm256_and_ps(one, ok);
             const __m256 gx = _mm256_sub_ps(one, fx), gy = _mm256_mul_ps(live, _mm256_sub_ps(one, fy)), ly = _mm256_mul_ps(live, fy);
             Bilinear b{_mm256_mul_ps(gx, gy), _mm256_mul_ps(fx, gy), _mm256_mul_ps(gx, ly), _mm256_mul_ps(fx, ly), {}, {}, {}, {}};
-            const __m128i k_lo = _mm256_castsi256_si128(k), k_hi = _mm256_extracti128_si256(k, 1);
-            split_pairs(_mm256_i32gather_epi64(pairs, k_lo, 4), _mm256_i32gather_epi64(pairs, k_hi, 4), b.t00, b.t01);
-            split_pairs(_mm256_i32gather_epi64(pairs, _mm_add_epi32(k_lo, stride_4), 4),
-                        _mm256_i32gather_epi64(pairs, _mm_add_epi32(k_hi, stride_4), 4), b.t10, b.t11);
+            alignas(32) int32_t at[TILE];
+            _mm256_store_si256(reinterpret_cast<__m256i*>(at), k);
+            __m256i lo, hi;
+            load_pairs(texels, at, 0, lo, hi);
+            split_pairs(lo, hi, b.t00, b.t01);
+            load_pairs(texels, at, stride, lo, hi);
+            split_pairs(lo, hi, b.t10, b.t11);
             const __m256 alpha = _mm256_mul_ps(b.sample(24), inv255);
             const __m256 hit = _mm256_cmp_ps(alpha, zero, _CMP_GT_OQ);
             if (_mm256_movemask_ps(hit) == 0) continue;
@@ -242,19 +363,18 @@ void render_tile(const Frame& f, int64_t tile) {
     if (f.conf) {
         // each pixel's confidence at its crossing, bilinear; a 32-bit load at byte k holds
         // texel k's and its right neighbour's
-        const int* cp = reinterpret_cast<const int*>(f.conf);
         const __m256i byte = _mm256_set1_epi32(255), none = _mm256_set1_epi32(-1);
         const __m256 one = _mm256_set1_ps(1.f), inv255 = _mm256_set1_ps(1.f / 255.f);
-        const __m256i stride_i = _mm256_set1_epi32(int(f.PW) + 2);
         auto lo = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(v, byte)); };
         auto hi = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32(v, 8), byte)); };
         for (int r = 0; r < TILE; ++r) {
             const __m256i ck = _mm256_load_si256(reinterpret_cast<const __m256i*>(CK + r * TILE));
             const __m256i crossed = _mm256_cmpgt_epi32(ck, none);
             if (_mm256_movemask_epi8(crossed) == 0) continue;
-            const __m256i at = _mm256_and_si256(ck, crossed);  // lanes that never crossed read texel 0
-            const __m256i c0 = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), cp, at, crossed, 1);
-            const __m256i c1 = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), cp, _mm256_add_epi32(at, stride_i), crossed, 1);
+            alignas(32) int32_t at[TILE];  // lanes that never crossed read texel 0, then are cleared
+            _mm256_store_si256(reinterpret_cast<__m256i*>(at), _mm256_and_si256(ck, crossed));
+            const __m256i c0 = _mm256_and_si256(crossed, load4(f.conf, at, 0));
+            const __m256i c1 = _mm256_and_si256(crossed, load4(f.conf, at, stride));
             const __m256 fx = _mm256_load_ps(CX + r * TILE), fy = _mm256_load_ps(CY + r * TILE);
             const __m256 gx = _mm256_sub_ps(one, fx), gy = _mm256_sub_ps(one, fy);
             __m256 cs = _mm256_mul_ps(_mm256_mul_ps(gx, gy), lo(c0));
@@ -264,22 +384,13 @@ void render_tile(const Frame& f, int64_t tile) {
             _mm256_store_ps(C + r * TILE, _mm256_mul_ps(cs, inv255));
         }
     }
-    for (int p = 0; p < NPX; ++p) {
-        const int64_t x = xa + p % TILE, y = ya + p / TILE;
-        if (x >= xb || y >= yb) continue;
-        const int64_t q = y * f.W + x;
-        if (f.gate && !(f.gate[q] > 0.f)) continue;
-        const float c = 1.f - T[p];
-        const float conf = f.conf ? C[p] + CONF_FLOOR : 1.f;
-        const float w = f.weight * conf * (f.gate ? f.gate[q] : 1.f);
-        if (f.surest) f.surest[q] = std::max(f.surest[q], conf);
-        f.rgb[3 * q] += w * R[p];
-        f.rgb[3 * q + 1] += w * G[p];
-        f.rgb[3 * q + 2] += w * B[p];
-        f.cover[q] += w * c;
-        f.wsum[q] += w;
-        const double d = f.den[0] * (double(x) + 0.5) + f.den[1] * (double(y) + 0.5) + f.den[2];
-        if (c > 1e-6f && d > 0) f.depth[q] += float(w * Z[p] / d);
+    const Composite tc{T, R, G, B, Z, C};
+    for (int64_t y = ya; y < yb; ++y) {
+        if (xb - xa == TILE) {
+            accumulate_row(f, tc, int(y - ya), xa, y);
+        } else {
+            for (int64_t x = xa; x < xb; ++x) accumulate_pixel(f, tc, int((y - ya) * TILE + x - xa), x, y);
+        }
     }
 }
 
