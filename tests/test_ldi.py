@@ -421,6 +421,15 @@ def test_the_number_of_references_follows_the_capture_unless_given():
     assert reference_count(LdiParams(references=3), 400) == 3
 
 
+def test_a_reference_gathers_from_its_nearest_views_or_all():
+    from pipeline.methods.ldi.stage import source_views
+
+    cams = [cam_at((np.cos(a) * 3, 0.0, np.sin(a) * 3)) for a in np.linspace(0, np.pi, 11)]
+    assert source_views(cams, 4, 3, 3.0) == [3, 4, 5], "itself and its neighbours on the arc"
+    assert source_views(cams, 0, 4, 3.0) == [0, 1, 2, 3], "at the arc's end, the views beside it"
+    assert source_views(cams, 4, 0, 3.0) == list(range(11)) == source_views(cams, 4, 11, 3.0) == source_views(cams, 4, 50, 3.0)
+
+
 def test_the_renderer_blends_one_or_two_references_and_refuses_more():
     cam = cam_at((0.0, 0.0, -5.0))
     n = cam.width * cam.height

@@ -2,15 +2,16 @@
 
 The reference cameras are the training views, at most MAX_REFERENCES of them; of a larger
 capture, by default those that best cover the fly-through's frames (references.py), or
-spread over the capture. Every
-training view's depth map (the depths that `min_consistent` neighbouring views confirm
-and no more than `max_seen_through` see through) is unprojected with its colours and
-projected into each reference; per reference pixel the samples are sorted by depth and
-merged into layers: a sample within `depth_tolerance` (relative) of the current layer's
-front joins it (colour and depth averaged, weighted by the cosine between the sample's and
-the reference's viewing rays), a farther one starts the next layer. A pixel keeps its `layers` front-most layers with at least `min_support`
-samples. `layers = 1` keeps only the front surface: plain depth-image warping (Chen &
-Williams 1993) with every view's colour merged in.
+spread over the capture. The depth maps of each reference's `source_views` nearest
+training views (the depths that `min_consistent` neighbouring views confirm and no more
+than `max_seen_through` see through) are unprojected with their colours and projected
+into the reference; per reference pixel the samples are sorted by depth and merged into
+layers: a sample within `depth_tolerance` (relative) of the current layer's front joins it
+(colour and depth averaged, weighted by the cosine between the sample's and the
+reference's viewing rays), a farther one starts the next layer. A pixel keeps its
+`layers` front-most layers with at least `min_support` samples. `layers = 1` keeps only
+the front surface: plain depth-image warping (Chen & Williams 1993) with every view's
+colour merged in.
 
 Filtered depth maps leave textureless surfaces empty (on a tiled floor most of the image),
 and an LDI built from them alone renders those parts as background. With `fill_uncovered`
@@ -49,7 +50,7 @@ from ...core.params import Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
 from ...io.images import read_rgb, rgb_float
-from ...render import BACKGROUND_HELP, BackgroundChoice
+from ...render import BACKGROUND_HELP, BackgroundChoice, view_costs
 from ...stages.depth import read_depth
 from ...stages.path import load_path
 from ...stages.split import read_split
@@ -60,8 +61,14 @@ from .references import choose_references
 # renderer draws each frame from its two nearest references, whose samples stretch and
 # whose disocclusions widen the farther they are, so each added reference helps the views
 # near it (BENCHMARKS.md, "The LDI's references"), at the cost of the stage's time (each
-# reference gathers every view's samples) and the renderer's memory (it holds them all).
+# reference gathers its source views' samples) and the renderer's memory (it holds them all).
 MAX_REFERENCES = 32
+# Each reference's samples come from at most its MAX_SOURCE_VIEWS nearest training views.
+# A far view adds little the near ones do not see better, but its few wrong depths do:
+# summed over a large capture's views they pass min_support and float in front of the
+# surfaces; and every view gathered costs the stage time and memory (BENCHMARKS.md, "The
+# LDI at scale").
+MAX_SOURCE_VIEWS = 32
 MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth (confirmed or not) needs to pin the fill
 FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
 
@@ -73,6 +80,11 @@ class LdiParams(Params):
     )
     choose_references: Literal["path", "spread"] = param(
         "path", "path: the training views that best cover the fly-through's frames (their depth samples seen from the path); spread: spread over the capture"
+    )
+    source_views: int = param(
+        MAX_SOURCE_VIEWS,
+        "training views each reference gathers depth samples from, its nearest by view cost; 0: all (on a large capture the far views' few wrong depths add up to floaters, and the stage's time and memory grow with the views)",
+        ge=0,
     )
     layers: int = param(4, "layers kept per pixel; 1 = plain depth-image warping", ge=1)
     depth_tolerance: float = param(0.02, "relative depth gap that separates two surfaces", gt=0, lt=1)
@@ -90,6 +102,16 @@ def reference_count(p: LdiParams, training_views: int) -> int:
     if p.references:
         return p.references
     return min(training_views, MAX_REFERENCES)
+
+
+def source_views(cams: list[Camera], r: int, k: int, radius: float) -> list[int]:
+    """Indices, ascending, of the k training views cams nearest cams[r] by view cost
+    (pipeline.render.view_costs; r itself among them); all of them where k is 0 or >= len(cams)."""
+    if k == 0 or k >= len(cams):
+        return list(range(len(cams)))
+    costs = view_costs(cams, cams[r], radius)
+    costs[r] = -1.0  # the reference's own view first, whatever rounding gives its cost
+    return sorted(int(i) for i in np.argsort(costs, kind="stable")[:k])
 
 
 def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p: LdiParams):
@@ -211,10 +233,13 @@ def run(ctx: StageContext) -> dict:
     task = ctx.progress.task("choosing the references that cover the path" if path else "choosing the references", None)
     refs = choose_references(cams, [v[1] for v in views], reference_count(p, len(cams)), p.choose_references, path)
     task.done()
+    from ...stages.sfm import read_sfm  # pycolmap: imported when the stage runs, not with the registry
+
+    radius = read_sfm(ctx.inputs["sfm"]).radius
     info = {"references": []}
     for r in ctx.progress.track(refs, "building layered depth images"):
         ref = cams[r]
-        res = build_ldi(ref, views, p)
+        res = build_ldi(ref, [views[i] for i in source_views(cams, r, p.source_views, radius)], p)
         if res is None:
             ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
             continue
