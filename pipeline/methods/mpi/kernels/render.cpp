@@ -20,8 +20,8 @@
 // the next plane's footprint is prefetched while one is composited, and a tile's
 // accumulator rows before its planes; and tiles are handed to threads dynamically.
 //
-// The texels are read with scalar loads, not AVX2 gathers: on AMD Zen 3 the gathers made
-// whole frames about a fifth slower (BENCHMARKS.md, "Render speed").
+// The texels are read with scalar loads, not AVX2 gathers, which are slow on AMD Zen 3
+// (BENCHMARKS.md, "Render speed").
 //
 // Built by pipeline/methods/mpi/render_cpp.py (pipeline.native) with -ffast-math.
 
@@ -113,8 +113,8 @@ void prefetch(const Frame& f, int64_t i, const Footprint& q) {
         for (int x = q.x0; x <= q.x1 + 1; x += 16) __builtin_prefetch(p + (y + 1) * stride + x + 1);
 }
 
-// The 8 bytes at each of the 8 byte offsets base + 4 * (at[l] + add) (lanes 0-3, then
-// lanes 4-7): a texel with its right neighbour, or (load4) the 4 bytes at base + at[l] + add.
+// Texel at[l] + add with its right neighbour, 8 bytes, for the 8 lanes l: lanes 0-3 in
+// lo, 4-7 in hi.
 inline void load_pairs(const uint32_t* base, const int32_t* at, int32_t add, __m256i& lo, __m256i& hi) {
     auto ld = [&](int l) {
         long long v;
@@ -125,6 +125,7 @@ inline void load_pairs(const uint32_t* base, const int32_t* at, int32_t add, __m
     hi = _mm256_setr_epi64x(ld(4), ld(5), ld(6), ld(7));
 }
 
+// The 4 bytes from byte at[l] + add of `base`, for the 8 lanes l.
 inline __m256i load4(const uint8_t* base, const int32_t* at, int32_t add) {
     auto ld = [&](int l) {
         int v;
@@ -199,7 +200,8 @@ void accumulate_pixel(const Frame& f, const Composite& t, int p, int64_t x, int6
 
 // Tile row r's composite, a whole row of TILE pixels from image pixel (xa, y), added to
 // the accumulators as accumulate_pixel does pixel by pixel (closed pixels get weight 0,
-// which adds nothing). Vectorized because the write-back was a sixth of the kernel's time.
+// which adds nothing). Vectorized: pixel by pixel, the write-back took a large share of the
+// kernel's time.
 void accumulate_row(const Frame& f, const Composite& t, int r, int64_t xa, int64_t y) {
     const int64_t q = y * f.W + xa;
     const int o = r * TILE;
