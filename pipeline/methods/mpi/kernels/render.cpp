@@ -70,24 +70,36 @@ struct Footprint {
     int x0 = 0, y0 = 0, x1 = -1, y1 = -1;
 };
 
+// The smallest and the largest of a vector's 4 lanes.
+inline double lane_min(__m256d a) {
+    const __m128d m = _mm_min_pd(_mm256_castpd256_pd128(a), _mm256_extractf128_pd(a, 1));
+    return _mm_cvtsd_f64(_mm_min_sd(m, _mm_unpackhi_pd(m, m)));
+}
+
+inline double lane_max(__m256d a) {
+    const __m128d m = _mm_max_pd(_mm256_castpd256_pd128(a), _mm256_extractf128_pd(a, 1));
+    return _mm_cvtsd_f64(_mm_max_sd(m, _mm_unpackhi_pd(m, m)));
+}
+
 // Whether plane i may hold alpha where the tile [xa, xb) x [ya, yb) sees it: false where
 // the hull of the tile corners' images (all in front of the camera) misses the plane or
-// covers only empty blocks; `fp` gets the hull. In double, as the numba kernel.
+// covers only empty blocks; `fp` gets the hull. In double, as the numba kernel; the four
+// corners as one vector, since a tile tests every plane.
 bool tile_sees_plane(const Frame& f, int64_t i, int64_t xa, int64_t xb, int64_t ya, int64_t yb, Footprint& fp) {
     const double* h = f.homographies + 9 * i;
     fp = Footprint();
-    double mnx = 1e30, mny = 1e30, mxx = -1e30, mxy = -1e30;
-    for (int c = 0; c < 4; ++c) {
-        const double u = double(c % 2 == 0 ? xa : xb), v = double(c < 2 ? ya : yb);
-        const double pz = h[6] * u + h[7] * v + h[8];
-        if (pz <= 0.0) return true;  // the hull is not the footprint: sample the plane
-        const double px = (h[0] * u + h[1] * v + h[2]) / pz - 0.5;
-        const double py = (h[3] * u + h[4] * v + h[5]) / pz - 0.5;
-        mnx = std::min(mnx, px);
-        mny = std::min(mny, py);
-        mxx = std::max(mxx, px);
-        mxy = std::max(mxy, py);
-    }
+    // the four corners (xa, ya), (xb, ya), (xa, yb), (xb, yb), one per lane
+    const __m256d u = _mm256_setr_pd(double(xa), double(xb), double(xa), double(xb));
+    const __m256d v = _mm256_setr_pd(double(ya), double(ya), double(yb), double(yb));
+    auto row = [&](int k) {  // row k / 3 of the homography applied to the corners
+        return _mm256_fmadd_pd(_mm256_set1_pd(h[k]), u, _mm256_fmadd_pd(_mm256_set1_pd(h[k + 1]), v, _mm256_set1_pd(h[k + 2])));
+    };
+    const __m256d pz = row(6);
+    // a corner behind the camera: the hull is not the footprint, sample the plane
+    if (_mm256_movemask_pd(_mm256_cmp_pd(pz, _mm256_setzero_pd(), _CMP_GT_OQ)) != 0xf) return true;
+    const __m256d inv = _mm256_div_pd(_mm256_set1_pd(1.0), pz), half = _mm256_set1_pd(0.5);
+    const __m256d px = _mm256_fmsub_pd(row(0), inv, half), py = _mm256_fmsub_pd(row(3), inv, half);
+    const double mnx = lane_min(px), mny = lane_min(py), mxx = lane_max(px), mxy = lane_max(py);
     if (mxx <= -1.0 || mxy <= -1.0 || mnx >= double(f.PW) || mny >= double(f.PH)) return false;
     // mnx, mny > -1 here: the block indices are never negative before the max
     const int64_t bx0 = std::max<int64_t>(0, (int64_t)std::floor(mnx) / f.block);
