@@ -248,21 +248,25 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
                 depth[y, x] += wk * Z[k] / den
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def finish_composite(rgb, cover, depth, wsum, background):
     """In place: the accumulated premultiplied colour and coverage divided by the
     accumulated weights, the colour over `background` (3,), clipped to [0, 1]; coverage
-    clipped to [0, 1]; depth divided by the coverage (0 where empty)."""
+    clipped to [0, 1]; depth divided by the coverage (0 where empty). In float32, the
+    accumulators' type, which is faster than float64 here."""
     H, W = cover.shape
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    bg = background.astype(np.float32)
     for y in range(H):
         for x in range(W):
             s = wsum[y, x]
-            inv = 1.0 / s if s > 0 else 0.0
+            inv = one / s if s > zero else zero
             c = cover[y, x] * inv
             for ch in range(3):
-                rgb[y, x, ch] = min(max(rgb[y, x, ch] * inv + (1.0 - c) * background[ch], 0.0), 1.0)
-            depth[y, x] = depth[y, x] * inv / c if c > 1e-6 else 0.0
-            cover[y, x] = min(max(c, 0.0), 1.0)
+                rgb[y, x, ch] = min(max(rgb[y, x, ch] * inv + (one - c) * bg[ch], zero), one)
+            depth[y, x] = depth[y, x] * inv / c if c > np.float32(1e-6) else zero
+            cover[y, x] = min(max(c, zero), one)
 
 
 def render_kernel(name: str = "auto"):
