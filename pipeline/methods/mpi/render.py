@@ -251,20 +251,19 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
 @njit(cache=True, fastmath=True)
 def finish_composite(rgb, cover, depth, wsum, background):
     """In place: the accumulated premultiplied colour and coverage divided by the
-    accumulated weights, the colour over `background` (3,), clipped to [0, 1]; coverage
-    clipped to [0, 1]; depth divided by the coverage (0 where empty). In float32, the
-    accumulators' type, which is faster than float64 here."""
+    accumulated weights, the colour over `background` (3,) float32, clipped to [0, 1];
+    coverage clipped to [0, 1]; depth divided by the coverage (0 where empty). In float32,
+    the accumulators' type, which is faster than float64 here."""
     H, W = cover.shape
     one = np.float32(1.0)
     zero = np.float32(0.0)
-    bg = background.astype(np.float32)
     for y in range(H):
         for x in range(W):
             s = wsum[y, x]
             inv = one / s if s > zero else zero
             c = cover[y, x] * inv
             for ch in range(3):
-                rgb[y, x, ch] = min(max(rgb[y, x, ch] * inv + (one - c) * bg[ch], zero), one)
+                rgb[y, x, ch] = min(max(rgb[y, x, ch] * inv + (one - c) * background[ch], zero), one)
             depth[y, x] = depth[y, x] * inv / c if c > np.float32(1e-6) else zero
             cover[y, x] = min(max(c, zero), one)
 
@@ -326,7 +325,7 @@ def _accumulators(target: Camera) -> tuple[np.ndarray, ...]:
 def _finish(acc: tuple[np.ndarray, ...], background) -> RenderResult:
     """The accumulated composites as an image over `background` (3,)."""
     rgb, cover, depth, wsum = acc
-    finish_composite(rgb, cover, depth, wsum, np.asarray(background, np.float64))
+    finish_composite(rgb, cover, depth, wsum, np.asarray(background, np.float32))
     return RenderResult(rgb, cover, depth)
 
 
