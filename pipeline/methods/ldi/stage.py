@@ -53,6 +53,7 @@ from ...io.images import read_rgb, rgb_float
 from ...render import BACKGROUND_HELP, BackgroundChoice, view_costs
 from ...stages.depth import read_depth
 from ...stages.path import load_path
+from ...stages.sfm import read_sfm
 from ...stages.split import read_split
 from .references import choose_references
 
@@ -233,8 +234,6 @@ def run(ctx: StageContext) -> dict:
     task = ctx.progress.task("choosing the references that cover the path" if path else "choosing the references", None)
     refs = choose_references(cams, [v[1] for v in views], reference_count(p, len(cams)), p.choose_references, path)
     task.done()
-    from ...stages.sfm import read_sfm  # pycolmap: imported when the stage runs, not with the registry
-
     radius = read_sfm(ctx.inputs["sfm"]).radius
     info = {"references": []}
     for r in ctx.progress.track(refs, "building layered depth images"):
