@@ -9,9 +9,9 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, close_cracks, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
-from pipeline.methods.ldi.samples import order_by_pixel_and_depth, samples_in_reference
+from pipeline.methods.ldi.samples import count_seen_through, order_by_pixel_and_depth, samples_in_reference
 from pipeline.methods.ldi.references import choose_references, coverage, coverage_quality, facility_location, improve_by_swaps, view_samples
-from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo
+from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo, without_seen_through
 
 
 def cam_at(eye, target=(0.0, 0.0, 0.0), w=40, h=30, f=40.0):
@@ -67,6 +67,57 @@ def test_samples_in_reference_are_the_views_pixels_unprojected_and_projected(see
     cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
     np.testing.assert_allclose(weight[inside], np.clip(cos, 0.05, 1.0), rtol=1e-9)
 
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_seen_through_counts_the_layer_points_a_view_sees_a_farther_surface_behind(seed):
+    """The fused kernel against Camera.unproject, project and in_frame: random layers of a
+    reference and random depths (some missing) of a view moved and turned beside it."""
+    rng = np.random.default_rng(seed)
+    ref = cam_at((0.0, 0.0, -5.0), w=16, h=12, f=16.0)
+    src = cam_at((rng.uniform(-2, 2), rng.uniform(-1, 1), rng.uniform(-6, -4)), w=20, h=15, f=20.0)
+    per_pixel = rng.integers(0, 3, ref.width * ref.height)
+    offsets = np.concatenate([[0], np.cumsum(per_pixel)]).astype(np.int64)
+    layer_z = rng.uniform(3.0, 7.0, offsets[-1]).astype(np.float32)
+    depth = rng.uniform(3.0, 8.0, (src.height, src.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0.0
+    out = np.zeros(len(layer_z))
+    count_seen_through(offsets, layer_z, ref.width, np.linalg.inv(ref.K), ref.R, ref.t, depth, src.K, src.R, src.t, 0.02, out)
+    pixel = np.repeat(np.arange(ref.width * ref.height), per_pixel)
+    uv = np.stack([pixel % ref.width + 0.5, pixel // ref.width + 0.5], 1)
+    pts = ref.unproject(uv, layer_z.astype(np.float64))
+    uv_src, z_src = src.project(pts)
+    inside = src.in_frame(uv_src, z_src)
+    expected = np.zeros(len(layer_z))
+    px = np.floor(uv_src[inside]).astype(np.int64)
+    expected[inside] = depth[px[:, 1], px[:, 0]] > z_src[inside] * 1.02
+    np.testing.assert_array_equal(out, expected)
+
+
+def test_free_space_drops_the_floater_in_front_of_a_wall_and_keeps_the_surface_hidden_behind_it():
+    """A reference's pixel with three layers, each view of a wall seeing it at about 10 m: a
+    floater at 5 m (support 1) that the three see through goes, the wall (support 3) and a
+    surface at 12 m behind it, which the views do not see (support 1), stay."""
+    ref = cam_at((0.0, 0.0, -10.0))
+    views = []
+    for x in (-1.0, 1.0, 2.0):
+        cam = cam_at((x, 0.0, -10.0))
+        i, j = np.mgrid[0 : cam.height, 0 : cam.width]
+        rays = (np.stack([j.ravel() + 0.5, i.ravel() + 0.5, np.ones(i.size)], 1) @ np.linalg.inv(cam.K).T) @ cam.R
+        wall = (10.0 / rays[:, 2]).reshape(i.shape)  # z-depth of the plane z = 0: rays reach it at depth 10 / their world z
+        views.append((cam, wall.astype(np.float32)))
+    p = 15 * ref.width + 20
+    offsets = np.zeros(ref.width * ref.height + 1, np.int64)
+    offsets[p + 1 :] = 3
+    layers = (offsets, np.array([5.0, 10.0, 12.0], np.float32), np.eye(3, dtype=np.float32), np.array([1.0, 3.0, 1.0], np.float32))
+    kept_offsets, depth, color, support = without_seen_through(ref, layers, views, 2.0, 0.02)
+    assert np.diff(kept_offsets)[p] == 2 and kept_offsets[-1] == 2
+    np.testing.assert_array_equal(depth, [10.0, 12.0])
+    np.testing.assert_array_equal(color, np.eye(3, dtype=np.float32)[1:])
+    np.testing.assert_array_equal(support, [3.0, 1.0])
+    # the ratio: three views seeing through outweigh a support of 1 only where ratio * 1 < 3
+    assert without_seen_through(ref, layers, views, 3.0, 0.02)[0][-1] == 3
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(0, 400), n_pixels=st.integers(1, 50))

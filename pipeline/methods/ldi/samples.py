@@ -1,6 +1,7 @@
 """The ldi stage's sample-gathering kernels (numba; kept out of the stage module so that
 importing the stage registry does not import numba): one view's depth samples carried into
-a reference camera, and their order by reference pixel and depth for merge_layers."""
+a reference camera, their order by reference pixel and depth for merge_layers, and the
+views that see through the merged layers."""
 
 from __future__ import annotations
 
@@ -99,3 +100,45 @@ def order_by_pixel_and_depth(pix, z, n_pixels):
                 b -= 1
             order[b + 1] = cur
     return order
+
+
+@njit(cache=True, parallel=True)
+def count_seen_through(offsets, layer_z, ref_width, k_ref_inv, r_ref, t_ref, depth, k_src, r_src, t_src, tol, out):
+    """Add 1 to out[m] for each layer m of a reference LDI that a view sees through: the
+    layer's point (its pixel's centre at its depth) projects into the view's frame, in front
+    of it, and the view's depth there lies beyond the point's by more than tol (relative):
+    the view sees a surface behind the point, so the point floats in space the view sees empty.
+
+    offsets (H*W + 1,), layer_z (M,) z-depths as from merge_layers; ref_width the
+    reference's width in pixels, k_ref_inv (3, 3) its inverse intrinsics, r_ref (3, 3),
+    t_ref (3,) its world-to-camera pose; depth (h, w) the view's z-depths (0 = none), k_src,
+    r_src, t_src its intrinsics and pose; out (M,) float, added to."""
+    n_pixels = offsets.shape[0] - 1
+    h, w = depth.shape
+    for p in prange(n_pixels):
+        a, b = offsets[p], offsets[p + 1]
+        if a == b:
+            continue
+        u = p % ref_width + 0.5
+        v = p // ref_width + 0.5
+        # the reference's ray through the pixel in its camera frame, per unit of z: K^-1 [u, v, 1]
+        r0 = k_ref_inv[0, 0] * u + k_ref_inv[0, 1] * v + k_ref_inv[0, 2]
+        r1 = k_ref_inv[1, 0] * u + k_ref_inv[1, 1] * v + k_ref_inv[1, 2]
+        r2 = k_ref_inv[2, 0] * u + k_ref_inv[2, 1] * v + k_ref_inv[2, 2]
+        for m in range(a, b):
+            d = layer_z[m]
+            # to the world (R^T (x - t)), then into the view (R x + t)
+            x0, x1, x2 = r0 * d - t_ref[0], r1 * d - t_ref[1], r2 * d - t_ref[2]
+            px = x0 * r_ref[0, 0] + x1 * r_ref[1, 0] + x2 * r_ref[2, 0]
+            py = x0 * r_ref[0, 1] + x1 * r_ref[1, 1] + x2 * r_ref[2, 1]
+            pz = x0 * r_ref[0, 2] + x1 * r_ref[1, 2] + x2 * r_ref[2, 2]
+            cx = r_src[0, 0] * px + r_src[0, 1] * py + r_src[0, 2] * pz + t_src[0]
+            cy = r_src[1, 0] * px + r_src[1, 1] * py + r_src[1, 2] * pz + t_src[1]
+            cz = r_src[2, 0] * px + r_src[2, 1] * py + r_src[2, 2] * pz + t_src[2]
+            if not cz > 0:
+                continue
+            uu = cx / cz * k_src[0, 0] + k_src[0, 2] + k_src[0, 1] * cy / cz
+            vv = cy / cz * k_src[1, 1] + k_src[1, 2]
+            if uu >= 0 and uu < w and vv >= 0 and vv < h:
+                if depth[np.int64(vv), np.int64(uu)] > cz * (1.0 + tol):
+                    out[m] += 1.0

@@ -13,6 +13,13 @@ reference's viewing rays), a farther one starts the next layer. A pixel keeps it
 the front surface: plain depth-image warping (Chen & Williams 1993) with every view's
 colour merged in.
 
+Free space (after Merrell et al. 2007, "Real-time visibility-based fusion of depth maps"):
+a layer is then left out where more source views see through it than `free_space` times
+its support, each such view's depth map (every depth the depth stage kept) showing a
+surface beyond the layer's point. A wrong depth floats in space that the views around it
+see empty, and over many source views those few wrong depths pass `min_support`; a
+surface behind the front is hidden from the views that do not see it, not seen through.
+
 Filtered depth maps leave textureless surfaces empty (on a tiled floor most of the image),
 and an LDI built from them alone renders those parts as background. With `fill_uncovered`
 a reference pixel that no depth sample reaches gets one front sample: the reference
@@ -64,12 +71,11 @@ from .references import choose_references
 # near it (BENCHMARKS.md, "The LDI's references"), at the cost of the stage's time (each
 # reference gathers its source views' samples) and the renderer's memory (it holds them all).
 MAX_REFERENCES = 32
-# Each reference's samples come from at most its MAX_SOURCE_VIEWS nearest training views.
-# A far view adds little the near ones do not see better, but its few wrong depths do:
-# summed over a large capture's views they pass min_support and float in front of the
-# surfaces; and every view gathered costs the stage time and memory (BENCHMARKS.md, "The
+# Each reference's samples come from at most its MAX_SOURCE_VIEWS nearest training views:
+# with the free-space test every view gathered adds samples where the reference has none,
+# but costs the stage time and memory, and the far views add least (BENCHMARKS.md, "The
 # LDI at scale").
-MAX_SOURCE_VIEWS = 32
+MAX_SOURCE_VIEWS = 64
 MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth (confirmed or not) needs to pin the fill
 FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
 
@@ -84,12 +90,13 @@ class LdiParams(Params):
     )
     source_views: int = param(
         MAX_SOURCE_VIEWS,
-        "training views each reference gathers depth samples from, its nearest by view cost; 0: all (on a large capture the far views' few wrong depths add up to floaters, and the stage's time and memory grow with the views)",
+        "training views each reference gathers depth samples from, its nearest by view cost; 0: all (the stage's time and memory grow with them)",
         ge=0,
     )
     layers: int = param(4, "layers kept per pixel; 1 = plain depth-image warping", ge=1)
     depth_tolerance: float = param(0.02, "relative depth gap that separates two surfaces", gt=0, lt=1)
     min_support: float = param(0.5, "cosine-weighted samples a layer needs to be kept", ge=0)
+    free_space: float = param(2.0, "a layer is left out where more of its reference's source views see through it (their depth maps show a surface beyond it) than this times its support; 0: no layer is", ge=0)
     min_consistent: int = param(4, "depths fewer neighbouring views confirm are left out (every kept sample is warped into the new views, so a wrong one is a visible floater; the depth stage keeps what depth.min_consistent views confirm)", ge=1)
     max_seen_through: int = param(0, "depths that more neighbouring views see through (each sees a surface beyond the point: it floats in space they see empty) are left out", ge=0)
     fill_uncovered: bool = param(True, "reference pixels no depth sample reaches get the reference photo's colour at an interpolated depth")
@@ -141,6 +148,24 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
     pix, z, color, weight = (_joined(parts) for parts in (pix_all, z_all, c_all, w_all))
     order = order_by_pixel_and_depth(pix, z, ref.width * ref.height)
     return merge_layers(pix, z, color, weight, order, ref.width * ref.height, p.depth_tolerance, p.layers, p.min_support)
+
+
+def without_seen_through(ref: Camera, layers, witnesses: list[tuple[Camera, np.ndarray]], ratio: float, tol: float):
+    """The layers (offsets (H*W + 1,), depth (M,), color (M, 3), support (M,) as from
+    merge_layers) of reference `ref` less those that more of the views witnesses =
+    [(camera, z-depth (h, w), 0 = none)] see through (by more than tol, relative) than
+    ratio times their support."""
+    from .samples import count_seen_through
+
+    offsets, depth, color, support = layers
+    through = np.zeros(len(depth))
+    k_ref_inv = np.linalg.inv(ref.K)
+    for cam, dmap in witnesses:
+        count_seen_through(offsets, depth, ref.width, k_ref_inv, ref.R, ref.t, dmap, cam.K, cam.R, cam.t, tol, through)
+    keep = through <= ratio * support
+    pixel = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    new_offsets = np.concatenate([[0], np.cumsum(np.bincount(pixel[keep], minlength=len(offsets) - 1))]).astype(offsets.dtype)
+    return new_offsets, depth[keep], color[keep], support[keep]
 
 
 def _joined(parts: list[np.ndarray]) -> np.ndarray:
@@ -238,10 +263,15 @@ def run(ctx: StageContext) -> dict:
     info = {"references": []}
     for r in ctx.progress.track(refs, "building layered depth images"):
         ref = cams[r]
-        res = build_ldi(ref, [views[i] for i in source_views(cams, r, p.source_views, radius)], p)
+        sources = source_views(cams, r, p.source_views, radius)
+        res = build_ldi(ref, [views[i] for i in sources], p)
         if res is None:
             ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
             continue
+        if p.free_space > 0:
+            # all the depths the depth stage kept: free space needs no confirmation by others
+            witnesses = [(cams[i], dmaps.depths[names[i]]) for i in sources]
+            res = without_seen_through(ref, res, witnesses, p.free_space, p.depth_tolerance)
         offsets, depth, color, support = res
         photo = rgb_float(views[r][2])
         if p.fill_uncovered:
@@ -278,7 +308,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="12",
+    version="13",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
