@@ -467,7 +467,8 @@ def test_the_number_of_references_follows_the_capture_unless_given():
     auto = LdiParams()
     assert reference_count(auto, 7) == 7
     assert reference_count(auto, 28) == 28
-    assert reference_count(auto, 62) == MAX_REFERENCES
+    assert reference_count(auto, 62) == 62
+    assert reference_count(auto, 175) == MAX_REFERENCES
     assert reference_count(auto, 400) == MAX_REFERENCES
     assert reference_count(LdiParams(references=3), 400) == 3
 

@@ -70,7 +70,7 @@ from .references import choose_references
 # whose disocclusions widen the farther they are, so each added reference helps the views
 # near it (BENCHMARKS.md, "The LDI's references"), at the cost of the stage's time (each
 # reference gathers its source views' samples) and the renderer's memory (it holds them all).
-MAX_REFERENCES = 32
+MAX_REFERENCES = 64
 # Each reference's samples come from at most its MAX_SOURCE_VIEWS nearest training views:
 # with the free-space test every view gathered adds samples where the reference has none,
 # but costs the stage time and memory, and the far views add least (BENCHMARKS.md, "The
@@ -308,7 +308,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="13",
+    version="14",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
