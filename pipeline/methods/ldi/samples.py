@@ -9,6 +9,28 @@ import numpy as np
 from numba import njit, prange
 
 
+@njit(inline="always")
+def _to_world(x0, x1, x2, r, t):
+    """A camera-frame point (x0, x1, x2) of the camera with world-to-camera pose r (3, 3),
+    t (3,) in world coordinates: R^T (x - t)."""
+    y0, y1, y2 = x0 - t[0], x1 - t[1], x2 - t[2]
+    return (
+        y0 * r[0, 0] + y1 * r[1, 0] + y2 * r[2, 0],
+        y0 * r[0, 1] + y1 * r[1, 1] + y2 * r[2, 1],
+        y0 * r[0, 2] + y1 * r[1, 2] + y2 * r[2, 2],
+    )
+
+
+@njit(inline="always")
+def _to_camera(px, py, pz, r, t):
+    """A world point in the frame of the camera with world-to-camera pose r, t: R p + t."""
+    return (
+        r[0, 0] * px + r[0, 1] * py + r[0, 2] * pz + t[0],
+        r[1, 0] * px + r[1, 1] * py + r[1, 2] * pz + t[1],
+        r[2, 0] * px + r[2, 1] * py + r[2, 2] * pz + t[2],
+    )
+
+
 @njit(cache=True, parallel=True)
 def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, width, height):
     """Every pixel of a view with a depth, unprojected (Camera.unproject) and projected into
@@ -45,16 +67,14 @@ def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, w
             if not d > 0:
                 continue
             u, v = j + 0.5, i + 0.5
-            # the camera-frame point (K^-1 [u, v, 1] d) minus t, rotated to the world: R^T (x - t)
-            x0 = (k_inv[0, 0] * u + k_inv[0, 1] * v + k_inv[0, 2]) * d - t_src[0]
-            x1 = (k_inv[1, 0] * u + k_inv[1, 1] * v + k_inv[1, 2]) * d - t_src[1]
-            x2 = (k_inv[2, 0] * u + k_inv[2, 1] * v + k_inv[2, 2]) * d - t_src[2]
-            px = x0 * r_src[0, 0] + x1 * r_src[1, 0] + x2 * r_src[2, 0]
-            py = x0 * r_src[0, 1] + x1 * r_src[1, 1] + x2 * r_src[2, 1]
-            pz = x0 * r_src[0, 2] + x1 * r_src[1, 2] + x2 * r_src[2, 2]
-            cx = r_ref[0, 0] * px + r_ref[0, 1] * py + r_ref[0, 2] * pz + t_ref[0]
-            cy = r_ref[1, 0] * px + r_ref[1, 1] * py + r_ref[1, 2] * pz + t_ref[1]
-            cz = r_ref[2, 0] * px + r_ref[2, 1] * py + r_ref[2, 2] * pz + t_ref[2]
+            # the camera-frame point K^-1 [u, v, 1] d, to the world, into the reference
+            px, py, pz = _to_world(
+                (k_inv[0, 0] * u + k_inv[0, 1] * v + k_inv[0, 2]) * d,
+                (k_inv[1, 0] * u + k_inv[1, 1] * v + k_inv[1, 2]) * d,
+                (k_inv[2, 0] * u + k_inv[2, 1] * v + k_inv[2, 2]) * d,
+                r_src, t_src,
+            )
+            cx, cy, cz = _to_camera(px, py, pz, r_ref, t_ref)
             if cz > 0:
                 uu = cx / cz * k_ref[0, 0] + k_ref[0, 2] + k_ref[0, 1] * cy / cz
                 vv = cy / cz * k_ref[1, 1] + k_ref[1, 2]
@@ -127,14 +147,8 @@ def count_seen_through(offsets, layer_z, ref_width, k_ref_inv, r_ref, t_ref, dep
         r2 = k_ref_inv[2, 0] * u + k_ref_inv[2, 1] * v + k_ref_inv[2, 2]
         for m in range(a, b):
             d = layer_z[m]
-            # to the world (R^T (x - t)), then into the view (R x + t)
-            x0, x1, x2 = r0 * d - t_ref[0], r1 * d - t_ref[1], r2 * d - t_ref[2]
-            px = x0 * r_ref[0, 0] + x1 * r_ref[1, 0] + x2 * r_ref[2, 0]
-            py = x0 * r_ref[0, 1] + x1 * r_ref[1, 1] + x2 * r_ref[2, 1]
-            pz = x0 * r_ref[0, 2] + x1 * r_ref[1, 2] + x2 * r_ref[2, 2]
-            cx = r_src[0, 0] * px + r_src[0, 1] * py + r_src[0, 2] * pz + t_src[0]
-            cy = r_src[1, 0] * px + r_src[1, 1] * py + r_src[1, 2] * pz + t_src[1]
-            cz = r_src[2, 0] * px + r_src[2, 1] * py + r_src[2, 2] * pz + t_src[2]
+            px, py, pz = _to_world(r0 * d, r1 * d, r2 * d, r_ref, t_ref)
+            cx, cy, cz = _to_camera(px, py, pz, r_src, t_src)
             if not cz > 0:
                 continue
             uu = cx / cz * k_src[0, 0] + k_src[0, 2] + k_src[0, 1] * cy / cz
