@@ -269,7 +269,8 @@ def run(ctx: StageContext) -> dict:
             ctx.warn(f"reference {ref.name}: no depth sample projects into it; skipped")
             continue
         if p.free_space > 0:
-            # all the depths the depth stage kept: free space needs no confirmation by others
+            # every depth the depth stage kept, confirmed or not: each is its own view's evidence
+            # of the free space in front of it
             witnesses = [(cams[i], dmaps.depths[names[i]]) for i in sources]
             res = without_seen_through(ref, res, witnesses, p.free_space, p.depth_tolerance)
         offsets, depth, color, support = res
