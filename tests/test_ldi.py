@@ -68,7 +68,6 @@ def test_samples_in_reference_are_the_views_pixels_unprojected_and_projected(see
     np.testing.assert_allclose(weight[inside], np.clip(cos, 0.05, 1.0), rtol=1e-9)
 
 
-
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_seen_through_counts_the_layer_points_a_view_sees_a_farther_surface_behind(seed):
@@ -118,6 +117,7 @@ def test_free_space_drops_the_floater_in_front_of_a_wall_and_keeps_the_surface_h
     np.testing.assert_array_equal(support, [3.0, 1.0])
     # the ratio: three views seeing through outweigh a support of 1 only where ratio * 1 < 3
     assert without_seen_through(ref, layers, views, 3.0, 0.02)[0][-1] == 3
+
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(0, 400), n_pixels=st.integers(1, 50))

@@ -31,6 +31,13 @@ def _to_camera(px, py, pz, r, t):
     )
 
 
+@njit(inline="always")
+def _to_pixel(cx, cy, cz, k):
+    """A camera-frame point (cz > 0) to pixel coordinates (u, v) by intrinsics k (3, 3),
+    as Camera.project."""
+    return cx / cz * k[0, 0] + k[0, 2] + k[0, 1] * cy / cz, cy / cz * k[1, 1] + k[1, 2]
+
+
 @njit(cache=True, parallel=True)
 def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, width, height):
     """Every pixel of a view with a depth, unprojected (Camera.unproject) and projected into
@@ -76,8 +83,7 @@ def samples_in_reference(depth, rgb, k_inv, r_src, t_src, r_ref, t_ref, k_ref, w
             )
             cx, cy, cz = _to_camera(px, py, pz, r_ref, t_ref)
             if cz > 0:
-                uu = cx / cz * k_ref[0, 0] + k_ref[0, 2] + k_ref[0, 1] * cy / cz
-                vv = cy / cz * k_ref[1, 1] + k_ref[1, 2]
+                uu, vv = _to_pixel(cx, cy, cz, k_ref)
                 if uu >= 0 and uu < width and vv >= 0 and vv < height:
                     pix[k] = np.int64(np.floor(vv)) * width + np.int64(np.floor(uu))
                     z[k] = cz
@@ -151,8 +157,7 @@ def count_seen_through(offsets, layer_z, ref_width, k_ref_inv, r_ref, t_ref, dep
             cx, cy, cz = _to_camera(px, py, pz, r_src, t_src)
             if not cz > 0:
                 continue
-            uu = cx / cz * k_src[0, 0] + k_src[0, 2] + k_src[0, 1] * cy / cz
-            vv = cy / cz * k_src[1, 1] + k_src[1, 2]
+            uu, vv = _to_pixel(cx, cy, cz, k_src)
             if uu >= 0 and uu < w and vv >= 0 and vv < h:
                 if depth[np.int64(vv), np.int64(uu)] > cz * (1.0 + tol):
                     out[m] += 1.0
