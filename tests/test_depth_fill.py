@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from pipeline.methods.ldi.depth_fill import harmonic_fill
 from pipeline.methods.ldi.layers import merge_layers
-from pipeline.methods.ldi.stage import complete_front_layer
+from pipeline.methods.ldi.layer_arrays import complete_front_layer
 
 
 def _plane_inverse_depth(h, w, a=0.002, b=-0.001, c=0.4):

@@ -11,7 +11,8 @@ from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pa
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.samples import count_seen_through, order_by_pixel_and_depth, samples_in_reference
 from pipeline.methods.ldi.references import choose_references, coverage, coverage_quality, facility_location, improve_by_swaps, view_samples
-from pipeline.methods.ldi.stage import LdiParams, build_ldi, front_colour_from_photo, without_seen_through
+from pipeline.methods.ldi.layer_arrays import front_colour_from_photo, kept_layers, with_inferred_fronts, without_seen_through
+from pipeline.methods.ldi.stage import LdiParams, build_ldi
 
 
 def cam_at(eye, target=(0.0, 0.0, 0.0), w=40, h=30, f=40.0):
@@ -126,6 +127,35 @@ def test_samples_are_ordered_by_pixel_then_depth_as_lexsort_orders_them(seed, n,
     pix = rng.integers(0, n_pixels, n).astype(np.int64)
     z = rng.choice([1.0, 2.0, 2.5, 3.0], n) if seed % 2 else rng.random(n)  # ties, or none
     np.testing.assert_array_equal(order_by_pixel_and_depth(pix, z, n_pixels), np.lexsort((z, pix)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n_pixels=st.integers(1, 40))
+def test_layers_kept_and_fronts_added_keep_every_pixels_other_layers_in_order(seed, n_pixels):
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(0, 4, n_pixels)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    m = int(offsets[-1])
+    depth = rng.uniform(1, 5, m).astype(np.float32)
+    color = rng.uniform(0, 1, (m, 3)).astype(np.float32)
+    support = rng.uniform(0.5, 3, m).astype(np.float32)
+    keep = rng.random(m) < 0.6
+    o, d, c, s = kept_layers((offsets, depth, color, support), keep)
+    for p in range(n_pixels):
+        mine = np.arange(offsets[p], offsets[p + 1])[keep[offsets[p]:offsets[p + 1]]]
+        np.testing.assert_array_equal(d[o[p]:o[p + 1]], depth[mine])
+        np.testing.assert_array_equal(c[o[p]:o[p + 1]], color[mine])
+    empty = np.diff(o) == 0
+    new_depth = rng.uniform(1, 5, int(empty.sum()))
+    new_color = rng.uniform(0, 1, (int(empty.sum()), 3))
+    o2, d2, c2, s2 = with_inferred_fronts((o, d, c, s), empty, new_depth, new_color)
+    assert (np.diff(o2) == np.where(empty, 1, np.diff(o))).all()
+    np.testing.assert_allclose(d2[o2[:-1][empty]], new_depth.astype(np.float32))
+    np.testing.assert_allclose(c2[o2[:-1][empty]], new_color.astype(np.float32))
+    assert (s2[o2[:-1][empty]] == 0).all()
+    for p in np.nonzero(~empty)[0]:
+        np.testing.assert_array_equal(d2[o2[p]:o2[p + 1]], d[o[p]:o[p + 1]])
+        np.testing.assert_array_equal(s2[o2[p]:o2[p + 1]], s[o[p]:o[p + 1]])
 
 
 def test_the_front_layer_takes_the_reference_photo_colour_the_layers_behind_keep_theirs():

@@ -1,6 +1,6 @@
 """ldi: layered depth images (Shade et al. 1998) in reference cameras, built from the
-filtered depth maps (stage.py, samples.py, layers.py, depth_fill.py) and rendered by z-buffered
-forward splatting of the nearest references (render.py)."""
+filtered depth maps (stage.py, samples.py, layers.py, layer_arrays.py, depth_fill.py) and
+rendered by z-buffered forward splatting of the nearest references (render.py)."""
 
 from __future__ import annotations
 

@@ -28,9 +28,9 @@ inverse depth, depth_fill.py: exact inside a plane, never beyond the nearest and
 farthest surfaces seen), marked by support 0 (inferred, not observed). With
 `fill_from_unconfirmed` the reference's own depths that passed the depth stage but too
 few views confirm to be samples (`min_consistent`) give the fill its depth where they
-form islands of at least MIN_ANCHOR_SHARE of the image: on a surface only a few views see
-well (a capture's edge, a wide baseline) they beat an interpolation from elsewhere, and
-speckles of them are too often wrong.
+form islands of at least MIN_ANCHOR_SHARE of the image (layer_arrays.py): on a surface
+only a few views see well (a capture's edge, a wide baseline) they beat an interpolation
+from elsewhere, and speckles of them are too often wrong.
 
 With `front_from_photo` each pixel's front layer takes its colour from the reference's
 own photo rather than the mean of the samples merged into it: along each reference ray
@@ -62,6 +62,7 @@ from ...stages.depth import read_depth
 from ...stages.path import load_path
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
+from .layer_arrays import complete_front_layer, front_colour_from_photo, without_seen_through
 from .references import choose_references
 
 
@@ -76,8 +77,6 @@ MAX_REFERENCES = 64
 # but costs the stage time and memory, and the far views add least (BENCHMARKS.md, "The
 # LDI at scale").
 MAX_SOURCE_VIEWS = 64
-MIN_ANCHOR_SHARE = 0.0005  # share of the image an island of depth (confirmed or not) needs to pin the fill
-FLOATER_GAP = 0.1  # relative inverse-depth gap from the fill that makes a small island a floater
 
 
 @dataclass(frozen=True)
@@ -150,98 +149,10 @@ def build_ldi(ref: Camera, views: list[tuple[Camera, np.ndarray, np.ndarray]], p
     return merge_layers(pix, z, color, weight, order, ref.width * ref.height, p.depth_tolerance, p.layers, p.min_support)
 
 
-def without_seen_through(ref: Camera, layers, witnesses: list[tuple[Camera, np.ndarray]], ratio: float, tol: float):
-    """The layers (offsets (H*W + 1,), depth (M,), color (M, 3), support (M,) as from
-    merge_layers) of reference `ref` less those that more of the views witnesses =
-    [(camera, z-depth (h, w), 0 = none)] see through (by more than tol, relative) than
-    ratio times their support."""
-    from .samples import count_seen_through
-
-    offsets, depth, color, support = layers
-    through = np.zeros(len(depth))
-    k_ref_inv = np.linalg.inv(ref.K)
-    for cam, dmap in witnesses:
-        count_seen_through(offsets, depth, ref.width, k_ref_inv, ref.R, ref.t, dmap, cam.K, cam.R, cam.t, tol, through)
-    keep = through <= ratio * support
-    pixel = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
-    new_offsets = np.concatenate([[0], np.cumsum(np.bincount(pixel[keep], minlength=len(offsets) - 1))]).astype(offsets.dtype)
-    return new_offsets, depth[keep], color[keep], support[keep]
-
-
 def _joined(parts: list[np.ndarray]) -> np.ndarray:
     """np.concatenate(parts), emptying the list."""
     out = np.concatenate(parts)
     parts.clear()
-    return out
-
-
-def in_large_islands(mask: np.ndarray, min_pixels: float) -> np.ndarray:
-    """(H, W) bool: the pixels of `mask` (H, W) bool whose 8-connected island holds at
-    least `min_pixels` pixels."""
-    from scipy.ndimage import label
-
-    islands, count = label(mask, structure=np.ones((3, 3)))
-    large = np.bincount(islands.ravel(), minlength=count + 1) >= min_pixels
-    large[0] = False  # the background of the labelling
-    return large[islands]
-
-
-def complete_front_layer(offsets, depth, color, support, rgb, weak=None):
-    """Give each pixel of the reference without a layer one front sample: colour from the
-    reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
-    the covered pixels' front layers, support 0. Arrays as from merge_layers (offsets
-    (H*W + 1,), depth (M,), color (M, 3), support (M,)); returns new ones, in the same order
-    per pixel, with the original samples unchanged, except those of floaters: pixels of a
-    small island of depth (under MIN_ANCHOR_SHARE of the image) whose front depth is off
-    the filled surface by more than FLOATER_GAP, which get an inferred sample instead.
-    weak (H, W): the reference's unconfirmed depths (0 = none); where given, its islands
-    of at least MIN_ANCHOR_SHARE of the image are kept by the fill as they are."""
-    from .depth_fill import harmonic_fill
-
-    h, w = rgb.shape[:2]
-    counts = np.diff(offsets)
-    covered = counts > 0
-    if covered.all() or not covered.any():
-        return offsets, depth, color, support
-    inv = np.zeros(h * w)
-    inv[covered] = 1.0 / depth[offsets[:-1][covered]]
-    # small islands of depth are mostly floaters (a wrong depth that passed the filters):
-    # not trusted to pin the fill
-    anchor = in_large_islands(covered.reshape(h, w), MIN_ANCHOR_SHARE * h * w).ravel()
-    if not anchor.any():
-        anchor = covered
-    if weak is not None:
-        # the reference's own depths that too few views confirm to be samples still beat
-        # an interpolation where it has nothing else
-        known_weak = in_large_islands((~covered & (weak.ravel() > 0)).reshape(h, w), MIN_ANCHOR_SHARE * h * w).ravel()
-        inv[known_weak] = 1.0 / weak.ravel()[known_weak]
-        anchor = anchor | known_weak
-    filled = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
-    # an island that also disagrees with the surface filled around it is a floater: its
-    # samples are replaced by an inferred one
-    floater = covered & ~anchor & (np.abs(inv - filled) > FLOATER_GAP * filled)
-    fill = ~covered | floater
-    pixel = np.repeat(np.arange(h * w), counts)
-    keep = ~floater[pixel]
-    new_offsets = np.concatenate([[0], np.cumsum(np.where(fill, 1, counts))]).astype(offsets.dtype)
-    old_pos = (new_offsets[pixel] + np.arange(len(depth)) - offsets[pixel])[keep]
-    empty = np.nonzero(fill)[0]
-    new_pos = new_offsets[empty]
-    m = int(new_offsets[-1])
-    d2 = np.empty(m, depth.dtype)
-    c2 = np.empty((m, 3), color.dtype)
-    s2 = np.empty(m, support.dtype)
-    d2[old_pos], c2[old_pos], s2[old_pos] = depth[keep], color[keep], support[keep]
-    d2[new_pos], c2[new_pos], s2[new_pos] = 1.0 / filled[empty], rgb.reshape(-1, 3)[empty], 0.0
-    return new_offsets, d2, c2, s2
-
-
-def front_colour_from_photo(offsets: np.ndarray, color: np.ndarray, rgb: np.ndarray) -> np.ndarray:
-    """color (M, 3) with each covered pixel's front sample (offsets (H*W + 1,) as from
-    merge_layers) set to the reference photo's colour rgb (H, W, 3) at that pixel."""
-    covered = np.diff(offsets) > 0
-    out = color.copy()
-    out[offsets[:-1][covered]] = rgb.reshape(-1, 3)[covered]
     return out
 
 
