@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.io.colmap_dense import read_colmap_array, write_colmap_array
 from pipeline.stages.depth.mvs import SweepOptions, geometric_filter, normals_from_depth, plane_sweep
+from pipeline.stages.depth.stage import greedy_sources
 
 
 def test_colmap_bin_roundtrip_and_pycolmap_reads_it(tmp_path):
@@ -312,3 +313,16 @@ def test_the_edge_pass_keeps_a_foreground_from_spreading_onto_the_background():
     assert spread_before > 40, spread_before  # the sweep does widen the square
     assert spread_after < 0.3 * spread_before, (spread_before, spread_after)
     assert right_after >= right_before - 0.005, (right_before, right_after)
+
+
+def test_sources_take_a_view_of_the_points_the_best_scored_views_miss():
+    # 1000 of the reference's points in the middle, seen by four far views (A), and 60 at
+    # its frame's edge, seen only by a nearer view (B, half the weight) and the last A
+    middle, edge = np.arange(1000), np.arange(1000, 1060)
+    candidates = [("A1", middle, 1.0), ("A2", middle, 1.0), ("A3", middle, 1.0), ("B", edge, 0.5), ("A4", np.concatenate([middle, edge[:30]]), 0.9)]
+    # while every point still lacks a source, the best scored come first, as by score alone
+    assert greedy_sources(candidates, 3, 3, 1060) == ["A1", "A2", "A3"]
+    # the middle seen by as many as the sweep's best half asks for, the edge's view is next
+    assert greedy_sources(candidates, 4, 2, 1060) == ["A1", "A2", "B", "A4"]
+    assert greedy_sources(candidates, 9, 2, 1060)[-1] == "A3"
+    assert greedy_sources([], 5, 3, 1060) == []
