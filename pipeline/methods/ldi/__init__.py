@@ -31,6 +31,7 @@ def preview(artifacts):
     import numpy as np
 
     from ...core.stage import Preview
+    from .layer_arrays import layer_pixels
     from .stage import read_ldis
 
     _, refs = read_ldis(artifacts["ldi"])
@@ -38,7 +39,7 @@ def preview(artifacts):
     per = max(1, MAX_PREVIEW_POINTS // max(1, len(refs)))
     pts, cols = [], []
     for r in refs:
-        pixel = np.repeat(np.arange(len(r.offsets) - 1), np.diff(r.offsets))
+        pixel = layer_pixels(r.offsets)
         keep = rng.choice(len(pixel), min(per, len(pixel)), replace=False)
         y, x = np.divmod(pixel[keep], r.camera.width)
         pts.append(r.camera.unproject(np.stack([x + 0.5, y + 0.5], 1), r.depth[keep].astype(np.float64)))

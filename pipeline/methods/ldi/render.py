@@ -35,6 +35,7 @@ from numba import njit, prange
 
 from ...geometry.camera import Camera
 from ...render import BACKGROUND, RenderResult, view_costs
+from .layer_arrays import layer_pixels
 
 DEPTH_AGREE = 0.03  # relative depth within which two references show the same surface
 FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
@@ -237,12 +238,11 @@ def close_cracks(zbuf, rgb, shown):
 
 
 class LayeredDepthImage:
-    """One reference LDI: its camera and flat layer arrays (see pipeline.stages.ldi)."""
+    """One reference LDI: its camera and flat layer arrays (layer_arrays.py; color uint8)."""
 
     def __init__(self, camera: Camera, offsets, depth, color, max_layers: int | None = None, support=None):
         self.camera = camera
-        counts = np.diff(offsets)
-        pixel = np.repeat(np.arange(len(counts)), counts)
+        pixel = layer_pixels(offsets)
         index = np.arange(len(depth)) - offsets[pixel]  # layer index within its pixel
         kept = np.nonzero(index < max_layers if max_layers else np.ones(len(depth), bool))[0]
         # the front samples first, then those behind: the renderer warps them apart
