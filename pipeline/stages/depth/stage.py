@@ -68,7 +68,7 @@ class DepthParams(Params):
 def select_sources(rec, names: list[str], cams: dict[str, Camera], p: DepthParams) -> dict[str, list[str]]:
     """Per reference view, up to num_sources views (greedy_sources) among those that see
     at least 10 of its SfM points at a median triangulation angle of at least
-    min_triangulation_deg, each weighted by min(angle / 10 deg, 1)."""
+    min_triangulation_deg, each weighted by min(angle / 5 deg, 1)."""
     from .mvs import best_half
 
     xyz, _, _ = model_points(rec)
@@ -87,7 +87,7 @@ def select_sources(rec, names: list[str], cams: dict[str, Camera], p: DepthParam
             cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-12)
             angle = float(np.degrees(np.median(np.arccos(np.clip(cos, -1, 1)))))
             if angle >= p.min_triangulation_deg:
-                candidates.append((other, shared, min(angle / 10.0, 1.0)))
+                candidates.append((other, shared, min(angle / 5.0, 1.0)))
         out[ref] = greedy_sources(candidates, p.num_sources, best_half(p.num_sources), len(xyz))
     return out
 
@@ -95,16 +95,18 @@ def select_sources(rec, names: list[str], cams: dict[str, Camera], p: DepthParam
 def greedy_sources(candidates: list[tuple[str, np.ndarray, float]], k: int, need: int, n_points: int) -> list[str]:
     """Up to k names of candidates = [(name, indices (S,) into the n_points SfM points of
     the reference's points it sees, weight)], one at a time: each next the candidate
-    whose points that fewer than `need` of those chosen see, times its weight, are most
-    (ties: all its points times its weight, then the earlier candidate)."""
+    whose points' shortfall (`need` less the chosen views that see the point, at least 0),
+    summed and times its weight, is largest (ties: all its points times its weight, then
+    the earlier candidate)."""
     # the sweep scores a pixel by its best `need` sources: a point fewer of them see (near
     # the reference's frame edge, where the far views look past it) gets no depth, so a
-    # view that sees such points beats one that adds to the points already seen
+    # view that sees such points beats one that adds to the points already seen, the more
+    # so the fewer see them
     left = list(candidates)
     seen_by = np.zeros(n_points, np.int32)  # per SfM point, the chosen views that see it
     chosen = []
     while left and len(chosen) < k:
-        gains = [(f * np.count_nonzero(seen_by[shared] < need), f * len(shared), -i) for i, (_, shared, f) in enumerate(left)]
+        gains = [(f * np.sum(np.maximum(need - seen_by[shared], 0)), f * len(shared), -i) for i, (_, shared, f) in enumerate(left)]
         best = -max(gains)[2]
         name, shared, _ = left.pop(best)
         chosen.append(name)
@@ -358,7 +360,7 @@ def space_needed(inputs, params: DepthParams, source) -> int:
 
 STAGE = Stage(
     name="depth",
-    version="6",
+    version="7",
     params=DepthParams,
     needs=("sfm", "split"),
     run=run,
