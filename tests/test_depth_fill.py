@@ -52,7 +52,7 @@ def test_front_layer_completion_keeps_observed_samples_and_fills_the_rest():
     z = np.array([2.0, 3.0, 2.0, 2.0])
     color = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0.5, 0.5, 0.5]])
     offsets, depth, col, support = merge_layers(pix, z, color, np.ones(4), np.arange(len(pix)), h * w, 0.02, 4, 0.5)
-    o2, d2, c2, s2 = complete_front_layer(offsets, depth, col, support, rgb)
+    o2, d2, c2, s2 = complete_front_layer((offsets, depth, col, support), rgb)
     counts = np.diff(o2)
     assert counts[0] == 2 and (counts[1:] == 1).all()
     np.testing.assert_allclose(d2[o2[0]:o2[1]], [2.0, 3.0])
@@ -74,7 +74,7 @@ def test_a_small_island_off_the_surface_is_a_floater_and_one_on_it_is_kept():
     pix, z = np.array(pix), np.array(z)
     color = np.ones((len(pix), 3))
     offsets, depth, col, support = merge_layers(pix, z, color, np.ones(len(pix)), np.arange(len(pix)), h * w, 0.02, 4, 0.5)
-    o2, d2, c2, s2 = complete_front_layer(offsets, depth, col, support, rgb)
+    o2, d2, c2, s2 = complete_front_layer((offsets, depth, col, support), rgb)
     assert s2[o2[floater]] == 0 and abs(d2[o2[floater]] - 2.0) < 1e-6 and (c2[o2[floater]] == 0.25).all()
     assert s2[o2[on_surface]] > 0 and d2[o2[on_surface]] == np.float64(2.05).astype(d2.dtype)
     assert (np.diff(o2) == 1).all()
@@ -92,11 +92,11 @@ def test_the_fill_takes_large_islands_of_unconfirmed_depth_and_interpolates_else
     weak = np.zeros((h, w), np.float32)
     weak[30:40, 10:20] = 1.0
     weak[45, 45] = 1.0
-    o2, d2, _, s2 = complete_front_layer(offsets, depth, col, support, rgb, weak)
+    o2, d2, _, s2 = complete_front_layer((offsets, depth, col, support), rgb, weak)
     front = d2[o2[:-1]].reshape(h, w)
     np.testing.assert_allclose(front[30:40, 10:20], 1.0)
     assert (s2[o2[:-1]].reshape(h, w)[30:40, 10:20] == 0).all(), "inferred, not observed"
     assert front[45, 45] > 1.2, "a speckle of unconfirmed depth does not pin the fill"
     np.testing.assert_allclose(front[:10], 2.0)
-    o3, d3, _, _ = complete_front_layer(offsets, depth, col, support, rgb)
+    o3, d3, _, _ = complete_front_layer((offsets, depth, col, support), rgb)
     np.testing.assert_allclose(d3[o3[:-1]], 2.0, err_msg="without them the fill is the confirmed plane")

@@ -71,7 +71,7 @@ def in_large_islands(mask: np.ndarray, min_pixels: float) -> np.ndarray:
     return large[islands]
 
 
-def complete_front_layer(offsets, depth, color, support, rgb, weak=None) -> Layers:
+def complete_front_layer(layers: Layers, rgb: np.ndarray, weak: np.ndarray | None = None) -> Layers:
     """Give each pixel of the reference without a layer one front layer: colour from the
     reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
     the covered pixels' front layers, support 0. The original layers stay as they are,
@@ -82,11 +82,12 @@ def complete_front_layer(offsets, depth, color, support, rgb, weak=None) -> Laye
     the fill as they are."""
     from .depth_fill import harmonic_fill
 
+    offsets, depth, _, _ = layers
     h, w = rgb.shape[:2]
     counts = np.diff(offsets)
     covered = counts > 0
     if covered.all() or not covered.any():
-        return offsets, depth, color, support
+        return layers
     inv = np.zeros(h * w)
     inv[covered] = 1.0 / depth[offsets[:-1][covered]]
     # small islands of depth are mostly floaters (a wrong depth that passed the filters):
@@ -104,7 +105,7 @@ def complete_front_layer(offsets, depth, color, support, rgb, weak=None) -> Laye
     # an island that also disagrees with the surface filled around it is a floater: its
     # layers are replaced by an inferred one
     floater = covered & ~anchor & (np.abs(inv - filled) > FLOATER_GAP * filled)
-    layers = kept_layers((offsets, depth, color, support), ~floater[layer_pixels(offsets)])
+    layers = kept_layers(layers, ~floater[layer_pixels(offsets)])
     fill = ~covered | floater
     return with_inferred_fronts(layers, fill, 1.0 / filled[fill], rgb.reshape(-1, 3)[fill])
 

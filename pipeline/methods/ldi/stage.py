@@ -184,11 +184,11 @@ def run(ctx: StageContext) -> dict:
             # of the free space in front of it
             witnesses = [(cams[i], dmaps.depths[names[i]]) for i in sources]
             res = without_seen_through(ref, res, witnesses, p.free_space, p.depth_tolerance)
-        offsets, depth, color, support = res
         photo = rgb_float(views[r][2])
         if p.fill_uncovered:
             weak = dmaps.confirmed(names[r], 1, p.max_seen_through) if p.fill_from_unconfirmed else None
-            offsets, depth, color, support = complete_front_layer(offsets, depth, color, support, photo, weak)
+            res = complete_front_layer(res, photo, weak)
+        offsets, depth, color, support = res
         if p.front_from_photo:
             color = front_colour_from_photo(offsets, color, photo)
         per_pixel = np.diff(offsets)
