@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.io.colmap_dense import read_colmap_array, write_colmap_array
 from pipeline.stages.depth.mvs import SweepOptions, geometric_filter, normals_from_depth, plane_sweep
-from pipeline.stages.depth.stage import greedy_sources
+from pipeline.stages.depth.stage import _median_angle, _ray_cosines, greedy_sources
 
 
 def test_colmap_bin_roundtrip_and_pycolmap_reads_it(tmp_path):
@@ -319,10 +319,32 @@ def test_sources_take_a_view_of_the_points_the_best_scored_views_miss():
     # 1000 of the reference's points in the middle, seen by four far views (A), and 60 at
     # its frame's edge, seen only by a nearer view (B, half the weight) and the last A
     middle, edge = np.arange(1000), np.arange(1000, 1060)
-    candidates = [("A1", middle, 1.0), ("A2", middle, 1.0), ("A3", middle, 1.0), ("B", edge, 0.5), ("A4", np.concatenate([middle, edge[:30]]), 0.9)]
+    seen = [middle, middle, middle, edge, np.concatenate([middle, edge[:30]])]
+    sees = np.zeros((5, 1060), bool)
+    for row, points in zip(sees, seen):
+        row[points] = True
+    weights = np.array([1.0, 1.0, 1.0, 0.5, 0.9])
+    a1, a2, a3, b, a4 = range(5)
     # while every point still lacks a source, the best scored come first, as by score alone
-    assert greedy_sources(candidates, 3, 3, 1060) == ["A1", "A2", "A3"]
+    assert greedy_sources(sees, weights, 3, 3) == [a1, a2, a3]
     # the middle seen by as many as the sweep's best half asks for, the edge's view is next
-    assert greedy_sources(candidates, 4, 2, 1060) == ["A1", "A2", "B", "A4"]
-    assert greedy_sources(candidates, 9, 2, 1060)[-1] == "A3"
-    assert greedy_sources([], 5, 3, 1060) == []
+    assert greedy_sources(sees, weights, 4, 2) == [a1, a2, b, a4]
+    assert greedy_sources(sees, weights, 9, 2)[-1] == a3
+    assert greedy_sources(sees[:0], weights[:0], 5, 3) == []
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_median_triangulation_angle_matches_the_angles_of_each_pair(seed):
+    # the sources' median angle from matrix products and sorted cosines is the median of
+    # the angles between the rays themselves, over each view's own points
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0, 1, (int(rng.integers(1, 40)), 3)) + [0, 0, 5]
+    centers = rng.normal(0, 0.5, (int(rng.integers(1, 6)), 3))
+    mask = rng.random((len(centers), len(points))) < 0.6
+    mask[:, 0] = True
+    got = _median_angle(_ray_cosines(points, centers), mask)
+    for row, c in enumerate(centers):
+        a, b = points[mask[row]], points[mask[row]] - c
+        cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        assert got[row] == pytest.approx(np.median(np.degrees(np.arccos(np.clip(cos, -1, 1)))), abs=1e-6)
