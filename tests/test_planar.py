@@ -1,8 +1,12 @@
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
+import cv2
+
+from pipeline.methods.planar import warp_kernel, warp_reference
 from pipeline.methods.planar.render import blend_weights, plane_homography
 from pipeline.methods.planar.stage import PlanarParams, plane_for_view, ransac_plane
 
@@ -68,3 +72,28 @@ def test_blend_weights_are_continuous(costs, which, k):
     # normalized weights move by a tiny amount for a tiny change of one cost
     for i in keys:
         assert abs(w0.get(i, 0) / total0 - w1.get(i, 0) / total1) < 1e-3
+
+
+@pytest.mark.parametrize("eye, plane", [
+    ([-1.5, -4.5, 0.4], ([0, -1.0, 0], 0.5)),  # a wall facing both cameras
+    ([0.5, -4.0, 0.6], ([0, 0, 1.0], 0.3)),  # a floor below them, the horizon in the frame
+])
+def test_fused_warp_matches_the_numpy_warp(eye, plane):
+    # the numba pass adds to the blend what the whole-array numpy and cv2.remap version
+    # does; cv2.remap rounds its sample positions to 1/32 px, so the photo is smooth
+    src, dst = _cam([1.0, -5, 1.0]), _cam(eye, (0, 0, 0.3))
+    normal, offset = np.array(plane[0]), plane[1]
+    hom, n, delta = plane_homography(src, dst, normal, offset)
+    rng = np.random.default_rng(0)
+    photo = cv2.GaussianBlur(rng.random((240, 320, 3)).astype(np.float32), (0, 0), 4) * 4 - 1.5
+    buffers = []
+    for module in (warp_kernel, warp_reference):
+        acc, wsum, dsum, cover = np.ones((240, 320, 3), np.float32), np.zeros((240, 320), np.float32), np.zeros((240, 320), np.float32), np.zeros((240, 320), np.float32)
+        module.accumulate_view(photo, hom, n @ np.linalg.inv(dst.K), delta, 0.7, 19.2, acc, wsum, dsum, cover)
+        buffers.append((acc, wsum, dsum, cover))
+    (acc, wsum, dsum, cover), (ref_acc, ref_wsum, ref_dsum, ref_cover) = buffers
+    assert 0.05 < np.mean(wsum > 0) < 0.99  # part of the target sees the photo, part not
+    np.testing.assert_allclose(wsum, ref_wsum, atol=1e-5)
+    np.testing.assert_allclose(dsum, ref_dsum, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(cover, ref_cover, atol=1e-5)
+    np.testing.assert_allclose(acc, ref_acc, atol=2e-3)

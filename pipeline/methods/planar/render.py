@@ -13,11 +13,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ...geometry.camera import Camera
 from ...render import BACKGROUND, RenderResult, view_costs
+from .warp_kernel import accumulate_view
 
 
 FEATHER_FRACTION = 0.08  # of the smaller image side
@@ -36,7 +36,7 @@ class PlanarView:
     @classmethod
     def of(cls, camera: Camera, normal, offset: float, image: np.ndarray) -> "PlanarView":
         feather_px = max(1.0, FEATHER_FRACTION * min(image.shape[:2]))
-        return cls(camera, np.asarray(normal, np.float64), float(offset), image, feather_px)
+        return cls(camera, np.asarray(normal, np.float64), float(offset), np.ascontiguousarray(image, np.float32), feather_px)
 
 
 def blend_weights(costs: np.ndarray, k: int) -> dict[int, float]:
@@ -101,7 +101,6 @@ class PlanarRenderer:
         wsum = np.zeros((H, W), np.float32)
         dsum = np.zeros((H, W), np.float32)
         cover = np.zeros((H, W), np.float32)
-        u, v = np.meshgrid(np.arange(W, dtype=np.float32) + 0.5, np.arange(H, dtype=np.float32) + 0.5)
         Kinv = np.linalg.inv(camera.K)
         for i, w in weights.items():
             view = self.views[i]
@@ -109,30 +108,7 @@ class PlanarRenderer:
             if hom is None:
                 continue
             Hm, n, delta = hom
-            # in front of the novel camera (a > 0) and of the source camera (homogeneous w > 0)
-            a_row = n @ Kinv
-            a = a_row[0] * u + a_row[1] * v + a_row[2]
-            wz = Hm[2, 0] * u + Hm[2, 1] * v + Hm[2, 2]
-            front = (a > 1e-9) & (wz > 1e-9)
-            if not front.any():
-                continue
-            # source pixel coordinates (COLMAP convention) of every novel pixel
-            with np.errstate(divide="ignore", invalid="ignore"):
-                xs = (Hm[0, 0] * u + Hm[0, 1] * v + Hm[0, 2]) / wz
-                ys = (Hm[1, 0] * u + Hm[1, 1] * v + Hm[1, 2]) / wz
-            sh, sw = view.image.shape[:2]
-            edge = np.minimum(np.minimum(xs, sw - xs), np.minimum(ys, sh - ys))
-            edge = np.where(front, edge, -1.0)
-            feather = np.clip(edge / view.feather_px, 0.0, 1.0)
-            inside = np.clip(edge, 0.0, 1.0)  # coverage: a one-pixel ramp at the border
-            # cv2.remap samples at integer positions; COLMAP's pixel centres are at +0.5
-            warped = cv2.remap(view.image, (xs - 0.5).astype(np.float32), (ys - 0.5).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            wi = (w * feather).astype(np.float32)
-            acc += wi[..., None] * warped
-            wsum += wi
-            with np.errstate(divide="ignore", invalid="ignore"):
-                dsum += wi * np.where(front, delta / a, 0.0).astype(np.float32)
-            np.maximum(cover, inside.astype(np.float32), out=cover)
+            accumulate_view(view.image, Hm, n @ Kinv, delta, w, view.feather_px, acc, wsum, dsum, cover)
         covered = (wsum > 1e-8) & (cover > 0)
         safe = np.where(covered, wsum, 1.0)
         rgb = acc / safe[..., None]
