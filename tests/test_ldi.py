@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, blend_pair, close_cracks, fill_holes, splat
+from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, close_cracks, composite_into, fill_holes, splat
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.samples import count_seen_through, order_by_pixel_and_depth, samples_in_reference
 from pipeline.methods.ldi.references import choose_references, coverage, coverage_quality, facility_location, improve_by_swaps, view_samples
@@ -329,17 +329,21 @@ def test_close_cracks_closes_a_crack_in_a_near_surface_and_keeps_an_edge():
     assert not changed.any(), "the edge between the surfaces is no crack"
 
 
-def test_blend_pair_blends_agreeing_surfaces_and_keeps_the_nearest_references_otherwise():
+def test_composite_blends_agreeing_surfaces_by_weight_and_keeps_the_nearer_references_otherwise():
     inf = np.inf
-    z1 = np.array([[2.0, 2.0, inf, 2.0]], np.float32)
-    z2 = np.array([[2.02, 5.0, 3.0, 5.0]], np.float32)
-    rgb1, rgb2 = np.zeros((1, 4, 3), np.float32), np.ones((1, 4, 3), np.float32)
-    lay1, lay2 = np.array([[1, 0, -1, 0]], np.int32), np.array([[0, 2, 1, 1]], np.int32)
-    inf1, inf2 = np.array([[False, False, False, True]]), np.zeros((1, 4), bool)
-    blend_pair(z1, rgb1, lay1, inf1, z2, rgb2, lay2, inf2, 0.75)
-    np.testing.assert_allclose(rgb1[0, :, 0], [0.25, 0.0, 1.0, 1.0])
-    np.testing.assert_allclose(z1[0], [2.0, 2.0, 3.0, 5.0])
-    assert lay1.tolist() == [[0, 0, 1, 1]]
+    z1 = np.array([[2.0, 2.0, inf, 2.0, 2.0]], np.float32)
+    z2 = np.array([[2.02, 5.0, 3.0, 5.0, 2.0]], np.float32)
+    rgb1, rgb2 = np.zeros((1, 5, 3), np.float32), np.ones((1, 5, 3), np.float32)
+    lay1, lay2 = np.array([[1, 0, -1, 0, 0]], np.int32), np.array([[0, 2, 1, 1, 0]], np.int32)
+    inf1, inf2 = np.array([[False, False, False, True, False]]), np.zeros((1, 5), bool)
+    # the last pixel already blends two references (weight 6), the others one (weight 3)
+    weight1 = np.array([[3.0, 3.0, 0.0, 3.0, 6.0]], np.float32)
+    composite_into(z1, rgb1, lay1, inf1, weight1, z2, rgb2, lay2, inf2, np.float32(1.0))
+    np.testing.assert_allclose(rgb1[0, :, 0], [0.25, 0.0, 1.0, 1.0, 1 / 7], rtol=1e-6)
+    np.testing.assert_allclose(z1[0], [2.0, 2.0, 3.0, 5.0, 2.0])
+    np.testing.assert_allclose(weight1[0], [4.0, 3.0, 1.0, 1.0, 7.0])
+    assert lay1.tolist() == [[0, 0, 1, 1, 0]]
+    assert not inf1.any(), "the inferred surface gave way to an observed one"
 
 
 def _plane_scene():
@@ -512,11 +516,31 @@ def test_a_reference_gathers_from_its_nearest_views_or_all():
     assert source_views(cams, 4, 0, 3.0) == list(range(11)) == source_views(cams, 4, 11, 3.0) == source_views(cams, 4, 50, 3.0)
 
 
-def test_the_renderer_blends_one_or_two_references_and_refuses_more():
-    cam = cam_at((0.0, 0.0, -5.0))
-    n = cam.width * cam.height
-    ldi = LayeredDepthImage(cam, np.arange(n + 1), np.full(n, 4.0, np.float32), np.full((n, 3), 200, np.uint8))
-    for blend in (1, 2):
-        assert LdiRenderer([ldi, ldi], radius=1.0, blend=blend).render(cam).alpha.min() == 1.0
-    with pytest.raises(ValueError, match="one or two"):
-        LdiRenderer([ldi, ldi, ldi], radius=1.0, blend=3)
+def test_the_renderer_blends_the_nearest_references_by_inverse_view_cost():
+    # references of one plane, each of one grey level: where they agree the render is the
+    # mean of the blended ones weighted by 1 / view cost; beyond the two nearest only those
+    # about as near as the nearest join, and blend=1 shows the nearest alone
+    from pipeline.render import view_costs
+
+    target = cam_at((0.0, 0.0, -5.0))
+    n = target.width * target.height
+    centre = (target.height // 2, target.width // 2)
+    levels = np.array([60, 120, 240, 30])
+
+    def render(xs, blend):
+        cams = [cam_at((x, 0.0, -5.0)) for x in xs]
+        ldis = [LayeredDepthImage(c, np.arange(n + 1), np.full(n, 9.0, np.float32), np.full((n, 3), g, np.uint8)) for c, g in zip(cams, levels)]
+        w = 1.0 / view_costs(cams, target, 1.0)
+        return LdiRenderer(ldis, radius=1.0, blend=blend).render(target).rgb[centre][0] * 255, w
+
+    near, w = render((0.10, -0.12, 0.13, -0.14), 4)  # four about as near: all blend
+    assert near == pytest.approx(np.dot(w, levels) / w.sum(), abs=0.05)
+    far, w = render((0.10, -0.12, 0.40, -0.60), 4)  # the third and fourth 4-6 times as far
+    assert far == pytest.approx(np.dot(w[:2], levels[:2]) / w[:2].sum(), abs=0.05)
+    two, w = render((0.10, -0.12, 0.13, -0.14), 2)
+    assert two == pytest.approx(np.dot(w[:2], levels[:2]) / w[:2].sum(), abs=0.05)
+    assert render((0.10, -0.12, 0.13, -0.14), 1)[0] == pytest.approx(levels[0], abs=0.05)
+    with pytest.raises(ValueError, match="at least"):
+        LdiRenderer([], radius=1.0, blend=0)
+
+

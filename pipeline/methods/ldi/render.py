@@ -1,25 +1,28 @@
 """Rendering layered depth images by forward splatting (Shade et al. 1998).
 
-For a novel camera, the one or two reference LDIs nearest it (pipeline.render.view_costs)
-are warped: every layer sample is unprojected from its reference pixel and projected into
+For a novel camera, the two reference LDIs nearest it (pipeline.render.view_costs), and up
+to BLEND_REFERENCES in all where the next are about as near (FARTHER_COST_RATIO), are
+warped: every layer sample is unprojected from its reference pixel and projected into
 the novel camera, then splatted as a square whose side is the sample's footprint (the
 reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
 z-buffer, so the nearest surface wins; the samples of that surface that reach a pixel
 blend there, weighted by their distance to it, so the surface stays where its samples are
 (splat). A pixel of a warp whose neighbours are nearer nearly all round is a crack in
 their surface (samples spread wider than their squares, at a limb seen more frontally than
-from the reference) and takes that surface (close_cracks). The references are blended by
-proximity where they see the same surface (depths within DEPTH_AGREE); where they
-disagree the nearest reference's surface stays, unless the ldi stage inferred it (support
-0, filled where no depth sample landed) and the other's is observed. Every reference is
-built from all the views' depth samples in its frame, so the second reference shows no
-surface the nearest lacks there: where they disagree, the second's is its own
-resampling error (a foreground edge fattened by its larger splats, seen more obliquely).
-The two references' front layers are warped and blended first, and their layers behind
-the front (warped and blended the same way) show only where neither front reaches the
-pixel: a disocclusion. Where a reference's front layer misses a surface it sees (its
-samples thin out at the outlines of objects), its layers behind would otherwise show
-through there in front of the other reference's front.
+from the reference) and takes that surface (close_cracks). The references are composited one after another, nearest first, each weighted by its
+inverse view cost, where they see the same surface (depths within DEPTH_AGREE): each
+reference's samples sit a little apart from the others' (its own depth errors), and the
+mean of several keeps the texture where the photos have it. Where they disagree the
+nearer references' surface stays, unless the ldi stage inferred it (support 0, filled
+where no depth sample landed) and the farther one's is observed. Every reference is built
+from all the views' depth samples in its frame, so a farther reference shows no surface
+the nearest lacks there: where they disagree, the farther one's is its own resampling
+error (a foreground edge fattened by its larger splats, seen more obliquely). The
+references' front layers are warped and blended first, and their layers behind the front
+(warped and blended the same way) show only where no front reaches the pixel: a
+disocclusion. Where a reference's front layer misses a surface it sees (its samples thin
+out at the outlines of objects), its layers behind would otherwise show through there in
+front of the other references' fronts.
 While more than 1 % of the frame
 is still empty, the next references in order fill what they can of it (only that). Small
 holes left over are filled from the farthest (background) valid neighbour, repeatedly,
@@ -43,6 +46,12 @@ BLEND_DEPTH = 0.02  # relative depth behind a pixel's nearest sample within whic
 CRACK_GAP = 0.05  # relative depth by which a crack's neighbours are nearer than it
 CRACK_NEIGHBOURS = 6  # of the 8 neighbours, at least this many nearer make a pixel a crack
 FALLBACK_MIN_EMPTY = 0.01  # farther references are warped while this share of the frame is empty
+BLEND_REFERENCES = 4  # at most this many of the nearest references are blended
+# a reference beyond the two nearest joins the blend where the nearest one's view cost is
+# at least the first share of its own, at full weight from the second: on a grid of views
+# the four round a frame are about as near and each adds what it samples, but on a path a
+# third reference lies twice as far as the two beside the frame and only blurs it
+FARTHER_COST_RATIO = (0.55, 0.65)
 
 
 @njit(cache=True)
@@ -171,13 +180,14 @@ def fill_holes(zbuf, rgb, passes):
 
 
 @njit(cache=True)
-def blend_pair(z1, rgb1, lay1, inf1, z2, rgb2, lay2, inf2, a):
-    """The two nearest references' warps composited into the first's arrays, in place
-    (depth (H, W), rgb (H, W, 3), layer (H, W), inferred (H, W) as LayeredDepthImage.warp
-    returns): where both show the same surface (depths within DEPTH_AGREE) their colours
-    blend with weight a for the first; where they disagree the first's surface stays,
-    unless it is inferred and the second's observed; where only the second has a surface
-    it is taken."""
+def composite_into(z1, rgb1, lay1, inf1, weight1, z2, rgb2, lay2, inf2, w2):
+    """A farther reference's warp (z2, rgb2, lay2, inf2) composited into the warps of the
+    nearer ones (z1, ...), in place (depth (H, W), rgb (H, W, 3), layer (H, W), inferred
+    (H, W) as LayeredDepthImage.warp returns; weight1 (H, W) the summed weight of the
+    references a pixel's colour blends, 0 where empty): where both show the same surface
+    (depths within DEPTH_AGREE) the colours blend by their weights (the farther's w2);
+    where they disagree the nearer surface stays, unless it is inferred and the farther's
+    observed; where only the farther has a surface it is taken."""
     h, w = z1.shape
     for y in range(h):
         for x in range(w):
@@ -186,14 +196,19 @@ def blend_pair(z1, rgb1, lay1, inf1, z2, rgb2, lay2, inf2, a):
             if not f2:
                 continue
             if f1 and abs(d1 - d2) <= DEPTH_AGREE * min(d1, d2):
+                a = weight1[y, x] / (weight1[y, x] + w2)
                 for c in range(3):
                     rgb1[y, x, c] = a * rgb1[y, x, c] + (1.0 - a) * rgb2[y, x, c]
                 lay1[y, x] = min(lay1[y, x], lay2[y, x])
+                inf1[y, x] = inf1[y, x] and inf2[y, x]
+                weight1[y, x] += w2
             elif not f1 or (inf1[y, x] and not inf2[y, x]):
                 for c in range(3):
                     rgb1[y, x, c] = rgb2[y, x, c]
                 z1[y, x] = d2
                 lay1[y, x] = lay2[y, x]
+                inf1[y, x] = inf2[y, x]
+                weight1[y, x] = w2
 
 
 @njit(cache=True)
@@ -280,15 +295,29 @@ class LayeredDepthImage:
         return zbuf, rgb, layer, inferred
 
 
+def blend_weights(costs: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The references `order` (K,) ranked nearest first, with their view costs (K,) ->
+    those blended (a prefix of order: the two nearest, and each farther one where the
+    nearest's cost is at least FARTHER_COST_RATIO[0] of its own) and their weights, the
+    inverse view cost, ramped in from that ratio to FARTHER_COST_RATIO[1]."""
+    weights = 1.0 / np.maximum(costs, 1e-6)
+    low, high = FARTHER_COST_RATIO
+    ramp = np.clip((costs[0] / np.maximum(costs, 1e-12) - low) / (high - low), 0.0, 1.0)
+    ramp[:2] = 1.0
+    kept = int(np.argmin(np.append(ramp > 0, False)))  # the ramp falls with the cost: a prefix
+    return order[:kept], (weights * ramp)[:kept]
+
+
 class LdiRenderer:
     """Warps the reference LDIs nearest the target camera and composites them.
     radius: the scene radius (scene units) that scales camera distances in view_costs.
-    blend: 2, the two nearest references composited by blend_pair; 1, the nearest alone
-    (farther ones then fill only what it leaves empty, as with 2)."""
+    blend: at most how many of the nearest references are composited by composite_into
+    (blend_weights; 1: the nearest alone); farther ones then fill only what those leave
+    empty."""
 
-    def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = 2, background=BACKGROUND):
-        if blend not in (1, 2):
-            raise ValueError(f"LdiRenderer blends the nearest one or two references, not {blend}")
+    def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = BLEND_REFERENCES, background=BACKGROUND):
+        if blend < 1:
+            raise ValueError(f"LdiRenderer blends at least the nearest reference, not {blend}")
         self.ldis = ldis
         self.radius = radius
         self.blend = blend
@@ -313,13 +342,12 @@ class LdiRenderer:
             empty = RenderResult(np.broadcast_to(self.background, (camera.height, camera.width, 3)).astype(np.float32),
                                  np.zeros((camera.height, camera.width), np.float32), np.zeros((camera.height, camera.width), np.float32))
             return empty, np.full((camera.height, camera.width), -1, np.int32)
-        w = 1.0 / np.maximum(costs[order], 1e-6)
-        a = float(w[0] / (w[0] + w[1])) if len(order) > 1 else 1.0
-        zbuf, rgb, lay, _ = self._warp_blended(camera, order, "front", a)
+        order, weights = blend_weights(costs[order], order)
+        zbuf, rgb, lay, _ = self._warp_blended(camera, order, "front", weights)
         if any(self.ldis[i].has_layers_behind for i in order) and not np.isfinite(zbuf).all():
             # the layers behind, where no front reaches the pixel
-            _fill_empty(zbuf, rgb, lay, *self._warp_blended(camera, order, "behind", a)[:3])
-        for i in ranked[self.blend:]:
+            _fill_empty(zbuf, rgb, lay, *self._warp_blended(camera, order, "behind", weights)[:3])
+        for i in ranked[len(order):]:
             # what the nearest references do not see, a farther one may: it fills only that
             if np.mean(~np.isfinite(zbuf)) < FALLBACK_MIN_EMPTY:
                 break
@@ -332,12 +360,13 @@ class LdiRenderer:
         depth = np.where(filled, zbuf, 0.0).astype(np.float32)
         return RenderResult(rgb.astype(np.float32), filled.astype(np.float32), depth), shown_layer
 
-    def _warp_blended(self, camera: Camera, order, part: str, a: float):
-        """The `part` of the references `order` (one or two) warped into `camera` and,
-        for two, composited by blend_pair with weight a for the first."""
+    def _warp_blended(self, camera: Camera, order, part: str, weights: np.ndarray):
+        """The `part` of the references `order` warped into `camera` and composited in
+        that order by composite_into, reference i weighted by weights[i]."""
         first = self.ldis[order[0]].warp(camera, part)
-        if len(order) > 1:
-            blend_pair(*first, *self.ldis[order[1]].warp(camera, part), a)
+        weight = np.where(np.isfinite(first[0]), np.float32(weights[0]), np.float32(0))
+        for i, w in zip(order[1:], weights[1:]):
+            composite_into(*first, weight, *self.ldis[i].warp(camera, part), np.float32(w))
         return first
 
 
