@@ -78,10 +78,9 @@ def select_sources(rec, names: list[str], cams: dict[str, Camera], p: DepthParam
     ids = [vis.get(n, np.zeros(0, int)) for n in names]
     # (points, views) who sees what, so that one row slice gives every view's share of a
     # reference's points at once instead of a set intersection per pair of views
-    sees_point = csr_matrix(
-        (np.ones(sum(map(len, ids)), np.int8), (np.concatenate(ids) if ids else np.zeros(0, int), np.repeat(np.arange(len(names)), list(map(len, ids))))),
-        shape=(len(xyz), len(names)),
-    )
+    points = np.concatenate(ids) if ids else np.zeros(0, int)
+    views = np.repeat(np.arange(len(names)), [len(v) for v in ids])
+    sees_point = csr_matrix((np.ones(len(points), np.int8), (points, views)), shape=(len(xyz), len(names)))
     centers = np.array([cams[n].center for n in names], np.float64).reshape(-1, 3)
     out = {}
     for i, ref in enumerate(names):
