@@ -9,20 +9,20 @@ z-buffer, so the nearest surface wins; the samples of that surface that reach a 
 blend there, weighted by their distance to it, so the surface stays where its samples are
 (splat). A pixel of a warp whose neighbours are nearer nearly all round is a crack in
 their surface (samples spread wider than their squares, at a limb seen more frontally than
-from the reference) and takes that surface (close_cracks). The references are composited one after another, nearest first, each weighted by its
-inverse view cost, where they see the same surface (depths within DEPTH_AGREE): each
-reference's samples sit a little apart from the others' (its own depth errors), and the
-mean of several keeps the texture where the photos have it. Where they disagree the
-nearer references' surface stays, unless the ldi stage inferred it (support 0, filled
-where no depth sample landed) and the farther one's is observed. Every reference is built
-from all the views' depth samples in its frame, so a farther reference shows no surface
-the nearest lacks there: where they disagree, the farther one's is its own resampling
-error (a foreground edge fattened by its larger splats, seen more obliquely). The
-references' front layers are warped and blended first, and their layers behind the front
-(warped and blended the same way) show only where no front reaches the pixel: a
-disocclusion. Where a reference's front layer misses a surface it sees (its samples thin
-out at the outlines of objects), its layers behind would otherwise show through there in
-front of the other references' fronts.
+from the reference) and takes that surface (close_cracks). The references are composited
+one after another, nearest first, each weighted by its inverse view cost, where they see
+the same surface (depths within DEPTH_AGREE): each reference's samples sit a little apart
+from the others' (its own depth errors), and the mean of several keeps the texture where
+the photos have it. Where they disagree the nearer references' surface stays, unless the
+ldi stage inferred it (support 0, filled where no depth sample landed) and the farther
+one's is observed. Every reference is built from all the views' depth samples in its
+frame, so a farther reference shows no surface the nearest lacks there: where they
+disagree, the farther one's is its own resampling error (a foreground edge fattened by its
+larger splats, seen more obliquely). The references' front layers are warped and blended
+first, and their layers behind the front (warped and blended the same way) show only where
+no front reaches the pixel: a disocclusion. Where a reference's front layer misses a
+surface it sees (its samples thin out at the outlines of objects), its layers behind would
+otherwise show through there in front of the other references' fronts.
 While more than 1 % of the frame
 is still empty, the next references in order fill what they can of it (only that). Small
 holes left over are filled from the farthest (background) valid neighbour, repeatedly,
@@ -295,7 +295,7 @@ class LayeredDepthImage:
         return zbuf, rgb, layer, inferred
 
 
-def blend_weights(costs: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def references_to_blend(costs: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The references `order` (K,) ranked nearest first, with their view costs (K,) ->
     those blended (a prefix of order: the two nearest, and each farther one where the
     nearest's cost is at least FARTHER_COST_RATIO[0] of its own) and their weights, the
@@ -312,8 +312,8 @@ class LdiRenderer:
     """Warps the reference LDIs nearest the target camera and composites them.
     radius: the scene radius (scene units) that scales camera distances in view_costs.
     blend: at most how many of the nearest references are composited by composite_into
-    (blend_weights; 1: the nearest alone); farther ones then fill only what those leave
-    empty."""
+    (references_to_blend; 1: the nearest alone); farther ones then fill only what those
+    leave empty."""
 
     def __init__(self, ldis: list[LayeredDepthImage], radius: float, blend: int = BLEND_REFERENCES, background=BACKGROUND):
         if blend < 1:
@@ -342,7 +342,7 @@ class LdiRenderer:
             empty = RenderResult(np.broadcast_to(self.background, (camera.height, camera.width, 3)).astype(np.float32),
                                  np.zeros((camera.height, camera.width), np.float32), np.zeros((camera.height, camera.width), np.float32))
             return empty, np.full((camera.height, camera.width), -1, np.int32)
-        order, weights = blend_weights(costs[order], order)
+        order, weights = references_to_blend(costs[order], order)
         zbuf, rgb, lay, _ = self._warp_blended(camera, order, "front", weights)
         if any(self.ldis[i].has_layers_behind for i in order) and not np.isfinite(zbuf).all():
             # the layers behind, where no front reaches the pixel
