@@ -1,5 +1,6 @@
 """planar: Photo Tourism planes (Snavely, Seitz & Szeliski 2006), a plane per training
-photo (stage.py) and the renderer that warps the nearest photos through them (render.py)."""
+photo (stage.py) and the renderer that warps the nearest photos through them (render.py;
+its per-pixel pass in warp_kernel.py, the same in numpy in warp_reference.py)."""
 
 from __future__ import annotations
 
