@@ -144,8 +144,8 @@ def test_view_without_sources_is_skipped_with_a_warning(small_run, tmp_path, mon
     shutil.copytree(wd, wd2)
     real = depth_stage.select_sources
 
-    def lonely(rec, names, cams, p):
-        out = real(rec, names, cams, p)
+    def lonely(xyz, vis, names, cams, p):
+        out = real(xyz, vis, names, cams, p)
         out["view_001.png"] = []
         return out
 

@@ -33,7 +33,7 @@ from ...core.cache import Artifact
 from ...core.params import ParamError, Params, param
 from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera, cameras_from_reconstruction, depth_percentiles
-from ...io.colmap import model_points, point_visibility, read_model
+from ...io.colmap import read_model
 from ...io.colmap_dense import read_colmap_array, write_colmap_array
 from ...io.glog import info_dropped
 from ...io.images import read_rgb_float
@@ -65,16 +65,16 @@ class DepthParams(Params):
             raise ParamError("window", self.window, "expected an odd number >= 3")
 
 
-def select_sources(rec, names: list[str], cams: dict[str, Camera], p: DepthParams) -> dict[str, list[str]]:
+def select_sources(xyz: np.ndarray, vis: dict[str, np.ndarray], names: list[str], cams: dict[str, Camera], p: DepthParams) -> dict[str, list[str]]:
     """Per reference view, up to num_sources views (greedy_sources) among those that see
     at least 10 of its SfM points at a median triangulation angle of at least
-    min_triangulation_deg, each weighted by min(angle / 5 deg, 1)."""
+    min_triangulation_deg, each weighted by min(angle / 5 deg, 1). xyz (N, 3) the SfM
+    points, vis: image name -> indices into xyz of the points it observes (SfmScene's
+    `points` and `visibility`)."""
     from scipy.sparse import csr_matrix
 
     from .mvs import best_half
 
-    xyz, _, _ = model_points(rec)
-    vis = point_visibility(rec)
     ids = [vis.get(n, np.zeros(0, int)) for n in names]
     # (points, views) who sees what, so that one row slice gives every view's share of a
     # reference's points at once instead of a set intersection per pair of views
@@ -304,7 +304,8 @@ def run(ctx: StageContext) -> dict:
     rec, full = sfm.reconstruction, sfm.cameras_by_name
     names = [n for n in read_split(ctx.inputs["split"]).train if n in full]
     cams = _write_workspace(ctx, rec, names, p)
-    sources = select_sources(rec, names, full, p)
+    xyz, _, _ = sfm.points
+    sources = select_sources(xyz, sfm.visibility, names, full, p)
     backend = p.backend if p.backend != "auto" else ("colmap" if pycolmap.has_cuda else "cpu")
     for sub in ("depth_maps", "normal_maps", "confidence", "seen_through"):
         (ctx.out / "stereo" / sub).mkdir(parents=True, exist_ok=True)
@@ -317,7 +318,6 @@ def run(ctx: StageContext) -> dict:
     if backend == "colmap":
         photometric, filtered, counts, seen_through = _colmap_depth(ctx, with_sources, sources, p)
     else:
-        xyz, _, _ = sfm.points
         photometric, filtered, counts, seen_through = _cpu_depth(ctx, with_sources, sources, cams, full, xyz, sfm.visibility, info, p)
     share = _write_maps(ctx, cams, photometric, filtered, counts, seen_through, info)
     fused_points = _fuse(ctx, p) if p.fuse and filtered else 0
