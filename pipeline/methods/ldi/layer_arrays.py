@@ -23,6 +23,13 @@ def layer_pixels(offsets: np.ndarray) -> np.ndarray:
     return np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
 
 
+def front_samples(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H*W,) bool: the pixel has a layer, and (C,) int64: the entry of each such pixel's
+    front layer, in pixel order."""
+    covered = np.diff(offsets) > 0
+    return covered, offsets[:-1][covered]
+
+
 def kept_layers(layers: Layers, keep: np.ndarray) -> Layers:
     """The layers whose entries keep (M,) bool marks, in the same order per pixel."""
     offsets, depth, color, support = layers
@@ -84,12 +91,11 @@ def complete_front_layer(layers: Layers, rgb: np.ndarray, weak: np.ndarray | Non
 
     offsets, depth, _, _ = layers
     h, w = rgb.shape[:2]
-    counts = np.diff(offsets)
-    covered = counts > 0
+    covered, front = front_samples(offsets)
     if covered.all() or not covered.any():
         return layers
     inv = np.zeros(h * w)
-    inv[covered] = 1.0 / depth[offsets[:-1][covered]]
+    inv[covered] = 1.0 / depth[front]
     # small islands of depth are mostly floaters (a wrong depth that passed the filters):
     # not trusted to pin the fill
     anchor = in_large_islands(covered.reshape(h, w), MIN_ANCHOR_SHARE * h * w).ravel()
@@ -113,7 +119,7 @@ def complete_front_layer(layers: Layers, rgb: np.ndarray, weak: np.ndarray | Non
 def front_colour_from_photo(offsets: np.ndarray, color: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     """color (M, 3) with each covered pixel's front layer set to the reference photo's
     colour rgb (H, W, 3) at that pixel."""
-    covered = np.diff(offsets) > 0
+    covered, front = front_samples(offsets)
     out = color.copy()
-    out[offsets[:-1][covered]] = rgb.reshape(-1, 3)[covered]
+    out[front] = rgb.reshape(-1, 3)[covered]
     return out

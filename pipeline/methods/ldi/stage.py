@@ -62,7 +62,7 @@ from ...stages.depth import read_depth
 from ...stages.path import load_path
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
-from .layer_arrays import complete_front_layer, front_colour_from_photo, without_seen_through
+from .layer_arrays import complete_front_layer, front_colour_from_photo, front_samples, without_seen_through
 from .references import choose_references
 
 
@@ -191,9 +191,8 @@ def run(ctx: StageContext) -> dict:
         offsets, depth, color, support = res
         if p.front_from_photo:
             color = front_colour_from_photo(offsets, color, photo)
-        per_pixel = np.diff(offsets)
-        front = offsets[:-1][per_pixel > 0]  # each covered pixel's front sample
-        observed = float(np.sum(support[front] > 0)) / len(per_pixel)
+        covered, front = front_samples(offsets)
+        observed = float(np.sum(support[front] > 0)) / len(covered)
         np.savez_compressed(
             ctx.out / f"ldi_{len(info['references'])}.npz",
             offsets=offsets, depth=depth.astype(np.float32),
@@ -201,7 +200,7 @@ def run(ctx: StageContext) -> dict:
         )
         info["references"].append({
             "name": ref.name, "camera": ref.to_json(), "samples": int(len(depth)),
-            "covered": observed, "filled": float(np.mean(per_pixel > 0)) - observed, "layered": float(np.mean(per_pixel > 1)),
+            "covered": observed, "filled": float(np.mean(covered)) - observed, "layered": float(np.mean(np.diff(offsets) > 1)),
             "bytes": int(offsets.nbytes + len(depth) * (4 + 3 + 4)),
         })
     if not info["references"]:
