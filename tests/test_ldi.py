@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.ldi.render import LayeredDepthImage, LdiRenderer, close_cracks, composite_into, fill_holes, splat
+from pipeline.methods.ldi.render import GAP_RADIUS, LayeredDepthImage, LdiRenderer, close_cracks, composite_into, fill_holes, gaps_in_fronts, splat
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.samples import count_seen_through, order_by_pixel_and_depth, samples_in_reference
 from pipeline.methods.ldi.references import choose_references, coverage, coverage_quality, facility_location, improve_by_swaps, view_samples
@@ -474,6 +474,25 @@ def test_layers_behind_show_only_where_no_reference_front_reaches():
     pair, shown_pair = LdiRenderer([layered, green], radius=1.0).render_with_layers(target)
     assert (pair.rgb[behind][:, 1] > 0.99).all() and (shown_pair[behind] == 0).all(), "the other reference's front"
     assert np.allclose(pair.depth[behind], 2.0, rtol=0.05)
+
+
+def test_a_layer_behind_beside_a_front_at_its_depth_is_a_gap_in_that_front():
+    """Empty front pixels whose layer behind lies at the depth of a front a few pixels away
+    are gaps in that front (the hole fill continues it); where the only fronts near are
+    nearer (the occluder), or the same-depth front is farther away than GAP_RADIUS, the
+    layer behind is a disocclusion and shows."""
+    h, w = 20, 40
+    zbuf = np.full((h, w), np.inf, np.float32)
+    zbuf[:, :10] = 4.0  # a far surface's front on the left
+    zbuf[:, 30:] = 2.0  # a near occluder's front on the right
+    z_behind = np.full((h, w), np.inf, np.float32)
+    z_behind[:, 10:30] = 4.2  # the layer behind, at about the far surface's depth
+    gap = gaps_in_fronts(zbuf, z_behind)
+    assert gap[:, 10 : 10 + GAP_RADIUS].all(), "beside the far front at its depth: a gap in it"
+    assert not gap[:, 10 + GAP_RADIUS :].any(), "farther from it, or beside the occluder only: a disocclusion"
+    assert not gap[:, :10].any() and not gap[:, 30:].any(), "pixels a front reaches are no gaps"
+    z_behind[:, 10:30] = 5.0  # well behind the far front: a surface it hid
+    assert not gaps_in_fronts(zbuf, z_behind).any()
 
 
 def test_a_farther_reference_fills_only_what_the_nearest_two_miss():

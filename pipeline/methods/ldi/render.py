@@ -22,7 +22,11 @@ larger splats, seen more obliquely). The references' front layers are warped and
 first, and their layers behind the front (warped and blended the same way) show only where
 no front reaches the pixel: a disocclusion. Where a reference's front layer misses a
 surface it sees (its samples thin out at the outlines of objects), its layers behind would
-otherwise show through there in front of the other references' fronts.
+otherwise show through there in front of the other references' fronts. Nor do they show
+where a front at their depth lies a few pixels away (gaps_in_fronts): that gap is the front
+surface's own (its samples landed apart: a thin strip whose depth the reference got
+wrong), and the hole fill continues the front, whose colours are the reference photo's,
+where the layer behind holds the other views' samples.
 While more than 1 % of the frame
 is still empty, the next references in order fill what they can of it (only that). Small
 holes left over are filled from the farthest (background) valid neighbour, repeatedly,
@@ -45,6 +49,8 @@ FILL_PASSES = 6  # hole filling: each pass fills holes with a valid 8-neighbour
 BLEND_DEPTH = 0.02  # relative depth behind a pixel's nearest sample within which samples blend there
 CRACK_GAP = 0.05  # relative depth by which a crack's neighbours are nearer than it
 CRACK_NEIGHBOURS = 6  # of the 8 neighbours, at least this many nearer make a pixel a crack
+GAP_RADIUS = 4  # pixels within which a front at a layer behind's depth makes its pixel a gap in that front
+GAP_DEPTH = 0.1  # relative depth within which that front is at the layer behind's depth
 FALLBACK_MIN_EMPTY = 0.01  # farther references are warped while this share of the frame is empty
 BLEND_REFERENCES = 4  # at most this many of the nearest references are blended
 # a reference beyond the two nearest joins the blend where the nearest one's view cost is
@@ -212,6 +218,29 @@ def composite_into(z1, rgb1, lay1, inf1, weight1, z2, rgb2, lay2, inf2, w2):
 
 
 @njit(cache=True)
+def gaps_in_fronts(zbuf, z_behind):
+    """(H, W) bool: the pixels no front reaches (zbuf (H, W) inf) whose layer behind
+    (z_behind (H, W), inf = none) lies within GAP_DEPTH (relative) of a front within
+    GAP_RADIUS pixels: gaps in that front's surface rather than disocclusions."""
+    h, w = zbuf.shape
+    gap = np.zeros((h, w), np.bool_)
+    for y in range(h):
+        for x in range(w):
+            d = z_behind[y, x]
+            if np.isfinite(zbuf[y, x]) or not np.isfinite(d):
+                continue
+            tol = GAP_DEPTH * d
+            for yy in range(max(0, y - GAP_RADIUS), min(h, y + GAP_RADIUS + 1)):
+                for xx in range(max(0, x - GAP_RADIUS), min(w, x + GAP_RADIUS + 1)):
+                    if abs(zbuf[yy, xx] - d) < tol:  # False for an empty (inf) front
+                        gap[y, x] = True
+                        break
+                if gap[y, x]:
+                    break
+    return gap
+
+
+@njit(cache=True)
 def close_cracks(zbuf, rgb, shown):
     """Pixels of a warp that show a farther surface (or none) through a crack in a nearer
     one: at least CRACK_NEIGHBOURS of their 8 neighbours are nearer by more than CRACK_GAP
@@ -345,8 +374,10 @@ class LdiRenderer:
         order, weights = references_to_blend(costs[order], order)
         zbuf, rgb, lay, _ = self._warp_blended(camera, order, "front", weights)
         if any(self.ldis[i].has_layers_behind for i in order) and not np.isfinite(zbuf).all():
-            # the layers behind, where no front reaches the pixel
-            _fill_empty(zbuf, rgb, lay, *self._warp_blended(camera, order, "behind", weights)[:3])
+            # the layers behind, where no front reaches the pixel and none continues there
+            z_behind, rgb_behind, lay_behind, _ = self._warp_blended(camera, order, "behind", weights)
+            z_behind[gaps_in_fronts(zbuf, z_behind)] = np.inf
+            _fill_empty(zbuf, rgb, lay, z_behind, rgb_behind, lay_behind)
         for i in ranked[len(order):]:
             # what the nearest references do not see, a farther one may: it fills only that
             if np.mean(~np.isfinite(zbuf)) < FALLBACK_MIN_EMPTY:
