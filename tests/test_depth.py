@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.io.colmap_dense import read_colmap_array, write_colmap_array
 from pipeline.stages.depth.mvs import SweepOptions, geometric_filter, normals_from_depth, plane_sweep
-from pipeline.stages.depth.stage import _median_angle, _ray_cosines, greedy_sources
+from pipeline.stages.depth.sources import greedy_sources, median_angle, ray_cosines
 
 
 def test_colmap_bin_roundtrip_and_pycolmap_reads_it(tmp_path):
@@ -144,8 +144,8 @@ def test_view_without_sources_is_skipped_with_a_warning(small_run, tmp_path, mon
     shutil.copytree(wd, wd2)
     real = depth_stage.select_sources
 
-    def lonely(xyz, vis, names, cams, p):
-        out = real(xyz, vis, names, cams, p)
+    def lonely(*args):
+        out = real(*args)
         out["view_001.png"] = []
         return out
 
@@ -343,7 +343,7 @@ def test_median_triangulation_angle_matches_the_angles_of_each_pair(seed):
     centers = rng.normal(0, 0.5, (int(rng.integers(1, 6)), 3))
     mask = rng.random((len(centers), len(points))) < 0.6
     mask[:, 0] = True
-    got = _median_angle(_ray_cosines(points, centers), mask)
+    got = median_angle(ray_cosines(points, centers), mask)
     for row, c in enumerate(centers):
         a, b = points[mask[row]], points[mask[row]] - c
         cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
