@@ -561,5 +561,3 @@ def test_the_renderer_blends_the_nearest_references_by_inverse_view_cost():
     assert render((0.10, -0.12, 0.13, -0.14), 1)[0] == pytest.approx(levels[0], abs=0.05)
     with pytest.raises(ValueError, match="at least"):
         LdiRenderer([], radius=1.0, blend=0)
-
-

@@ -1,11 +1,10 @@
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-import cv2
-
 from pipeline.methods.planar import warp_kernel, warp_reference
 from pipeline.methods.planar.render import blend_weights, plane_homography
 from pipeline.methods.planar.stage import PlanarParams, plane_for_view, ransac_plane
