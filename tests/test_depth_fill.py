@@ -1,11 +1,11 @@
-"""Harmonic filling of missing depth (pipeline.methods.ldi.depth_fill) and the LDI front-layer
-completion built on it."""
+"""Thin-plate filling of missing depth (pipeline.methods.ldi.depth_fill) and the LDI
+front-layer completion built on it."""
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.methods.ldi.depth_fill import harmonic_fill
+from pipeline.methods.ldi.depth_fill import thin_plate_fill
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.layer_arrays import complete_front_layer
 
@@ -20,7 +20,24 @@ def test_a_hole_inside_a_plane_is_filled_with_the_plane():
     known = np.ones_like(inv, bool)
     known[10:50, 15:70] = False
     known[30:35, 40:45] = True  # an island of depth inside the hole
-    np.testing.assert_allclose(harmonic_fill(inv, known), inv, atol=1e-12)
+    np.testing.assert_allclose(thin_plate_fill(inv, known), inv, atol=1e-9)
+
+
+def test_a_plane_continues_out_to_the_image_border_within_the_known_range():
+    """A corner without depth takes the plane that slopes into it (a harmonic fill would
+    level off towards the border); where the plane would leave the known values' range
+    (a strip along the border whose inverse depth lies below every known one), the fill
+    stops at that range."""
+    inv = _plane_inverse_depth(60, 80)
+    known = np.ones_like(inv, bool)
+    known[:20, :30] = False
+    out = thin_plate_fill(inv, known)
+    assert np.abs(out - inv).max() < 0.01 * np.ptp(inv)
+    known = np.ones_like(inv, bool)
+    known[:, :10] = False
+    out = thin_plate_fill(inv, known)
+    lo = inv[known].min()
+    np.testing.assert_allclose(out[~known], np.maximum(inv[~known], lo), atol=0.01 * np.ptp(inv))
 
 
 @settings(max_examples=30, deadline=None)
@@ -30,18 +47,18 @@ def test_the_fill_stays_between_the_known_extremes_and_keeps_known_values(seed, 
     values = rng.uniform(0.1, 2.0, (24, 32))
     known = rng.random((24, 32)) < share
     known[rng.integers(24), rng.integers(32)] = True
-    out = harmonic_fill(values, known)
+    out = thin_plate_fill(values, known)
     np.testing.assert_array_equal(out[known], values[known])
+    assert np.isfinite(out).all()
     assert out.min() >= values[known].min() - 1e-9 and out.max() <= values[known].max() + 1e-9
 
 
-def test_an_unknown_strip_along_the_border_continues_the_depth_beside_it():
-    values = np.full((20, 20), 1.5)
-    known = np.ones((20, 20), bool)
-    known[:, :3] = False
-    values[~known] = 0.0
-    np.testing.assert_allclose(harmonic_fill(values, known), 1.5)
-    assert (harmonic_fill(values, np.zeros_like(known)) == 0).all()
+def test_a_single_known_pixel_fills_the_image_with_its_value():
+    values = np.zeros((20, 20))
+    known = np.zeros((20, 20), bool)
+    values[5, 7], known[5, 7] = 1.5, True
+    np.testing.assert_allclose(thin_plate_fill(values, known), 1.5)
+    assert (thin_plate_fill(values, np.zeros_like(known)) == 0).all()
 
 
 def test_front_layer_completion_keeps_observed_samples_and_fills_the_rest():
@@ -96,7 +113,9 @@ def test_the_fill_takes_large_islands_of_unconfirmed_depth_and_interpolates_else
     front = d2[o2[:-1]].reshape(h, w)
     np.testing.assert_allclose(front[30:40, 10:20], 1.0)
     assert (s2[o2[:-1]].reshape(h, w)[30:40, 10:20] == 0).all(), "inferred, not observed"
-    assert front[45, 45] > 1.2, "a speckle of unconfirmed depth does not pin the fill"
+    weak[45, 45] = 0.0
+    o4, d4, _, _ = complete_front_layer((offsets, depth, col, support), rgb, weak)
+    assert abs(front[45, 45] - d4[o4[45 * w + 45]]) < 1e-6 and front[45, 45] > 1.05, "a speckle of unconfirmed depth does not pin the fill"
     np.testing.assert_allclose(front[:10], 2.0)
     o3, d3, _, _ = complete_front_layer((offsets, depth, col, support), rgb)
     np.testing.assert_allclose(d3[o3[:-1]], 2.0, err_msg="without them the fill is the confirmed plane")

@@ -80,14 +80,14 @@ def in_large_islands(mask: np.ndarray, min_pixels: float) -> np.ndarray:
 
 def complete_front_layer(layers: Layers, rgb: np.ndarray, weak: np.ndarray | None = None) -> Layers:
     """Give each pixel of the reference without a layer one front layer: colour from the
-    reference photo rgb (H, W, 3) float, depth harmonically filled in inverse depth from
-    the covered pixels' front layers, support 0. The original layers stay as they are,
+    reference photo rgb (H, W, 3) float, depth filled in inverse depth by a thin plate
+    (depth_fill.py) from the covered pixels' front layers, support 0. The original layers stay as they are,
     except those of floaters: pixels of a small island of depth (under MIN_ANCHOR_SHARE of
     the image) whose front depth is off the filled surface by more than FLOATER_GAP, which
     get an inferred layer instead. weak (H, W): the reference's unconfirmed depths (0 =
     none); where given, its islands of at least MIN_ANCHOR_SHARE of the image are kept by
     the fill as they are."""
-    from .depth_fill import harmonic_fill
+    from .depth_fill import thin_plate_fill
 
     offsets, depth, _, _ = layers
     h, w = rgb.shape[:2]
@@ -107,7 +107,7 @@ def complete_front_layer(layers: Layers, rgb: np.ndarray, weak: np.ndarray | Non
         known_weak = in_large_islands((~covered & (weak.ravel() > 0)).reshape(h, w), MIN_ANCHOR_SHARE * h * w).ravel()
         inv[known_weak] = 1.0 / weak.ravel()[known_weak]
         anchor = anchor | known_weak
-    filled = harmonic_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
+    filled = thin_plate_fill(inv.reshape(h, w), anchor.reshape(h, w)).ravel()
     # an island that also disagrees with the surface filled around it is a floater: its
     # layers are replaced by an inferred one
     floater = covered & ~anchor & (np.abs(inv - filled) > FLOATER_GAP * filled)

@@ -23,9 +23,9 @@ surface behind the front is hidden from the views that do not see it, not seen t
 Filtered depth maps leave textureless surfaces empty (on a tiled floor most of the image),
 and an LDI built from them alone renders those parts as background. With `fill_uncovered`
 a reference pixel that no depth sample reaches gets one front sample: the reference
-photo's own colour at a depth filled from the covered pixels around it (harmonic in
-inverse depth, depth_fill.py: exact inside a plane, never beyond the nearest and
-farthest surfaces seen), marked by support 0 (inferred, not observed). With
+photo's own colour at a depth filled from the covered pixels around it (a thin plate in
+inverse depth, depth_fill.py: exact on a plane, never beyond the nearest and farthest
+surfaces seen), marked by support 0 (inferred, not observed). With
 `fill_from_unconfirmed` the reference's own depths that passed the depth stage but too
 few views confirm to be samples (`min_consistent`) give the fill its depth where they
 form islands of at least MIN_ANCHOR_SHARE of the image (layer_arrays.py): on a surface
@@ -219,7 +219,7 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(
     name="ldi",
-    version="14",
+    version="15",
     params=LdiParams,
     needs=("depth", "sfm", "split", "path"),
     run=run,
