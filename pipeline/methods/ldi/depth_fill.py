@@ -37,7 +37,7 @@ def _difference_rows(h: int, w: int, stencils) -> "scipy.sparse.csr_matrix":
     for stencil in stencils:
         reach_i = max(s[0] for s in stencil)
         reach_j = max(s[1] for s in stencil)
-        base = index[: h - reach_i, : w - reach_j].ravel()
+        base = index[: max(0, h - reach_i), : max(0, w - reach_j)].ravel()
         placed = np.arange(count, count + len(base))
         for di, dj, coef in stencil:
             rows.append(placed)
