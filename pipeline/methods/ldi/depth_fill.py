@@ -7,10 +7,10 @@ differences. A plane's inverse depth is an affine function of the pixel coordina
 second differences vanish, so a hole in a plane is filled with that plane, also where it
 reaches the image border, and a surface that slopes into a hole keeps its slope instead of
 flattening towards the mean of the hole's rim (as a harmonic fill, Laplace's equation,
-does). The membrane term makes the system
-definite where the known pixels around a hole do not pin a plane (a single known pixel, a
-line of them). A thin plate can overshoot its rim, so the fill is clipped to the known
-values' range: it never goes behind the camera or beyond the farthest known surface.
+does). The membrane term makes the system definite where the known pixels around a hole
+do not pin a plane (a single known pixel, a line of them). A thin plate can overshoot its
+rim, so the fill is clipped to the known values' range: it never goes behind the camera
+or beyond the farthest known surface.
 
 The plate is solved on blocks of BLOCK x BLOCK pixels and interpolated bilinearly to the
 unknown pixels: the sparse solve's time grows faster than the unknowns' count, and the
