@@ -13,8 +13,10 @@ from ..io.video import Mp4Writer, read_frames
 
 
 def metrics_markdown(rows: list[dict]) -> str:
-    """rows: {"method", "heldout": {...} | None, "novel": {...} | None, "seconds"}."""
-    lines = ["| method | held-out PSNR | held-out SSIM | novel PSNR | novel SSIM | seconds |", "|---|---|---|---|---|---|"]
+    """rows: {"method", "heldout": {...} | None, "novel": {...} | None, "seconds"}, seconds
+    the wall time of the method's run in the comparison (the first one's includes the stages
+    the later ones find cached; the report page's "stage seconds" sums the method's stages)."""
+    lines = ["| method | held-out PSNR | held-out SSIM | novel PSNR | novel SSIM | run seconds |", "|---|---|---|---|---|---|"]
     for r in rows:
         h, n = r.get("heldout") or {}, r.get("novel") or {}
         fmt = lambda d, k, f: (f % d[k]) if k in d else "-"  # noqa: E731
