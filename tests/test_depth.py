@@ -89,6 +89,24 @@ def test_plane_sweep_is_accurate_and_leaves_textureless_regions_empty(levels):
     assert np.mean(rel < 0.01) > 0.9
 
 
+def test_a_point_two_of_five_sources_see_gets_its_depth():
+    # the reference and two sources see the textured plane; three sources see another
+    # texture there (the point hidden from them by something in front)
+    tex, other = _texture(0), _texture(1)
+    cams = [_cam(x) for x in (0.0, -0.6, 0.6, -1.2, 1.2, -0.3)]
+    imgs = [_render_plane(c, tex) for c in cams[:3]] + [_render_plane(c, other) for c in cams[3:]]
+    ref = cams[0]
+    rays = ref.pixel_rays()
+    true_z = ((rays * ((PLANE_Z - ref.center[2]) / rays[..., 2])[..., None]) @ ref.R.T)[..., 2]
+    right = {}
+    for scored in (2, 3):
+        opt = SweepOptions(num_depths=96, levels=1, scored_sources=scored)
+        depth, _ = plane_sweep(ref, imgs[0], list(zip(cams[1:], imgs[1:])), (3.0, 9.0), opt)
+        right[scored] = np.mean((depth > 0) & (np.abs(depth - true_z) < 0.01 * true_z))
+    assert right[2] > 0.75
+    assert right[3] < 0.5 * right[2]  # the mean of three always takes a source that sees the other texture
+
+
 @given(st.floats(2.0, 20.0), st.floats(-1.5, 1.5), st.floats(-0.5, 0.5))
 @settings(max_examples=20, deadline=None)
 def test_the_per_pixel_warp_at_one_depth_is_the_plane_warp(depth, x, y):

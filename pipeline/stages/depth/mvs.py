@@ -4,12 +4,13 @@ For a reference view: fronto-parallel planes at `num_depths` depths uniform in i
 depth over the range of the SfM points it sees; each source image is warped onto every
 plane (a homography, cv2.warpPerspective), compared with the reference by zero-mean NCC
 in a square window (box filters), and the per-source costs 1 - NCC are aggregated as the
-mean of the best half (robust to occlusion). The winner is refined to sub-hypothesis
-precision by a parabola through its neighbours in inverse depth. Pixels with weak texture
-(window standard deviation below `min_texture_std`) or a poor match (NCC below `min_ncc`)
-get no depth. `geometric_filter` then keeps only depths that `min_consistent` other views
-agree with (reprojection error in pixels and relative depth error), and counts for each
-kept depth the views that see through it (a surface beyond the point along their ray to it).
+mean of the `scored_sources` best (robust to the sources that do not see the point). The
+winner is refined to sub-hypothesis precision by a parabola through its neighbours in
+inverse depth. Pixels with weak texture (window standard deviation below
+`min_texture_std`) or a poor match (NCC below `min_ncc`) get no depth. `geometric_filter`
+then keeps only depths that `min_consistent` other views agree with (reprojection error in
+pixels and relative depth error), and counts for each kept depth the views that see
+through it (a surface beyond the point along their ray to it).
 
 Coarse to fine (`levels` > 0): the sweep of every plane runs only at the coarsest level
 (half the resolution and half the hypotheses per level); a finer level searches
@@ -65,6 +66,14 @@ class SweepOptions:
     amid good ones, its surroundings usually have the answer)"""
     edges: bool = False
     """re-decide the pixels whose window holds a depth edge (refine_depth_edges)"""
+    scored_sources: int = 2
+    """a pixel's cost at a hypothesis is the mean of its this many lowest per-source costs
+    (all of them where there are fewer sources): a source that does not see the point
+    (occluded, outside its frame) scores it badly and is left out"""
+
+    def scored(self, sources: int) -> int:
+        """How many of `sources` per-source costs a pixel's cost averages."""
+        return max(1, min(self.scored_sources, sources))
 
     def hypotheses(self, height: int, width: int) -> int:
         """How many hypotheses a sweep of an image this size scores (its progress units)."""
@@ -150,12 +159,6 @@ class _Source:
         return _ncc_against(warped, outside, r, mu_r, std_r, k)
 
 
-def best_half(sources: int) -> int:
-    """How many of a pixel's per-source costs are averaged: the best half (robust to the
-    sources that do not see the point), at least one."""
-    return max(1, (sources + 1) // 2)
-
-
 def mean_of_smallest(costs: list[np.ndarray], n: int) -> np.ndarray:
     """Per pixel, the mean of the n smallest of S (H, W) arrays."""
     out = np.empty(costs[0].shape, np.float32)
@@ -226,7 +229,7 @@ def _inverse_depth(ref, ref_img, srcs: list[_Source], inv: np.ndarray, opt: Swee
     r = np.ascontiguousarray(ref_img, np.float32)
     mu_r = _box(r, k)
     std_r = np.sqrt(np.maximum(_box(r * r, k) - mu_r * mu_r, 0))
-    n_best = best_half(len(srcs))
+    n_best = opt.scored(len(srcs))
     step = inv[1] - inv[0] if len(inv) > 1 else 0.0
     coarse = opt.coarse(H, W)
     if coarse is None:
@@ -319,8 +322,9 @@ def refine_depth_edges(ref_img, guide, srcs: list[_Source], q, ncc, interior, op
     sweep widens the foreground by up to half a window onto the background behind it. Here
     each such pixel scores its own inverse depth, the window's nearest and its farthest
     with a window weighted by colour likeness to its centre in `guide` (H, W, C)
-    (weighted_ncc_cost), and takes the best (mean of the best half of the sources `srcs`,
-    built for the reference, as the sweep). Returns how many pixels changed."""
+    (weighted_ncc_cost), and takes the best (the mean over the opt.scored_sources best of
+    the sources `srcs`, built for the reference, as the sweep). Returns how many pixels
+    changed."""
     rad = opt.window // 2 + 1  # the weighted window's half side (EDGE_STEP)
     good = (ncc >= opt.min_ncc) & interior & (q > 0)
     kernel = np.ones((opt.window, opt.window), np.uint8)
@@ -348,7 +352,7 @@ def refine_depth_edges(ref_img, guide, srcs: list[_Source], q, ncc, interior, op
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
         list(pool.map(score, [(s, idx) for s in range(len(srcs)) for idx in chunks]))
-    agg = mean_of_smallest(list(costs), best_half(len(srcs)))  # (B, C)
+    agg = mean_of_smallest(list(costs), opt.scored(len(srcs)))  # (B, C)
     best = np.argmin(agg, axis=1)
     moved = best > 0
     vs, us, best = vs[moved], us[moved], best[moved]

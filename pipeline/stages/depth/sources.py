@@ -1,6 +1,6 @@
 """Which views each reference view's plane sweep takes as sources: those that see its SfM
 points at a useful triangulation angle, chosen one at a time for the points the chosen
-ones leave short (the sweep scores a pixel by its best half of the sources)."""
+ones leave short (the sweep scores a pixel by its few best sources, SweepOptions.scored_sources)."""
 
 from __future__ import annotations
 
@@ -10,15 +10,13 @@ from ...geometry.camera import Camera
 
 
 def select_sources(xyz: np.ndarray, vis: dict[str, np.ndarray], names: list[str], cams: dict[str, Camera],
-                   num_sources: int, min_triangulation_deg: float) -> dict[str, list[str]]:
-    """Per reference view, up to num_sources views (greedy_sources) among those that see
-    at least 10 of its SfM points at a median triangulation angle of at least
-    min_triangulation_deg, each weighted by min(angle / 5 deg, 1). xyz (N, 3) the SfM
-    points, vis: image name -> indices into xyz of the points it observes (SfmScene's
-    `points` and `visibility`)."""
+                   num_sources: int, min_triangulation_deg: float, need: int) -> dict[str, list[str]]:
+    """Per reference view, up to num_sources views (greedy_sources, each point wanted in
+    `need` of them) among those that see at least 10 of its SfM points at a median
+    triangulation angle of at least min_triangulation_deg, each weighted by
+    min(angle / 5 deg, 1). xyz (N, 3) the SfM points, vis: image name -> indices into xyz
+    of the points it observes (SfmScene's `points` and `visibility`)."""
     from scipy.sparse import csr_matrix
-
-    from .mvs import best_half
 
     ids = [vis.get(n, np.zeros(0, int)) for n in names]
     # (points, views) who sees what, so that one row slice gives every view's share of a
@@ -38,7 +36,7 @@ def select_sources(xyz: np.ndarray, vis: dict[str, np.ndarray], names: list[str]
         wide = median >= min_triangulation_deg
         others = others[wide]
         weights = np.minimum(median[wide] / 5.0, 1.0)
-        chosen = greedy_sources(sees[others], weights, num_sources, best_half(num_sources))
+        chosen = greedy_sources(sees[others], weights, num_sources, min(need, num_sources))
         out[ref] = [names[others[c]] for c in chosen]
     return out
 
@@ -73,7 +71,7 @@ def greedy_sources(sees: np.ndarray, weights: np.ndarray, k: int, need: int) -> 
     candidate whose points' shortfall (`need` less the chosen views that see the point, at
     least 0), summed and times its weight, is largest (ties: all its points times its
     weight, then the earlier candidate)."""
-    # the sweep scores a pixel by its best `need` sources: a point fewer of them see (near
+    # the sweep scores a pixel by its few best sources: a point fewer of them see (near
     # the reference's frame edge, where the far views look past it) gets no depth, so a
     # view that sees such points beats one that adds to the points already seen, the more
     # so the fewer see them

@@ -52,6 +52,7 @@ class DepthParams(Params):
     window: int = param(7, "NCC window side in pixels (odd)", ge=3)
     edges: bool = param(True, "cpu backend: re-decide the pixels whose window holds a depth edge with a window weighted by colour likeness to its centre (no foreground widened onto the background beside it)")
     num_sources: int = param(5, "source views per reference view", ge=1)
+    scored_sources: int = param(2, "cpu backend: a pixel's matching cost is the mean of its this many best sources' (a source that does not see the point is left out); the sources are chosen so that each SfM point is seen by this many", ge=1)
     min_triangulation_deg: float = param(2.0, "sources that see the shared SfM points at a smaller median angle are not used", ge=0)
     min_ncc: float = param(0.3, "photometric filter: lowest matching NCC kept", ge=-1, le=1)
     min_texture_std: float = param(0.004, "photometric filter: windows with less intensity spread (0..1) get no depth", ge=0)
@@ -154,7 +155,7 @@ def _cpu_depth(ctx, names, sources, cams, full, points, visibility, info, p: Dep
     from .mvs import SweepOptions, consistency_neighbours, geometric_filter, plane_sweep
 
     opt = SweepOptions(num_depths=p.num_depths, window=p.window, min_ncc=p.min_ncc, min_texture_std=p.min_texture_std,
-                       levels=p.levels, refine_radius=p.refine_radius, edges=p.edges)
+                       levels=p.levels, refine_radius=p.refine_radius, edges=p.edges, scored_sources=p.scored_sources)
     needed = set(names).union(*(sources[n] for n in names))
     grays = {n: _gray(ctx.out / "images" / n) for n in sorted(needed)}
     photometric = {}
@@ -224,7 +225,7 @@ def run(ctx: StageContext) -> dict:
     names = [n for n in read_split(ctx.inputs["split"]).train if n in full]
     cams = _write_workspace(ctx, rec, names, p)
     xyz, _, _ = sfm.points
-    sources = select_sources(xyz, sfm.visibility, names, full, p.num_sources, p.min_triangulation_deg)
+    sources = select_sources(xyz, sfm.visibility, names, full, p.num_sources, p.min_triangulation_deg, p.scored_sources)
     backend = p.backend if p.backend != "auto" else ("colmap" if pycolmap.has_cuda else "cpu")
     for sub in ("depth_maps", "normal_maps", "confidence", "seen_through"):
         (ctx.out / "stereo" / sub).mkdir(parents=True, exist_ok=True)
@@ -312,7 +313,7 @@ def space_needed(inputs, params: DepthParams, source) -> int:
 
 STAGE = Stage(
     name="depth",
-    version="7",
+    version="8",
     params=DepthParams,
     needs=("sfm", "split"),
     run=run,
