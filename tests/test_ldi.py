@@ -7,7 +7,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.ldi.render import GAP_RADIUS, LayeredDepthImage, LdiRenderer, close_cracks, composite_into, fill_holes, gaps_in_fronts, splat
+from pipeline.methods.ldi.render import (
+    GAP_RADIUS, LayeredDepthImage, LdiRenderer, close_cracks, composite_into, fill_holes, gaps_in_fronts, nearer_consensus, splat,
+)
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.samples import count_seen_through, order_by_pixel_and_depth, samples_in_reference
 from pipeline.methods.ldi.references import choose_references, coverage, coverage_quality, facility_location, improve_by_swaps, view_samples
@@ -344,6 +346,25 @@ def test_composite_blends_agreeing_surfaces_by_weight_and_keeps_the_nearer_refer
     np.testing.assert_allclose(weight1[0], [4.0, 3.0, 1.0, 1.0, 7.0])
     assert lay1.tolist() == [[0, 0, 1, 1, 0]]
     assert not inf1.any(), "the inferred surface gave way to an observed one"
+
+
+def test_two_farther_references_that_agree_on_a_nearer_surface_replace_the_composite():
+    inf = np.inf
+    # pixels: both farther agree in front and outweigh it; only one is in front; they agree
+    # but weigh less; one of them inferred; they agree at the composite's own depth
+    z1 = np.array([[4.0, 4.0, 4.0, 4.0, 2.0]], np.float32)
+    weight1 = np.array([[1.5, 1.5, 3.0, 1.5, 1.5]], np.float32)
+    rgb1, lay1, inf1 = np.zeros((1, 5, 3), np.float32), np.zeros((1, 5), np.int32), np.zeros((1, 5), bool)
+    za = np.array([[2.0, 2.0, 2.0, 2.0, 2.02]], np.float32)
+    zb = np.array([[2.02, 4.0, 2.0, 2.0, 2.0]], np.float32)
+    rgba, rgbb = np.ones((1, 5, 3), np.float32), np.full((1, 5, 3), 0.5, np.float32)
+    infb = np.array([[False, False, False, True, False]])
+    farther = [((za, rgba, np.zeros((1, 5), np.int32), np.zeros((1, 5), bool)), 1.0),
+               ((zb, rgbb, np.ones((1, 5), np.int32), infb), 1.0)]
+    nearer_consensus(z1, rgb1, lay1, inf1, weight1, farther)
+    np.testing.assert_allclose(z1[0], [2.01, 4.0, 4.0, 4.0, 2.0], rtol=1e-6)
+    np.testing.assert_allclose(rgb1[0, :, 0], [0.75, 0, 0, 0, 0])
+    np.testing.assert_allclose(weight1[0], [2.0, 1.5, 3.0, 1.5, 1.5])
 
 
 def _plane_scene():

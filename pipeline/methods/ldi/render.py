@@ -18,7 +18,11 @@ ldi stage inferred it (support 0, filled where no depth sample landed) and the f
 one's is observed. Every reference is built from all the views' depth samples in its
 frame, so a farther reference shows no surface the nearest lacks there: where they
 disagree, the farther one's is its own resampling error (a foreground edge fattened by its
-larger splats, seen more obliquely). The references' front layers are warped and blended
+larger splats, seen more obliquely). Not so where two farther references agree on a
+surface in front of the composited one and together outweigh it (nearer_consensus): one
+reference's error does not repeat in two others, so there the nearest reference shows
+samples of its own at a wrong depth (a surface it sees at a grazing angle, thinly, with
+samples of the surface beside it behind). The references' front layers are warped and blended
 first, and their layers behind the front (warped and blended the same way) show only where
 no front reaches the pixel: a disocclusion. Where a reference's front layer misses a
 surface it sees (its samples thin out at the outlines of objects), its layers behind would
@@ -396,9 +400,38 @@ class LdiRenderer:
         that order by composite_into, reference i weighted by weights[i]."""
         first = self.ldis[order[0]].warp(camera, part)
         weight = np.where(np.isfinite(first[0]), np.float32(weights[0]), np.float32(0))
+        farther = []
         for i, w in zip(order[1:], weights[1:]):
-            composite_into(*first, weight, *self.ldis[i].warp(camera, part), np.float32(w))
+            warp = self.ldis[i].warp(camera, part)
+            composite_into(*first, weight, *warp, np.float32(w))
+            farther.append((warp, float(w)))
+        nearer_consensus(*first, weight, farther)
         return first
+
+
+def nearer_consensus(z1, rgb1, lay1, inf1, weight1, farther) -> None:
+    """Where two of the farther references' warps, farther = [((z, rgb, lay, inf), weight)]
+    as composite_into takes them, show observed surfaces that agree (depths within
+    DEPTH_AGREE) and lie in front of the composited surface z1 by more than that, and
+    their weights together exceed the composite's weight1 there, take their surface, its
+    colour their weighted mean (in place; the first such pair in order)."""
+    for a in range(len(farther)):
+        for b in range(a + 1, len(farther)):
+            (za, rgba, laya, infa), wa = farther[a]
+            (zb, rgbb, layb, infb), wb = farther[b]
+            if wa + wb <= 0:
+                continue
+            with np.errstate(invalid="ignore"):  # inf - inf where neither sees the pixel
+                agree = np.abs(za - zb) <= DEPTH_AGREE * np.minimum(za, zb)
+            take = agree & (np.maximum(za, zb) * (1 + DEPTH_AGREE) < z1) & np.isfinite(z1) & ~infa & ~infb & (wa + wb > weight1)
+            if not take.any():
+                continue
+            fa = np.float32(wa / (wa + wb))
+            z1[take] = fa * za[take] + (1 - fa) * zb[take]
+            rgb1[take] = fa * rgba[take] + (1 - fa) * rgbb[take]
+            lay1[take] = np.minimum(laya[take], layb[take])
+            inf1[take] = False
+            weight1[take] = wa + wb
 
 
 def _fill_empty(zbuf, rgb, lay, z_other, rgb_other, lay_other) -> None:
