@@ -22,9 +22,9 @@ larger splats, seen more obliquely). Not so where two farther references agree o
 surface in front of the composited one and together outweigh it (nearer_consensus): one
 reference's error does not repeat in two others, so there the nearest reference shows
 samples of its own at a wrong depth (a surface it sees at a grazing angle, thinly, with
-samples of the surface beside it behind). The references' front layers are warped and blended
-first, and their layers behind the front (warped and blended the same way) show only where
-no front reaches the pixel: a disocclusion. Where a reference's front layer misses a
+samples of the surface beside it behind). The references' front layers are warped and
+blended first, and their layers behind the front (warped and blended the same way) show
+only where no front reaches the pixel: a disocclusion. Where a reference's front layer misses a
 surface it sees (its samples thin out at the outlines of objects), its layers behind would
 otherwise show through there in front of the other references' fronts. Nor do they show
 where a front at their depth lies a few pixels away (gaps_in_fronts): that gap is the front
@@ -423,7 +423,8 @@ def nearer_consensus(z1, rgb1, lay1, inf1, weight1, farther) -> None:
                 continue
             with np.errstate(invalid="ignore"):  # inf - inf where neither sees the pixel
                 agree = np.abs(za - zb) <= DEPTH_AGREE * np.minimum(za, zb)
-            take = agree & (np.maximum(za, zb) * (1 + DEPTH_AGREE) < z1) & np.isfinite(z1) & ~infa & ~infb & (wa + wb > weight1)
+            in_front = np.isfinite(z1) & (np.maximum(za, zb) * (1 + DEPTH_AGREE) < z1)
+            take = agree & in_front & ~infa & ~infb & (wa + wb > weight1)
             if not take.any():
                 continue
             fa = np.float32(wa / (wa + wb))

@@ -1,6 +1,7 @@
 """Which views each reference view's plane sweep takes as sources: those that see its SfM
 points at a useful triangulation angle, chosen one at a time for the points the chosen
-ones leave short (the sweep scores a pixel by its few best sources, SweepOptions.scored_sources)."""
+ones leave short (the sweep scores a pixel by its few best sources,
+SweepOptions.scored_sources)."""
 
 from __future__ import annotations
 

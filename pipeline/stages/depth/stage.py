@@ -52,7 +52,7 @@ class DepthParams(Params):
     window: int = param(7, "NCC window side in pixels (odd)", ge=3)
     edges: bool = param(True, "cpu backend: re-decide the pixels whose window holds a depth edge with a window weighted by colour likeness to its centre (no foreground widened onto the background beside it)")
     num_sources: int = param(5, "source views per reference view", ge=1)
-    scored_sources: int = param(2, "cpu backend: a pixel's matching cost is the mean of its this many best sources' (a source that does not see the point is left out); the sources are chosen so that each SfM point is seen by this many", ge=1)
+    scored_sources: int = param(2, "a pixel's matching cost is the mean of its this many best sources' (cpu backend; a source that does not see the point is left out), and each view's sources are chosen so that every SfM point is seen by this many", ge=1)
     min_triangulation_deg: float = param(2.0, "sources that see the shared SfM points at a smaller median angle are not used", ge=0)
     min_ncc: float = param(0.3, "photometric filter: lowest matching NCC kept", ge=-1, le=1)
     min_texture_std: float = param(0.004, "photometric filter: windows with less intensity spread (0..1) get no depth", ge=0)
