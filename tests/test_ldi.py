@@ -349,7 +349,6 @@ def test_composite_blends_agreeing_surfaces_by_weight_and_keeps_the_nearer_refer
 
 
 def test_two_farther_references_that_agree_on_a_nearer_surface_replace_the_composite():
-    inf = np.inf
     # pixels: both farther agree in front and outweigh it; only one is in front; they agree
     # but weigh less; one of them inferred; they agree at the composite's own depth
     z1 = np.array([[4.0, 4.0, 4.0, 4.0, 2.0]], np.float32)

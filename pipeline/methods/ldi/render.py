@@ -24,17 +24,17 @@ reference's error does not repeat in two others, so there the nearest reference 
 samples of its own at a wrong depth (a surface it sees at a grazing angle, thinly, with
 samples of the surface beside it behind). The references' front layers are warped and
 blended first, and their layers behind the front (warped and blended the same way) show
-only where no front reaches the pixel: a disocclusion. Where a reference's front layer misses a
-surface it sees (its samples thin out at the outlines of objects), its layers behind would
-otherwise show through there in front of the other references' fronts. Nor do they show
-where a front at their depth lies a few pixels away (gaps_in_fronts): that gap is the front
-surface's own (its samples landed apart: a thin strip whose depth the reference got
-wrong), and the hole fill continues the front, whose colours are the reference photo's,
-where the layer behind holds the other views' samples.
-While more than 1 % of the frame
-is still empty, the next references in order fill what they can of it (only that). Small
-holes left over are filled from the farthest (background) valid neighbour, repeatedly,
-never from the foreground; what stays empty gets the background colour and alpha 0.
+only where no front reaches the pixel: a disocclusion. Where a reference's front layer
+misses a surface it sees (its samples thin out at the outlines of objects), its layers
+behind would otherwise show through there in front of the other references' fronts. Nor
+do they show where a front at their depth lies a few pixels away (gaps_in_fronts): that
+gap is the front surface's own (its samples landed apart: a thin strip whose depth the
+reference got wrong), and the hole fill continues the front, whose colours are the
+reference photo's, where the layer behind holds the other views' samples. While more than
+1 % of the frame is still empty, the next references in order fill what they can of it
+(only that). Small holes left over are filled from the farthest (background) valid
+neighbour, repeatedly, never from the foreground; what stays empty gets the background
+colour and alpha 0.
 """
 
 from __future__ import annotations
@@ -414,7 +414,8 @@ def nearer_consensus(z1, rgb1, lay1, inf1, weight1, farther) -> None:
     as composite_into takes them, show observed surfaces that agree (depths within
     DEPTH_AGREE) and lie in front of the composited surface z1 by more than that, and
     their weights together exceed the composite's weight1 there, take their surface, its
-    colour their weighted mean (in place; the first such pair in order)."""
+    colour their weighted mean (in place). The pairs are tried in order, each against
+    the surface the ones before it left."""
     for a in range(len(farther)):
         for b in range(a + 1, len(farther)):
             (za, rgba, laya, infa), wa = farther[a]
