@@ -20,6 +20,8 @@ stays exact (where no block is wholly known, where any of its pixels is).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 MEMBRANE = 1e-4  # weight of the first differences against the second
@@ -78,12 +80,28 @@ def thin_plate_fill(values: np.ndarray, known: np.ndarray) -> np.ndarray:
 def solve_thin_plate(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     """(H, W) `values` fixed where `known` (H, W) bool (at least one) -> (H, W) float64
     whose unknown pixels minimise the thin-plate plus membrane energy (unclipped)."""
-    import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
     if known.all():
         return np.asarray(values, np.float64)
-    h, w = known.shape
+    normal = _energy_normal_matrix(*known.shape)
+    unknown = ~known.ravel()
+    # the energy is |D u|^2 over all pixels u; with the known ones fixed its minimum solves
+    # (D_U^T D_U) u_U = -(D_U^T D_K) u_K, both blocks of the one matrix D^T D. Every
+    # unknown 4-connected region borders a known pixel (not all are unknown), so the
+    # membrane term alone makes the system definite
+    rows = normal[unknown]
+    out = np.where(known, values, 0.0)
+    out.ravel()[unknown] = spsolve(rows[:, unknown].tocsc(), -(rows[:, ~unknown] @ values.ravel()[~unknown]))
+    return out
+
+
+@lru_cache(maxsize=4)
+def _energy_normal_matrix(h: int, w: int) -> "scipy.sparse.csr_matrix":
+    """Sparse (H*W, H*W) D^T D of the thin-plate plus membrane energy |D u|^2 over an
+    (H, W) image: the same for every image of that size (the references share theirs)."""
+    import scipy.sparse as sp
+
     mixed = np.sqrt(2.0)  # the mixed difference counts twice in the energy
     second = _difference_rows(h, w, [
         [(0, 0, 1.0), (0, 1, -2.0), (0, 2, 1.0)],
@@ -91,11 +109,5 @@ def solve_thin_plate(values: np.ndarray, known: np.ndarray) -> np.ndarray:
         [(0, 0, mixed), (0, 1, -mixed), (1, 0, -mixed), (1, 1, mixed)],
     ])
     first = _difference_rows(h, w, [[(0, 0, -1.0), (0, 1, 1.0)], [(0, 0, -1.0), (1, 0, 1.0)]])
-    D = sp.vstack([second, np.sqrt(MEMBRANE) * first]).tocsc()
-    unknown = ~known.ravel()
-    D_unknown, D_known = D[:, unknown], D[:, ~unknown]
-    # every unknown 4-connected region borders a known pixel (not all are unknown), so
-    # the membrane term alone makes the normal equations definite
-    out = np.where(known, values, 0.0)
-    out.ravel()[unknown] = spsolve((D_unknown.T @ D_unknown).tocsc(), -(D_unknown.T @ (D_known @ values.ravel()[~unknown])))
-    return out
+    D = sp.vstack([second, np.sqrt(MEMBRANE) * first]).tocsr()
+    return (D.T @ D).tocsr()
