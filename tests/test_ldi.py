@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
 from pipeline.methods.ldi.render import (
-    GAP_RADIUS, LayeredDepthImage, LdiRenderer, close_cracks, composite_into, fill_holes, gaps_in_fronts, nearer_consensus, splat,
+    GAP_RADIUS, LayeredDepthImage, LdiRenderer, close_cracks, fill_holes, gaps_in_fronts, splat, vote_surfaces,
 )
 from pipeline.methods.ldi.layers import merge_layers
 from pipeline.methods.ldi.samples import count_seen_through, order_by_pixel_and_depth, samples_in_reference
@@ -331,39 +331,56 @@ def test_close_cracks_closes_a_crack_in_a_near_surface_and_keeps_an_edge():
     assert not changed.any(), "the edge between the surfaces is no crack"
 
 
-def test_composite_blends_agreeing_surfaces_by_weight_and_keeps_the_nearer_references_otherwise():
+def _vote(depths, inferred, weights, layers=None):
+    """vote_surfaces over one row of pixels: depths (K, N) (inf = empty), inferred (K, N)
+    bool, weights (K,); reference i's colour is i in every channel."""
+    z = np.asarray(depths, np.float32)[:, None, :]
+    k, _, n = z.shape
+    rgb = np.broadcast_to(np.arange(k, dtype=np.float32)[:, None, None, None], (k, 1, n, 3)).copy()
+    lay = np.zeros((k, 1, n), np.int32) if layers is None else np.asarray(layers, np.int32)[:, None, :]
+    out = vote_surfaces(z, rgb, lay, np.asarray(inferred, bool)[:, None, :], np.asarray(weights, np.float64))
+    return out[0][0], out[1][0, :, 0], out[2][0], out[3][0]
+
+
+def test_the_vote_blends_agreeing_references_by_weight_and_keeps_the_nearer_where_two_disagree():
     inf = np.inf
-    z1 = np.array([[2.0, 2.0, inf, 2.0, 2.0]], np.float32)
-    z2 = np.array([[2.02, 5.0, 3.0, 5.0, 2.0]], np.float32)
-    rgb1, rgb2 = np.zeros((1, 5, 3), np.float32), np.ones((1, 5, 3), np.float32)
-    lay1, lay2 = np.array([[1, 0, -1, 0, 0]], np.int32), np.array([[0, 2, 1, 1, 0]], np.int32)
-    inf1, inf2 = np.array([[False, False, False, True, False]]), np.zeros((1, 5), bool)
-    # the last pixel already blends two references (weight 6), the others one (weight 3)
-    weight1 = np.array([[3.0, 3.0, 0.0, 3.0, 6.0]], np.float32)
-    composite_into(z1, rgb1, lay1, inf1, weight1, z2, rgb2, lay2, inf2, np.float32(1.0))
-    np.testing.assert_allclose(rgb1[0, :, 0], [0.25, 0.0, 1.0, 1.0, 1 / 7], rtol=1e-6)
-    np.testing.assert_allclose(z1[0], [2.0, 2.0, 3.0, 5.0, 2.0])
-    np.testing.assert_allclose(weight1[0], [4.0, 3.0, 1.0, 1.0, 7.0])
-    assert lay1.tolist() == [[0, 0, 1, 1, 0]]
-    assert not inf1.any(), "the inferred surface gave way to an observed one"
+    # pixels: both agree; they disagree (farther behind, then in front); only the farther
+    # sees it; the nearer's surface inferred; neither sees it
+    z, rgb, lay, inferred = _vote(
+        [[2.0, 2.0, 2.0, inf, 2.0, inf], [2.02, 5.0, 1.0, 3.0, 5.0, inf]],
+        [[False, False, False, False, True, False], [False] * 6], [3.0, 1.0],
+        layers=[[1, 0, 0, -1, 0, -1], [0, 2, 2, 1, 1, -1]])
+    np.testing.assert_allclose(rgb[:5], [0.25, 0.0, 0.0, 1.0, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(z, [2.0, 2.0, 2.0, 3.0, 5.0, inf])
+    assert lay.tolist() == [0, 0, 0, 1, 1, -1]
+    assert not inferred.any(), "the inferred surface gave way to an observed one"
 
 
-def test_two_farther_references_that_agree_on_a_nearer_surface_replace_the_composite():
-    # pixels: both farther agree in front and outweigh it; only one is in front; they agree
-    # but weigh less; one of them inferred; they agree at the composite's own depth
-    z1 = np.array([[4.0, 4.0, 4.0, 4.0, 2.0]], np.float32)
-    weight1 = np.array([[1.5, 1.5, 3.0, 1.5, 1.5]], np.float32)
-    rgb1, lay1, inf1 = np.zeros((1, 5, 3), np.float32), np.zeros((1, 5), np.int32), np.zeros((1, 5), bool)
-    za = np.array([[2.0, 2.0, 2.0, 2.0, 2.02]], np.float32)
-    zb = np.array([[2.02, 4.0, 2.0, 2.0, 2.0]], np.float32)
-    rgba, rgbb = np.ones((1, 5, 3), np.float32), np.full((1, 5, 3), 0.5, np.float32)
-    infb = np.array([[False, False, False, True, False]])
-    farther = [((za, rgba, np.zeros((1, 5), np.int32), np.zeros((1, 5), bool)), 1.0),
-               ((zb, rgbb, np.ones((1, 5), np.int32), infb), 1.0)]
-    nearer_consensus(z1, rgb1, lay1, inf1, weight1, farther)
-    np.testing.assert_allclose(z1[0], [2.01, 4.0, 4.0, 4.0, 2.0], rtol=1e-6)
-    np.testing.assert_allclose(rgb1[0, :, 0], [0.75, 0, 0, 0, 0])
-    np.testing.assert_allclose(weight1[0], [2.0, 1.5, 3.0, 1.5, 1.5])
+def test_the_surface_two_farther_references_agree_on_outvotes_the_nearest():
+    inf = np.inf
+    # pixels: the two farther agree in front of the nearest and outweigh it; they agree
+    # behind it and outweigh it; all three disagree; one of the two is inferred (no vote);
+    # the nearest alone, inferred, is all there is
+    z, rgb, _, inferred = _vote(
+        [[4.0, 2.0, 4.0, 4.0, 4.0], [2.0, 4.0, 2.0, 2.0, inf], [2.02, 4.04, 3.0, 2.0, inf]],
+        [[False, False, False, False, True], [False] * 5, [False, False, False, True, False]], [1.5, 1.0, 1.0])
+    np.testing.assert_allclose(z[:4], [2.0, 4.0, 4.0, 4.0])
+    np.testing.assert_allclose(rgb[:2], [1.5, 1.5], rtol=1e-6)
+    np.testing.assert_allclose(rgb[2], 0.0)
+    np.testing.assert_allclose(rgb[3], 0.0)
+    assert z[4] == 4.0 and inferred.tolist() == [False] * 4 + [True]
+
+
+def test_inferred_surfaces_do_not_vote_but_blend_where_an_observed_one_wins():
+    # the nearest inferred at the depth of the third; the second observes another surface:
+    # only observed references vote, so the second's surface (weight 1) and the third's
+    # (weight 0.5) are compared, and the inferred nearest blends into the winner only
+    # where it agrees with it
+    z, rgb, _, inferred = _vote([[2.0, 2.0], [3.0, 3.0], [2.0, 3.0]], [[True, True], [False, False], [False, False]],
+                                [2.0, 1.0, 0.5])
+    np.testing.assert_allclose(z, [3.0, 3.0])
+    np.testing.assert_allclose(rgb, [1.0, (1.0 + 2 * 0.5) / 1.5], rtol=1e-6)
+    assert not inferred.any()
 
 
 def _plane_scene():

@@ -2,39 +2,38 @@
 
 For a novel camera, the two reference LDIs nearest it (pipeline.render.view_costs), and up
 to BLEND_REFERENCES in all where the next are about as near (FARTHER_COST_RATIO), are
-warped: every layer sample is unprojected from its reference pixel and projected into
-the novel camera, then splatted as a square whose side is the sample's footprint (the
+warped: every layer sample is unprojected from its reference pixel and projected into the
+novel camera, then splatted as a square whose side is the sample's footprint (the
 reference pixel scaled by the focal-length and depth ratios, at least 1 px) into a
 z-buffer, so the nearest surface wins; the samples of that surface that reach a pixel
 blend there, weighted by their distance to it, so the surface stays where its samples are
 (splat). A pixel of a warp whose neighbours are nearer nearly all round is a crack in
 their surface (samples spread wider than their squares, at a limb seen more frontally than
-from the reference) and takes that surface (close_cracks). The references are composited
-one after another, nearest first, each weighted by its inverse view cost, where they see
-the same surface (depths within DEPTH_AGREE): each reference's samples sit a little apart
-from the others' (its own depth errors), and the mean of several keeps the texture where
-the photos have it. Where they disagree the nearer references' surface stays, unless the
-ldi stage inferred it (support 0, filled where no depth sample landed) and the farther
-one's is observed. Every reference is built from all the views' depth samples in its
-frame, so a farther reference shows no surface the nearest lacks there: where they
-disagree, the farther one's is its own resampling error (a foreground edge fattened by its
-larger splats, seen more obliquely). Not so where two farther references agree on a
-surface in front of the composited one and together outweigh it (nearer_consensus): one
-reference's error does not repeat in two others, so there the nearest reference shows
-samples of its own at a wrong depth (a surface it sees at a grazing angle, thinly, with
-samples of the surface beside it behind). The references' front layers are warped and
-blended first, and their layers behind the front (warped and blended the same way) show
-only where no front reaches the pixel: a disocclusion. Where a reference's front layer
-misses a surface it sees (its samples thin out at the outlines of objects), its layers
-behind would otherwise show through there in front of the other references' fronts. Nor
-do they show where a front at their depth lies a few pixels away (gaps_in_fronts): that
-gap is the front surface's own (its samples landed apart: a thin strip whose depth the
-reference got wrong), and the hole fill continues the front, whose colours are the
-reference photo's, where the layer behind holds the other views' samples. While more than
-1 % of the frame is still empty, the next references in order fill what they can of it
-(only that). Small holes left over are filled from the farthest (background) valid
-neighbour, repeatedly, never from the foreground; what stays empty gets the background
-colour and alpha 0.
+from the reference) and takes that surface (close_cracks). The references, each weighted
+by its inverse view cost, vote at every pixel for the surface they show (vote_surfaces): a
+reference's surface gathers the weights of the references that observe a depth within
+DEPTH_AGREE of it, the surface with the most wins (the nearer reference's on a tie: where
+two disagree, the nearer one's stays), and the colours of every reference at that depth
+blend by weight: each reference's samples sit a little apart from the others' (its own
+depth errors), and the mean of several keeps the texture where the photos have it.
+Surfaces the ldi stage inferred (support 0, filled where no depth sample landed) do not
+vote. Every reference is built from all the views' depth samples in its frame, so a
+reference that disagrees with the others shows its own resampling error: a foreground edge
+fattened by its larger splats, seen more obliquely, or a surface it sees at a grazing
+angle, thinly, with samples of the surface beside it behind. One reference's error does
+not repeat in the others, so the surface most of the weight agrees on is the one to show.
+The references' front layers are warped and blended first, and their layers behind the
+front (warped and blended the same way) show only where no front reaches the pixel: a
+disocclusion. Where a reference's front layer misses a surface it sees (its samples thin
+out at the outlines of objects), its layers behind would otherwise show through there in
+front of the other references' fronts. Nor do they show where a front at their depth lies
+a few pixels away (gaps_in_fronts): that gap is the front surface's own (its samples
+landed apart: a thin strip whose depth the reference got wrong), and the hole fill
+continues the front, whose colours are the reference photo's, where the layer behind holds
+the other views' samples. While more than 1 % of the frame is still empty, the next
+references in order fill what they can of it (only that). Small holes left over are filled
+from the farthest (background) valid neighbour, repeatedly, never from the foreground;
+what stays empty gets the background colour and alpha 0.
 """
 
 from __future__ import annotations
@@ -189,36 +188,63 @@ def fill_holes(zbuf, rgb, passes):
     return zbuf, rgb
 
 
-@njit(cache=True)
-def composite_into(z1, rgb1, lay1, inf1, weight1, z2, rgb2, lay2, inf2, w2):
-    """A farther reference's warp (z2, rgb2, lay2, inf2) composited into the warps of the
-    nearer ones (z1, ...), in place (depth (H, W), rgb (H, W, 3), layer (H, W), inferred
-    (H, W) as LayeredDepthImage.warp returns; weight1 (H, W) the summed weight of the
-    references a pixel's colour blends, 0 where empty): where both show the same surface
-    (depths within DEPTH_AGREE) the colours blend by their weights (the farther's w2);
-    where they disagree the nearer surface stays, unless it is inferred and the farther's
-    observed; where only the farther has a surface it is taken."""
-    h, w = z1.shape
-    for y in range(h):
+@njit(cache=True, parallel=True)
+def vote_surfaces(z, rgb, lay, inf, weights):
+    """The warps of K references into one view as tuples of K arrays, nearest reference
+    first, as LayeredDepthImage.warp returns them: z depth (H, W) (inf = empty), rgb
+    (H, W, 3), lay layer index (H, W), inf (H, W) bool inferred; weighted by weights (K,)
+    -> one composite (z, rgb, lay, inf) of the same shapes.
+
+    At each pixel every reference's surface gathers the weights of the references that
+    observe a depth within DEPTH_AGREE (relative) of its own; the observed surface with
+    the largest sum wins, the nearer reference's on a tie, and the pixel takes its depth
+    and the weighted mean colour of every reference at that depth (inferred ones too,
+    which do not vote). Where no reference observes the pixel, the nearest one's inferred
+    surface stays."""
+    k = len(z)
+    h, w = z[0].shape
+    z_out = np.full((h, w), np.inf, np.float32)
+    rgb_out = np.zeros((h, w, 3), np.float32)
+    lay_out = np.full((h, w), -1, np.int32)
+    inf_out = np.zeros((h, w), np.bool_)
+    for y in prange(h):
         for x in range(w):
-            d1, d2 = z1[y, x], z2[y, x]
-            f1, f2 = np.isfinite(d1), np.isfinite(d2)
-            if not f2:
+            cast = 0.0  # the weight of the references that observe the pixel
+            for j in range(k):
+                if np.isfinite(z[j][y, x]) and not inf[j][y, x]:
+                    cast += weights[j]
+            best, best_votes, best_observed = -1, -1.0, False
+            for i in range(k):
+                d = z[i][y, x]
+                observed = not inf[i][y, x]
+                if not np.isfinite(d) or (best_observed and not observed):
+                    continue
+                votes = 0.0
+                for j in range(k):
+                    if not inf[j][y, x] and abs(z[j][y, x] - d) <= DEPTH_AGREE * min(d, z[j][y, x]):
+                        votes += weights[j]  # False for an empty (inf) warp
+                if (observed and not best_observed) or votes > best_votes:
+                    best, best_votes, best_observed = i, votes, observed
+                if best_observed and best_votes >= cast:
+                    break  # all the votes cast: no later surface has more
+            if best < 0:
                 continue
-            if f1 and abs(d1 - d2) <= DEPTH_AGREE * min(d1, d2):
-                a = weight1[y, x] / (weight1[y, x] + w2)
-                for c in range(3):
-                    rgb1[y, x, c] = a * rgb1[y, x, c] + (1.0 - a) * rgb2[y, x, c]
-                lay1[y, x] = min(lay1[y, x], lay2[y, x])
-                inf1[y, x] = inf1[y, x] and inf2[y, x]
-                weight1[y, x] += w2
-            elif not f1 or (inf1[y, x] and not inf2[y, x]):
-                for c in range(3):
-                    rgb1[y, x, c] = rgb2[y, x, c]
-                z1[y, x] = d2
-                lay1[y, x] = lay2[y, x]
-                inf1[y, x] = inf2[y, x]
-                weight1[y, x] = w2
+            d = z[best][y, x]
+            total, r, g, b = 0.0, 0.0, 0.0, 0.0
+            low = lay[best][y, x]
+            for j in range(k):
+                if abs(z[j][y, x] - d) <= DEPTH_AGREE * min(d, z[j][y, x]):
+                    wj = max(weights[j], 1e-12)  # the winner's own weight is in the sum
+                    total += wj
+                    r += wj * rgb[j][y, x, 0]
+                    g += wj * rgb[j][y, x, 1]
+                    b += wj * rgb[j][y, x, 2]
+                    low = min(low, lay[j][y, x])
+            z_out[y, x] = d
+            rgb_out[y, x, 0], rgb_out[y, x, 1], rgb_out[y, x, 2] = r / total, g / total, b / total
+            lay_out[y, x] = low
+            inf_out[y, x] = not best_observed
+    return z_out, rgb_out, lay_out, inf_out
 
 
 @njit(cache=True)
@@ -344,7 +370,7 @@ def references_to_blend(costs: np.ndarray, order: np.ndarray) -> tuple[np.ndarra
 class LdiRenderer:
     """Warps the reference LDIs nearest the target camera and composites them.
     radius: the scene radius (scene units) that scales camera distances in view_costs.
-    blend: at most how many of the nearest references are composited by composite_into
+    blend: at most how many of the nearest references are composited by vote_surfaces
     (references_to_blend; 1: the nearest alone); farther ones then fill only what those
     leave empty."""
 
@@ -396,44 +422,10 @@ class LdiRenderer:
         return RenderResult(rgb.astype(np.float32), filled.astype(np.float32), depth), shown_layer
 
     def _warp_blended(self, camera: Camera, order, part: str, weights: np.ndarray):
-        """The `part` of the references `order` warped into `camera` and composited in
-        that order by composite_into, reference i weighted by weights[i]."""
-        first = self.ldis[order[0]].warp(camera, part)
-        weight = np.where(np.isfinite(first[0]), np.float32(weights[0]), np.float32(0))
-        farther = []
-        for i, w in zip(order[1:], weights[1:]):
-            warp = self.ldis[i].warp(camera, part)
-            composite_into(*first, weight, *warp, np.float32(w))
-            farther.append((warp, float(w)))
-        nearer_consensus(*first, weight, farther)
-        return first
-
-
-def nearer_consensus(z1, rgb1, lay1, inf1, weight1, farther) -> None:
-    """Where two of the farther references' warps, farther = [((z, rgb, lay, inf), weight)]
-    as composite_into takes them, show observed surfaces that agree (depths within
-    DEPTH_AGREE) and lie in front of the composited surface z1 by more than that, and
-    their weights together exceed the composite's weight1 there, take their surface, its
-    colour their weighted mean (in place). The pairs are tried in order, each against
-    the surface the ones before it left."""
-    for a in range(len(farther)):
-        for b in range(a + 1, len(farther)):
-            (za, rgba, laya, infa), wa = farther[a]
-            (zb, rgbb, layb, infb), wb = farther[b]
-            if wa + wb <= 0:
-                continue
-            with np.errstate(invalid="ignore"):  # inf - inf where neither sees the pixel
-                agree = np.abs(za - zb) <= DEPTH_AGREE * np.minimum(za, zb)
-            in_front = np.isfinite(z1) & (np.maximum(za, zb) * (1 + DEPTH_AGREE) < z1)
-            take = agree & in_front & ~infa & ~infb & (wa + wb > weight1)
-            if not take.any():
-                continue
-            fa = np.float32(wa / (wa + wb))
-            z1[take] = fa * za[take] + (1 - fa) * zb[take]
-            rgb1[take] = fa * rgba[take] + (1 - fa) * rgbb[take]
-            lay1[take] = np.minimum(laya[take], layb[take])
-            inf1[take] = False
-            weight1[take] = wa + wb
+        """The `part` of the references `order` warped into `camera` and composited by
+        vote_surfaces, reference i weighted by weights[i]."""
+        warps = [self.ldis[i].warp(camera, part) for i in order]
+        return vote_surfaces(*(tuple(a) for a in zip(*warps)), np.asarray(weights, np.float64))
 
 
 def _fill_empty(zbuf, rgb, lay, z_other, rgb_other, lay_other) -> None:
