@@ -338,7 +338,8 @@ def _vote(depths, inferred, weights, layers=None):
     k, _, n = z.shape
     rgb = np.broadcast_to(np.arange(k, dtype=np.float32)[:, None, None, None], (k, 1, n, 3)).copy()
     lay = np.zeros((k, 1, n), np.int32) if layers is None else np.asarray(layers, np.int32)[:, None, :]
-    out = vote_surfaces(z, rgb, lay, np.asarray(inferred, bool)[:, None, :], np.asarray(weights, np.float64))
+    inf = np.asarray(inferred, bool)[:, None, :]
+    out = vote_surfaces(tuple(z), tuple(rgb), tuple(lay), tuple(inf), np.asarray(weights, np.float64))
     return out[0][0], out[1][0, :, 0], out[2][0], out[3][0]
 
 

@@ -234,7 +234,7 @@ def vote_surfaces(z, rgb, lay, inf, weights):
             low = lay[best][y, x]
             for j in range(k):
                 if abs(z[j][y, x] - d) <= DEPTH_AGREE * min(d, z[j][y, x]):
-                    wj = max(weights[j], 1e-12)  # the winner's own weight is in the sum
+                    wj = max(weights[j], 1e-12)  # never 0: the winner itself is in the sum
                     total += wj
                     r += wj * rgb[j][y, x, 0]
                     g += wj * rgb[j][y, x, 1]
