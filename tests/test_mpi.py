@@ -13,7 +13,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.mpi.fit import DEAD_LOGIT, FitOptions, MpiModel, composite, fit, plane_sweep_init, prune
+from pipeline.methods.mpi.fit import DEAD_LOGIT, FitOptions, MpiModel, composite, fit, plane_sweep_init, prune, seed_surface
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
 from pipeline.methods.mpi import render_cpp
 from pipeline.methods.mpi.render import CONF_FLOOR, T_MIN, MpiRenderer, _Planes, occupancy_tables, render_kernel, render_mpi
@@ -458,6 +458,30 @@ def test_references_spread_and_direction_spread():
 
 
 @pytest.mark.slow
+def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colour():
+    """A depth map at half the reference's size (the depth stage's own resolution) of a
+    surface at plane 6's depth on the left half, none on the right: on the left, the
+    planes in front turn transparent and plane 6 takes the photo's colour at `alpha`;
+    the right half and the pad keep the sweep."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 10, pad=6)
+    rng = np.random.default_rng(2)
+    sweep = rng.uniform(0.2, 0.8, (10, 4, grid.camera.height, grid.camera.width)).astype(np.float32)
+    photo = rng.uniform(0, 1, (H, W, 3)).astype(np.float32)
+    half = REF.scaled(W // 2, H // 2)
+    depth = np.zeros((H // 2, W // 2), np.float32)
+    depth[:, : W // 4] = grid.depths[6] * 1.01  # nearer plane 6 than any other in inverse depth
+    rgba = sweep.copy()
+    known = seed_surface(rgba, grid, half, depth, REF, photo, alpha=0.9)
+    left = (slice(6, 6 + H), slice(6, 6 + W // 2 - 2))  # inside the frame, clear of the edge
+    assert known[left].all() and not known[6:6 + H, 6 + W // 2 + 2:6 + W].any() and not known[:, :6].any()
+    assert (rgba[:6, 3][(slice(None),) + left] == 0).all()
+    np.testing.assert_allclose(rgba[6, 3][left], 0.9)
+    np.testing.assert_allclose(rgba[6, :3].transpose(1, 2, 0)[left], photo[:, : W // 2 - 2], atol=1e-5)
+    np.testing.assert_array_equal(rgba[7:][(slice(None), slice(None)) + left], sweep[7:][(slice(None), slice(None)) + left])
+    right = (slice(6, 6 + H), slice(6 + W // 2 + 2, 6 + W))
+    np.testing.assert_array_equal(rgba[(slice(None), slice(None)) + right], sweep[(slice(None), slice(None)) + right])
+
+
 def test_mpi_stage_warns_on_a_capture_that_is_not_forward_facing(small_depth_run):
     """The sample capture's arc turns about 90 degrees: the stage warns and names the
     methods made for it; its planes are exported as PNGs with their depths."""

@@ -11,7 +11,11 @@ renderer finds empty space to skip.
 
 Initialisation is the plane sweep of the photos (Stereo Magnification's input volume): each
 plane's colour is the mean of the photos warped onto it, and its alpha follows their
-agreement (the variance across photos, a softmax over the planes).
+agreement (the variance across photos, a softmax over the planes). Where the reference
+view has a depth map (the depth stage's multi-view stereo), its surface replaces the sweep
+in front (seed_surface): the planes before it transparent, the plane at it opaque with the
+reference photo's colour; the planes behind keep the sweep, for the views that see past
+the surface's edges.
 """
 
 from __future__ import annotations
@@ -191,6 +195,47 @@ def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], te
         left = left - wts[i]
     alpha[-1] = np.maximum(alpha[-1], 0.99)  # the farthest plane closes the stack
     return np.concatenate([_extend_seen(mu, seen).transpose(0, 3, 1, 2), alpha[:, None]], axis=1)
+
+
+def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth_cam: Camera, depth: np.ndarray, photo_cam: Camera, photo: np.ndarray,
+                 alpha: float) -> np.ndarray:
+    """The initial (D, 4, H, W) straight RGBA `rgba` (plane_sweep_init's) with the reference's
+    surface put in, in place: where depth (h, w) z-depth in depth_cam (0 = none) reaches a
+    plane pixel, the planes in front of the plane nearest it in inverse depth get alpha 0
+    and that plane alpha `alpha` and the colour of `photo` (h', w', 3) in photo_cam. Both
+    cameras share the grid camera's pose (the reference view at other sizes). Returns
+    the (H, W) bool plane pixels that took a surface."""
+    d = _resampled(depth.astype(np.float32), depth_cam, grid.camera, nearest=True, outside=0.0)
+    known = d > 0
+    inv = 1.0 / grid.depths
+    at = np.abs(inv[:, None, None] - 1.0 / np.where(known, d, 1.0)[None]).argmin(0)
+    planes = np.arange(len(inv))[:, None, None]
+    rgba[:, 3][(planes < at) & known] = 0.0
+    on = (planes == at) & known
+    rgba[:, 3][on] = alpha
+    colour = _resampled(photo.astype(np.float32), photo_cam, grid.camera, nearest=False, outside=np.nan)
+    inside = np.isfinite(colour[..., 0])
+    for c in range(3):
+        rgba[:, c][on & inside] = np.broadcast_to(colour[..., c], on.shape)[on & inside]
+    return known
+
+
+def _resampled(img: np.ndarray, cam: Camera, target: Camera, nearest: bool, outside: float) -> np.ndarray:
+    """(h, w) or (h, w, C) `img` in `cam` resampled to the pixels of `target`, a camera
+    of the same pose and principal axis scaled and shifted in the image plane (no
+    parallax: a pixel maps by its focal lengths and principal points); `outside` beyond
+    the image."""
+    import cv2
+
+    ys, xs = np.mgrid[: target.height, : target.width].astype(np.float64)
+    # pixel index i has its centre at i + 0.5 in the cameras' K (COLMAP's convention)
+    mx = (xs + 0.5 - target.K[0, 2]) * cam.K[0, 0] / target.K[0, 0] + cam.K[0, 2] - 0.5
+    my = (ys + 0.5 - target.K[1, 2]) * cam.K[1, 1] / target.K[1, 1] + cam.K[1, 2] - 0.5
+    flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    out = cv2.remap(img, mx.astype(np.float32), my.astype(np.float32), flags, borderMode=cv2.BORDER_REPLICATE)
+    beyond = (mx < -0.5) | (mx > img.shape[1] - 0.5) | (my < -0.5) | (my > img.shape[0] - 0.5)
+    out[beyond] = outside
+    return out
 
 
 def _extend_seen(colour: np.ndarray, seen: np.ndarray) -> np.ndarray:

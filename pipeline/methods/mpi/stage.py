@@ -6,7 +6,8 @@ sampling of their centres, from the one nearest their centroid); each gets an MP
 `planes` fronto-parallel planes, uniform in inverse depth between near and far bounds
 from the SfM points it sees (robust percentiles, widened by `depth_margin`), on its image
 grid at `max_size` pixels widened by `pad` on every side. Each MPI is initialised from the
-plane sweep of its `neighbors` nearest training views and optimised on them (fit.py: L1 +
+plane sweep of its `neighbors` nearest training views, with the reference's own surface
+from its depth map where it has one (`surface_alpha`), and optimised on them (fit.py: L1 +
 SSIM, total variation and sparsity priors on alpha; plane pixels fainter than
 `prune_alpha` made transparent two thirds into the fit). A capture whose views turn more
 than `max_spread_deg` from their mean direction is not forward-facing: the stage warns
@@ -36,6 +37,7 @@ from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
 from ...geometry.view_selection import spread_cameras
 from ...render import BACKGROUND_HELP, BackgroundChoice, background_rgb
+from ...stages.depth import read_depth
 from ...stages.ingest import read_manifest
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
@@ -49,7 +51,8 @@ class MpiParams(Params):
     pad: float = param(0.15, "the planes reach this share of the image beyond the reference's frame on every side", ge=0, le=1)
     depth_margin: float = param(0.15, "near and far bounds widened by this share of the inverse-depth range of the SfM points", ge=0)
     neighbors: int = param(8, "training views each MPI is fitted to (its nearest)", ge=1)
-    iterations: int = param(60, "gradient steps per MPI after its plane-sweep initialisation, one training view each", ge=0)
+    surface_alpha: float = param(0.99, "where the reference view has depth (the depth stage), the plane at it starts at this alpha with the photo's colour and those in front of it transparent (0: the plane sweep alone)", ge=0, lt=1)
+    iterations: int = param(60, "gradient steps per MPI after its initialisation, one training view each", ge=0)
     lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
     lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
     lambda_tv: float = param(0.01, "weight of the total variation of alpha (smooth layers)", ge=0)
@@ -69,13 +72,15 @@ def direction_spread_deg(cams: list[Camera]) -> float:
     return float(np.degrees(np.arccos(np.clip(f @ mean, -1, 1))).max())
 
 
-def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarray, seed: int, progress=None):
-    """Fit the MPI of reference camera cams[r] to its p.neighbors nearest training views.
-    Returns (Mpi, (D, 4, H, W) straight RGBA in [0, 1], info dict), or None where the
-    reference sees too few SfM points to bound the planes. progress(step, loss) per step."""
+def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarray, seed: int, depth=None, progress=None):
+    """Fit the MPI of reference camera cams[r] to its p.neighbors nearest training views,
+    its surface seeded from `depth` (pipeline.stages.depth.DepthMaps; None: the plane
+    sweep alone). Returns (Mpi, (D, 4, H, W) straight RGBA in [0, 1], info dict), or None
+    where the reference sees too few SfM points to bound the planes. progress(step, loss)
+    per step."""
     import torch
 
-    from .fit import FitOptions, MpiModel, fit, plane_residuals, plane_sweep_init, working_camera
+    from .fit import FitOptions, MpiModel, fit, plane_residuals, plane_sweep_init, seed_surface, working_camera
     from .planes import Mpi, PlaneGrid, plane_bounds, residual_trust
 
     xyz = sfm.points[0]
@@ -90,12 +95,19 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     views = list(sfm.iter_views(names, max_size=p.max_size))
     opts = FitOptions(iterations=p.iterations, lr=p.lr, lambda_ssim=p.lambda_ssim, lambda_tv=p.lambda_tv,
                       lambda_sparsity=p.lambda_sparsity, prune_alpha=p.prune_alpha, seed=seed)
-    model = MpiModel(grid, plane_sweep_init(grid, views, opts.init_temperature, opts.init_window))
+    init = plane_sweep_init(grid, views, opts.init_temperature, opts.init_window)
+    seeded = 0.0
+    if depth is not None and p.surface_alpha > 0 and ref.name in depth.depths:
+        photo_cam, photo = next((c, img) for c, img in views if c.name == ref.name)
+        seeded = float(seed_surface(init, grid, depth.cameras[ref.name], depth.depths[ref.name], photo_cam, photo,
+                                    p.surface_alpha).mean())
+    model = MpiModel(grid, init)
     losses = fit(model, views, background, opts, progress=progress)
     trust = residual_trust(plane_residuals(model, views, background), p.residual_scale)
     with torch.no_grad():
         rgba = model.rgba().numpy()
     info = {"reference": ref.name, "camera": grid.camera.to_json(), "near": bounds[0], "far": bounds[1], "views": names,
+            "seeded_from_depth": seeded,
             "final_loss": float(np.mean(losses[-50:])) if losses else None, "losses": losses[:: max(1, len(losses) // 200)]}
     return Mpi.from_rgba(grid, rgba, pad, trust), rgba, info
 
@@ -134,10 +146,11 @@ def run(ctx: StageContext) -> dict:
             "cover forward-facing captures; the Gaussians (--method gs) or the mesh (--method mesh) suit it better"
         )
     background = background_rgb(p.background, read_manifest(ctx.inputs["ingest"]).background)
+    depth = read_depth(ctx.inputs["depth"]) if p.surface_alpha > 0 else None
     info = {"mpis": [], "direction_spread_deg": spread, "background": background.tolist()}
     for k, r in enumerate(ctx.progress.track(spread_cameras(cams, p.references), "fitting multiplane images")):
         task = ctx.progress.task(f"MPI {k + 1}: {p.iterations} steps", p.iterations)
-        fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k,
+        fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k, depth,
                          progress=lambda step, loss: task.advance(1, f"MPI {k + 1}: loss {loss:.4f}"))
         task.done()
         if fitted is None:
@@ -177,11 +190,11 @@ def space_needed(inputs, params: MpiParams, source) -> int:
 
 STAGE = Stage(
     name="mpi",
-    version="4",
+    version="5",
     params=MpiParams,
-    needs=("sfm", "split", "ingest"),
+    needs=("sfm", "split", "ingest", "depth"),
     run=run,
-    summary="multiplane images in one or more reference cameras, fitted to the training photos",
+    summary="multiplane images in one or more reference cameras, seeded from the depth maps and fitted to the training photos",
     exports=(("planes", "planes"),),
     space=space_needed,
 )
