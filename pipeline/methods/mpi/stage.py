@@ -18,7 +18,8 @@ Output: `mpi_<k>.npz` per MPI with planes (D, H, W, 4) uint8 premultiplied RGBA,
 reference saw each plane pixel (planes.reference_confidence) times how well the fitted MPI
 reproduces its training views there (fit.plane_residuals, falling by 1/e per
 `residual_scale` of error); `mpi.json` with the reference
-cameras (widened grid), the training views each used and the fit's losses;
+cameras (widened grid), the training views each used, the share of each grid seeded from
+the depth maps and the fit's losses;
 `planes/mpi_<k>/plane_<i>.png` (straight-alpha RGBA, exported to out/mpi/planes/) with
 `planes/mpi_<k>/planes.json` (each plane's depth).
 """
@@ -107,7 +108,7 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     with torch.no_grad():
         rgba = model.rgba().numpy()
     info = {"reference": ref.name, "camera": grid.camera.to_json(), "near": bounds[0], "far": bounds[1], "views": names,
-            "seeded_from_depth": seeded,
+            "seeded_share": seeded,
             "final_loss": float(np.mean(losses[-50:])) if losses else None, "losses": losses[:: max(1, len(losses) // 200)]}
     return Mpi.from_rgba(grid, rgba, pad, trust), rgba, info
 
