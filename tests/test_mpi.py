@@ -457,7 +457,6 @@ def test_references_spread_and_direction_spread():
     assert direction_spread_deg(turned) > 60
 
 
-@pytest.mark.slow
 def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colour():
     """A depth map at half the reference's size (the depth stage's own resolution) of a
     surface at plane 6's depth on the left half, none on the right: on the left, the
@@ -482,6 +481,7 @@ def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colou
     np.testing.assert_array_equal(rgba[(slice(None), slice(None)) + right], sweep[(slice(None), slice(None)) + right])
 
 
+@pytest.mark.slow
 def test_mpi_stage_warns_on_a_capture_that_is_not_forward_facing(small_depth_run):
     """The sample capture's arc turns about 90 degrees: the stage warns and names the
     methods made for it; its planes are exported as PNGs with their depths."""
