@@ -13,8 +13,7 @@ def score(rendered: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """PSNR (dB; inf for identical images) and SSIM of two (H, W, 3) float images in [0, 1]."""
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-    identical = np.array_equal(np.asarray(rendered, np.float64), np.asarray(truth, np.float64))
-    psnr = np.inf if identical else peak_signal_noise_ratio(truth, rendered, data_range=1.0)
+    psnr = np.inf if np.array_equal(rendered, truth) else peak_signal_noise_ratio(truth, rendered, data_range=1.0)
     ssim = structural_similarity(
         truth, rendered, channel_axis=2, data_range=1.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
     )
