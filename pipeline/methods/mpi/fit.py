@@ -118,10 +118,12 @@ def _warp(planes: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(planes, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
-def _onto_planes(grid: PlaneGrid, cam: Camera, img: np.ndarray):
+def _onto_planes(grid: PlaneGrid, cam: Camera, img: np.ndarray, nearest: bool = False):
     """`img`, a (h, w, C) or (h, w) float32 image in `cam`, warped onto each plane in turn
-    (nearest first): yields (inside, warped), inside (H, W) uint8 (1 where the plane pixel
-    is in the image) and warped (H, W, C) or (H, W) float32 (0 outside)."""
+    (nearest first; `nearest`: each plane pixel takes the nearest image pixel instead of
+    interpolating, for values that must not blend, such as depths): yields (inside,
+    warped), inside (H, W) uint8 (1 where the plane pixel is in the image) and warped
+    (H, W, C) or (H, W) float32 (0 outside)."""
     import cv2
 
     W, H = grid.camera.width, grid.camera.height
@@ -133,7 +135,8 @@ def _onto_planes(grid: PlaneGrid, cam: Camera, img: np.ndarray):
         # the border replicated so that edge pixels keep their value; outside, from a
         # nearest-neighbour warp of ones
         inside = cv2.warpPerspective(ones, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        warped = cv2.warpPerspective(img, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        warped = cv2.warpPerspective(img, M, (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
         warped *= inside[..., None] if warped.ndim == 3 else inside
         yield inside, warped
 
@@ -203,9 +206,10 @@ def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth_cam: Camera, depth: np
     surface put in, in place: where depth (h, w) z-depth in depth_cam (0 = none) reaches a
     plane pixel, the planes in front of the plane nearest it in inverse depth get alpha 0
     and that plane alpha `alpha` and the colour of `photo` (h', w', 3) in photo_cam. Both
-    cameras share the grid camera's pose (the reference view at other sizes). Returns
-    the (H, W) bool plane pixels that took a surface."""
-    d = _resampled(depth.astype(np.float32), depth_cam, grid.camera, nearest=True, outside=0.0)
+    cameras share the grid camera's pose (the reference view at other sizes), so every
+    plane takes them alike and the first plane's warp serves all. Returns the (H, W) bool
+    plane pixels that took a surface."""
+    _, d = next(_onto_planes(grid, depth_cam, depth.astype(np.float32), nearest=True))
     known = d > 0
     inv = 1.0 / grid.depths
     at = np.abs(inv[:, None, None] - 1.0 / np.where(known, d, 1.0)[None]).argmin(0)
@@ -213,29 +217,11 @@ def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth_cam: Camera, depth: np
     rgba[:, 3][(planes < at) & known] = 0.0
     on = (planes == at) & known
     rgba[:, 3][on] = alpha
-    colour = _resampled(photo.astype(np.float32), photo_cam, grid.camera, nearest=False, outside=np.nan)
-    inside = np.isfinite(colour[..., 0])
+    inside, colour = next(_onto_planes(grid, photo_cam, photo.astype(np.float32)))
+    on &= inside.astype(bool)
     for c in range(3):
-        rgba[:, c][on & inside] = np.broadcast_to(colour[..., c], on.shape)[on & inside]
+        rgba[:, c][on] = np.broadcast_to(colour[..., c], on.shape)[on]
     return known
-
-
-def _resampled(img: np.ndarray, cam: Camera, target: Camera, nearest: bool, outside: float) -> np.ndarray:
-    """(h, w) or (h, w, C) `img` in `cam` resampled to the pixels of `target`, a camera
-    of the same pose and principal axis scaled and shifted in the image plane (no
-    parallax: a pixel maps by its focal lengths and principal points); `outside` beyond
-    the image."""
-    import cv2
-
-    ys, xs = np.mgrid[: target.height, : target.width].astype(np.float64)
-    # pixel index i has its centre at i + 0.5 in the cameras' K (COLMAP's convention)
-    mx = (xs + 0.5 - target.K[0, 2]) * cam.K[0, 0] / target.K[0, 0] + cam.K[0, 2] - 0.5
-    my = (ys + 0.5 - target.K[1, 2]) * cam.K[1, 1] / target.K[1, 1] + cam.K[1, 2] - 0.5
-    flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
-    out = cv2.remap(img, mx.astype(np.float32), my.astype(np.float32), flags, borderMode=cv2.BORDER_REPLICATE)
-    beyond = (mx < -0.5) | (mx > img.shape[1] - 0.5) | (my < -0.5) | (my > img.shape[0] - 0.5)
-    out[beyond] = outside
-    return out
 
 
 def _extend_seen(colour: np.ndarray, seen: np.ndarray) -> np.ndarray:
