@@ -84,9 +84,9 @@ def complete_front_layer(layers: Layers, rgb: np.ndarray, weak: np.ndarray | Non
     (depth_fill.py) from the covered pixels' front layers, support 0. The original layers
     stay as they are, except those of floaters: pixels of a small island of depth (under
     MIN_ANCHOR_SHARE of the image) whose front depth is off the filled surface by more
-    than FLOATER_GAP, which get an inferred layer instead. weak (H, W): the reference's unconfirmed depths (0 =
-    none); where given, its islands of at least MIN_ANCHOR_SHARE of the image are kept by
-    the fill as they are."""
+    than FLOATER_GAP, which get an inferred layer instead. weak (H, W): the reference's
+    unconfirmed depths (0 = none); where given, its islands of at least MIN_ANCHOR_SHARE
+    of the image are kept by the fill as they are."""
     from .depth_fill import thin_plate_fill
 
     offsets, depth, _, _ = layers
