@@ -231,6 +231,13 @@ def test_depth_maps_say_how_many_views_confirm_each_depth(small_depth_run):
         assert np.array_equal(strict > 0, (d > 0) & (count >= 3))
         assert np.array_equal(strict[strict > 0], d[strict > 0])
     assert sum(np.count_nonzero(maps.confirmed(n, 3)) for n in maps.depths) < sum(np.count_nonzero(d) for d in maps.depths.values())
+    # some views' maps only: the same maps, confirmed against all the artifact's views
+    some = sorted(maps.depths)[:2]
+    part = read_depth(arts["depth"], names=some + ["not_a_view.png"])
+    assert sorted(part.depths) == some and set(part.cameras) == set(some) and part.views == len(maps.depths)
+    for n in some:
+        assert np.array_equal(part.depths[n], maps.depths[n])
+        assert np.array_equal(part.confirmed(n, 3), maps.confirmed(n, 3))
 
 
 def test_neighbours_see_through_a_depth_in_front_of_the_surface_only():
@@ -280,6 +287,9 @@ def test_confirmed_asks_no_more_views_than_there_are():
     assert np.array_equal(maps.confirmed("a", 4) > 0, counts >= 2)
     assert np.array_equal(maps.confirmed("a", 1) > 0, counts >= 1)
     assert np.array_equal(DepthMaps(None, {}, {"a": d}, None).confirmed("a", 4), d)
+    # one of the three maps read: still confirmed against the other two
+    one = DepthMaps(None, {}, {"a": d}, {"a": counts}, views=3)
+    assert np.array_equal(one.confirmed("a", 4), maps.confirmed("a", 4))
 
 
 FRONT_Z = 3.5  # a square in front of the plane: x, y in [-0.6, 0.6]

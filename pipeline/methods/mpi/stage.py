@@ -147,9 +147,11 @@ def run(ctx: StageContext) -> dict:
             "cover forward-facing captures; the Gaussians (--method gs) or the mesh (--method mesh) suit it better"
         )
     background = background_rgb(p.background, read_manifest(ctx.inputs["ingest"]).background)
-    depth = read_depth(ctx.inputs["depth"]) if p.surface_alpha > 0 else None
+    references = spread_cameras(cams, p.references)
+    # only the references' depth maps seed their MPIs
+    depth = read_depth(ctx.inputs["depth"], names=[cams[r].name for r in references]) if p.surface_alpha > 0 else None
     info = {"mpis": [], "direction_spread_deg": spread, "background": background.tolist()}
-    for k, r in enumerate(ctx.progress.track(spread_cameras(cams, p.references), "fitting multiplane images")):
+    for k, r in enumerate(ctx.progress.track(references, "fitting multiplane images")):
         task = ctx.progress.task(f"MPI {k + 1}: {p.iterations} steps", p.iterations)
         fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k, depth,
                          progress=lambda step, loss: task.advance(1, f"MPI {k + 1}: loss {loss:.4f}"))

@@ -260,6 +260,9 @@ class DepthMaps:
     seen_through: dict[str, np.ndarray] | None = None
     """per view, (H, W) uint8 how many neighbouring views see farther than each depth along
     their ray to it (it floats in space they see as empty); None where not counted"""
+    views: int | None = None
+    """how many views of the artifact have a depth map, `depths` holding only some of them
+    where read_depth was given names; None: those in `depths`"""
 
     def image_path(self, name: str) -> Path:
         """The view's photo at the depth maps' resolution."""
@@ -275,26 +278,27 @@ class DepthMaps:
         d = self.depths[name]
         if self.consistent is None:
             return d
-        keep = self.consistent[name] >= views_required(views, len(self.depths) - 1)
+        others = (len(self.depths) if self.views is None else self.views) - 1
+        keep = self.consistent[name] >= views_required(views, others)
         if max_seen_through is not None and self.seen_through is not None:
             keep &= self.seen_through[name] <= max_seen_through
         return np.where(keep, d, 0.0).astype(np.float32)
 
 
-def read_depth(artifact: Artifact) -> DepthMaps:
+def read_depth(artifact: Artifact, names=None) -> DepthMaps:
+    """The depth maps of a depth artifact: every view's, or only those of the views in
+    `names` (an iterable of image names) that have one."""
     cams = {c.name: c for c in cameras_from_reconstruction(read_model(artifact.file("sparse")))}
-    depths = {}
-    for n in cams:
-        f = artifact.file(f"stereo/depth_maps/{n}.geometric.bin")
-        if f.exists():
-            depths[n] = read_colmap_array(f)
+    have = [n for n in cams if artifact.file(f"stereo/depth_maps/{n}.geometric.bin").exists()]
+    wanted = set(have if names is None else names)
+    depths = {n: read_colmap_array(artifact.file(f"stereo/depth_maps/{n}.geometric.bin")) for n in have if n in wanted}
     if json.loads(artifact.file("depth.json").read_text()).get("backend") != "cpu":  # COLMAP counts nothing
-        return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, None, None)
+        return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, None, None, len(have))
 
     def counts(folder: str) -> dict[str, np.ndarray]:
         return {n: np.load(artifact.file(f"stereo/{folder}/{os.path.splitext(n)[0]}.npy")) for n in depths}
 
-    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, counts("confidence"), counts("seen_through"))
+    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, counts("confidence"), counts("seen_through"), len(have))
 
 
 def space_needed(inputs, params: DepthParams, source) -> int:
