@@ -52,7 +52,7 @@ class MpiParams(Params):
     pad: float = param(0.15, "the planes reach this share of the image beyond the reference's frame on every side", ge=0, le=1)
     depth_margin: float = param(0.15, "near and far bounds widened by this share of the inverse-depth range of the SfM points", ge=0)
     neighbors: int = param(8, "training views each MPI is fitted to (its nearest)", ge=1)
-    surface_alpha: float = param(0.99, "where the reference view has depth (the depth stage), the plane at it starts at this alpha with the photo's colour and those in front of it transparent (0: the plane sweep alone)", ge=0, lt=1)
+    surface_alpha: float = param(0.9, "where the reference view has depth (the depth stage), the plane at it starts at this alpha with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
     iterations: int = param(60, "gradient steps per MPI after its initialisation, one training view each", ge=0)
     lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
     lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
