@@ -289,9 +289,13 @@ def read_depth(artifact: Artifact, names=None) -> DepthMaps:
     """The depth maps of a depth artifact: every view's, or only those of the views in
     `names` (an iterable of image names) that have one."""
     cams = {c.name: c for c in cameras_from_reconstruction(read_model(artifact.file("sparse")))}
-    have = [n for n in cams if artifact.file(f"stereo/depth_maps/{n}.geometric.bin").exists()]
+
+    def map_file(n: str) -> Path:
+        return artifact.file(f"stereo/depth_maps/{n}.geometric.bin")
+
+    have = [n for n in cams if map_file(n).exists()]
     wanted = set(have if names is None else names)
-    depths = {n: read_colmap_array(artifact.file(f"stereo/depth_maps/{n}.geometric.bin")) for n in have if n in wanted}
+    depths = {n: read_colmap_array(map_file(n)) for n in have if n in wanted}
     if json.loads(artifact.file("depth.json").read_text()).get("backend") != "cpu":  # COLMAP counts nothing
         return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, None, None, len(have))
 
