@@ -296,13 +296,14 @@ def read_depth(artifact: Artifact, names=None) -> DepthMaps:
     have = [n for n in cams if map_file(n).exists()]
     wanted = set(have if names is None else names)
     depths = {n: read_colmap_array(map_file(n)) for n in have if n in wanted}
+    cameras = {n: cams[n] for n in depths}
     if json.loads(artifact.file("depth.json").read_text()).get("backend") != "cpu":  # COLMAP counts nothing
-        return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, None, None, len(have))
+        return DepthMaps(artifact, cameras, depths, None, None, len(have))
 
     def counts(folder: str) -> dict[str, np.ndarray]:
         return {n: np.load(artifact.file(f"stereo/{folder}/{os.path.splitext(n)[0]}.npy")) for n in depths}
 
-    return DepthMaps(artifact, {n: cams[n] for n in depths}, depths, counts("confidence"), counts("seen_through"), len(have))
+    return DepthMaps(artifact, cameras, depths, counts("confidence"), counts("seen_through"), len(have))
 
 
 def space_needed(inputs, params: DepthParams, source) -> int:
