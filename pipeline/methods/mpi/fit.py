@@ -13,9 +13,10 @@ Initialisation is the plane sweep of the photos (Stereo Magnification's input vo
 plane's colour is the mean of the photos warped onto it, and its alpha follows their
 agreement (the variance across photos, a softmax over the planes). Where the reference
 view has a depth map (the depth stage's multi-view stereo), its surface replaces the sweep
-in front (seed_surface): the planes before it transparent, the plane at it nearly opaque
-with the reference photo's colour; the planes behind keep the sweep, for the views that see past
-the surface's edges.
+in front (seed_surface): the planes before it transparent, the plane at it mostly opaque
+(the stage's surface_alpha, soft enough for the fit to clear it where the depth is wrong)
+with the reference photo's colour; the planes behind keep the sweep, for the views that
+see past the surface's edges.
 """
 
 from __future__ import annotations
