@@ -2,15 +2,16 @@
 
     .venv/bin/python benchmarks/mpi_ablation.py WORKDIR [NAME:param=value,param=value ...]
 
-WORKDIR is a workdir where `ibr run` has computed sfm, split and depth (any method but
-planar and gs). Each configuration is the stage's parameters (MpiParams defaults) with its
+WORKDIR is a workdir whose last `ibr run` was `--method mpi` (it computed sfm, split, depth
+and the mesh the MPIs' surfaces come from). Each configuration is the stage's parameters (MpiParams defaults) with its
 overrides; the MPIs are fitted as the stage fits them (pipeline.methods.mpi.stage.fit_mpi),
 rendered into the held-out views with the method's renderer and scored (PSNR, SSIM), and timed over 20
 cameras of the workdir's fly-through at 640x360 (frames per second). Beside the held-out
 PSNR, the training PSNR: each MPI alone on the views it was fitted to, their mean (a fit
 that cannot reproduce its own photos underfits; one far above the held-out figure
 overfits). Without configurations: the default, one MPI, no alpha priors, 64 planes, the
-initialisation alone, and the plane sweep without the depth maps' surfaces. Appends to
+initialisation alone, the surfaces from the depth maps alone, and the plane sweep without
+surfaces. Appends to
 benchmarks/results/mpi_ablation.json with the fit time of each.
 """
 
@@ -33,7 +34,8 @@ CONFIGS = [
     "no alpha priors:lambda_tv=0,lambda_sparsity=0",
     "64 planes:planes=64",
     "the initialisation only:iterations=0",
-    "no depth (the plane sweep alone):surface_alpha=0",
+    "surfaces from the depth maps:surface=depth",
+    "no surfaces (the plane sweep alone):surface_alpha=0",
 ]
 
 
@@ -62,10 +64,9 @@ def main() -> None:
     from pipeline.eval.metrics import score
     from pipeline.methods.mpi.render import MpiRenderer
     from pipeline.geometry.view_selection import spread_cameras
-    from pipeline.methods.mpi.stage import fit_mpi
+    from pipeline.methods.mpi.stage import ReferenceSurfaces, fit_mpi
     from benchmarks.render_speed import fly_through_cameras, frames_per_second
     from pipeline.stages.sfm import read_sfm
-    from pipeline.stages.depth import read_depth
     from pipeline.stages.split import read_split
 
     torch.set_num_threads(2)
@@ -74,9 +75,9 @@ def main() -> None:
     cache = Cache(a.workdir)
     sfm = read_sfm(cache.load("sfm", keys["sfm"]))
     split = read_split(cache.load("split", keys["split"]))
-    # the depth maps the stage seeds the MPIs' surfaces from (its last run's)
-    depth = read_depth(cache.load("depth", keys["depth"])) if "depth" in keys else None
-    if depth is None:
+    # the depth maps and the mesh the stage seeds the MPIs' surfaces from (its last run's)
+    surface_inputs = {s: cache.load(s, keys[s]) for s in ("depth", "mesh") if s in keys}
+    if "depth" not in surface_inputs:
         print("no depth stage in the workdir's last run: the MPIs start from the plane sweep alone", flush=True)
     cams = [c for c in sfm.cameras if c.name in set(split.train)]
     heldout = list(sfm.iter_views(split.test))
@@ -88,8 +89,12 @@ def main() -> None:
         t0 = time.perf_counter()
         mpis = []
         fitted_views = []
-        for k, r in enumerate(spread_cameras(cams, p.references)):
-            fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k, depth)
+        references = spread_cameras(cams, p.references)
+        surfaces = None
+        if "depth" in surface_inputs and p.surface_alpha > 0:
+            surfaces = ReferenceSurfaces.read(surface_inputs, [cams[r].name for r in references], p.surface)
+        for k, r in enumerate(references):
+            fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k, surfaces)
             if fitted is not None:
                 mpis.append(fitted[0])
                 fitted_views.append(fitted[2]["views"])

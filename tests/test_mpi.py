@@ -13,12 +13,13 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.mpi.fit import DEAD_LOGIT, FitOptions, MpiModel, composite, fit, plane_sweep_init, prune, seed_surface
+from pipeline.methods.mpi.fit import (DEAD_LOGIT, FitOptions, MpiModel, composite, depth_on_grid, fit, plane_sweep_init, prune,
+                                      seed_surface)
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
 from pipeline.methods.mpi import render_cpp
 from pipeline.methods.mpi.render import CONF_FLOOR, T_MIN, MpiRenderer, _Planes, occupancy_tables, render_kernel, render_mpi
 from pipeline.geometry.view_selection import spread_cameras
-from pipeline.methods.mpi.stage import direction_spread_deg
+from pipeline.methods.mpi.stage import ReferenceSurfaces, direction_spread_deg, mesh_surface
 
 W, H = 96, 72
 
@@ -470,7 +471,9 @@ def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colou
     depth = np.zeros((H // 2, W // 2), np.float32)
     depth[:, : W // 4] = grid.depths[6] * 1.01  # nearer plane 6 than any other in inverse depth
     rgba = sweep.copy()
-    known = seed_surface(rgba, grid, half, depth, REF, photo, alpha=0.9)
+    on_grid = depth_on_grid(grid, half, depth)
+    assert on_grid.shape == (grid.camera.height, grid.camera.width) and not on_grid[:6].any()
+    known = seed_surface(rgba, grid, on_grid, REF, photo, alpha=0.9)
     left = (slice(6, 6 + H), slice(6, 6 + W // 2 - 2))  # inside the frame, clear of the edge
     assert known[left].all() and not known[6:6 + H, 6 + W // 2 + 2:6 + W].any() and not known[:, :6].any()
     assert (rgba[:6, 3][(slice(None),) + left] == 0).all()
@@ -479,6 +482,48 @@ def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colou
     np.testing.assert_array_equal(rgba[7:][(slice(None), slice(None)) + left], sweep[7:][(slice(None), slice(None)) + left])
     right = (slice(6, 6 + H), slice(6 + W // 2 + 2, 6 + W))
     np.testing.assert_array_equal(rgba[(slice(None), slice(None)) + right], sweep[(slice(None), slice(None)) + right])
+
+
+def _square_left_of_ref(z: float = 5.0):
+    """An Open3D RaycastingScene of a square at depth z in front of REF's left half (REF
+    looks down +z from the origin: x = 0 splits its image), reaching far beyond its frame."""
+    from pipeline.geometry.raycast import raycasting_scene
+
+    verts = np.array([[-100.0, -100.0, z], [0.0, -100.0, z], [0.0, 100.0, z], [-100.0, 100.0, z]])
+    return raycasting_scene(verts, np.array([[0, 1, 2], [0, 2, 3]]))
+
+
+def test_mesh_surface_takes_the_mesh_where_it_covers_and_the_fallback_elsewhere():
+    """The square at z = 5 before the left half: there the square's depth; on the right
+    the fallback's (7, with a hole of 0)."""
+    fallback = np.full((H, W), 7.0, np.float32)
+    fallback[:10, -10:] = 0
+    z = mesh_surface(_square_left_of_ref(), REF, fallback)
+    assert z.shape == (H, W) and z.dtype == np.float32
+    np.testing.assert_allclose(z[:, : W // 2 - 1], 5.0, rtol=1e-5)
+    np.testing.assert_array_equal(z[10:, W // 2 + 1:], 7.0)
+    assert (z[:10, -10:] == 0).all()
+
+
+def test_reference_surfaces_on_the_grid_take_the_mesh_into_the_pad_and_the_depth_map_where_it_misses():
+    """The reference's depth map (half size, 7 everywhere) and the square at 5 before its
+    left half: on the grid the square's depth on the left, pad included; the depth map on
+    the right inside the frame; nothing in the right pad. Without the mesh, the depth
+    map alone, nothing in the pad."""
+    from pipeline.stages.depth import DepthMaps
+
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 10, pad=6)
+    half = REF.scaled(W // 2, H // 2)
+    maps = DepthMaps(None, {"ref": half}, {"ref": np.full((H // 2, W // 2), 7.0, np.float32)}, None)
+    both = ReferenceSurfaces(maps, _square_left_of_ref()).on_grid(grid)
+    mid = 6 + W // 2  # the grid column of the reference's x = 0
+    np.testing.assert_allclose(both[:, : mid - 1], 5.0, rtol=1e-5)
+    np.testing.assert_array_equal(both[6:6 + H, mid + 1:6 + W], 7.0)
+    assert not both[:, 6 + W:].any()
+    alone = ReferenceSurfaces(maps).on_grid(grid)
+    np.testing.assert_array_equal(alone[6:6 + H, 6:6 + W], 7.0)
+    assert not alone[:6].any() and not alone[:, :6].any()
+    assert ReferenceSurfaces(DepthMaps(None, {}, {}, None)).on_grid(grid) is None
 
 
 @pytest.mark.slow

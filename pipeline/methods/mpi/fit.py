@@ -11,9 +11,9 @@ renderer finds empty space to skip.
 
 Initialisation is the plane sweep of the photos (Stereo Magnification's input volume): each
 plane's colour is the mean of the photos warped onto it, and its alpha follows their
-agreement (the variance across photos, a softmax over the planes). Where the reference
-view has a depth map (the depth stage's multi-view stereo), its surface replaces the sweep
-in front (seed_surface): the planes before it transparent, the plane at it mostly opaque
+agreement (the variance across photos, a softmax over the planes). Where the surface the
+reference view sees is known (a depth map in its camera: the stage takes it from the fused
+mesh or the multi-view stereo), it replaces the sweep in front (seed_surface): the planes before it transparent, the plane at it mostly opaque
 (the stage's surface_alpha, soft enough for the fit to clear it where the depth is wrong)
 with the reference photo's colour; the planes behind keep the sweep, for the views that
 see past the surface's edges.
@@ -201,23 +201,30 @@ def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], te
     return np.concatenate([_extend_seen(mu, seen).transpose(0, 3, 1, 2), alpha[:, None]], axis=1)
 
 
-def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth_cam: Camera, depth: np.ndarray, photo_cam: Camera, photo: np.ndarray,
+def depth_on_grid(grid: PlaneGrid, cam: Camera, depth: np.ndarray) -> np.ndarray:
+    """(H, W) float32 z-depth on the grid's pixels of the (h, w) z-depth map `depth` (0 =
+    none) of a camera `cam` with the grid camera's pose (the reference view at another
+    size), which the z-depth of both shares: the nearest map pixel, 0 outside its frame."""
+    _, d = next(_onto_planes(grid, cam, depth.astype(np.float32), nearest=True))
+    return d
+
+
+def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, photo_cam: Camera, photo: np.ndarray,
                  alpha: float) -> np.ndarray:
     """The initial (D, 4, H, W) straight RGBA `rgba` (plane_sweep_init's) with the reference's
-    surface put in, in place: where depth (h, w) z-depth in depth_cam (0 = none) reaches a
-    plane pixel, the planes in front of the plane nearest it in inverse depth get alpha 0
-    and that plane alpha `alpha` and the colour of `photo` (h', w', 3) in photo_cam. Both
-    cameras share the grid camera's pose (the reference view at other sizes), so every
-    plane takes them alike and the first plane's warp serves all. Returns the (H, W) bool
-    plane pixels that took a surface."""
-    _, d = next(_onto_planes(grid, depth_cam, depth.astype(np.float32), nearest=True))
-    known = d > 0
+    surface put in, in place: where depth (H, W), the z-depth of the surface on the grid's
+    pixels (0 = none), is known, the planes in front of the plane nearest it in inverse
+    depth get alpha 0 and that plane alpha `alpha`, with the colour of `photo` (h, w, 3) in
+    photo_cam (the reference view at another size) where the photo sees the pixel; the pad
+    keeps the sweep's colour. Returns the (H, W) bool plane pixels that took a surface."""
+    known = depth > 0
     inv = 1.0 / grid.depths
-    at = np.abs(inv[:, None, None] - 1.0 / np.where(known, d, 1.0)[None]).argmin(0)
+    at = np.abs(inv[:, None, None] - 1.0 / np.where(known, depth, 1.0)[None]).argmin(0)
     planes = np.arange(len(inv))[:, None, None]
     rgba[:, 3][(planes < at) & known] = 0.0
     on = (planes == at) & known
     rgba[:, 3][on] = alpha
+    # the photo shares the grid camera's pose: every plane takes it alike, the first one's warp serves all
     inside, colour = next(_onto_planes(grid, photo_cam, photo.astype(np.float32)))
     on &= inside.astype(bool)
     for c in range(3):

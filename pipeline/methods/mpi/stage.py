@@ -7,9 +7,10 @@ sampling of their centres, from the one nearest their centroid); each gets an MP
 from the SfM points it sees (robust percentiles, widened by `depth_margin`), on its image
 grid at `max_size` pixels widened by `pad` on every side. Each MPI is initialised from the
 plane sweep of its `neighbors` nearest training views, with the reference's own surface
-from its depth map where it has one (`surface_alpha`), and optimised on them (fit.py: L1 +
-SSIM, total variation and sparsity priors on alpha; plane pixels fainter than
-`prune_alpha` made transparent two thirds into the fit). A capture whose views turn more
+(`surface_alpha`) put in where it is known: the fused mesh (the mesh stage) ray-cast through
+the MPI's grid, the reference's depth map where the mesh misses (`surface`); then optimised
+on those views (fit.py: L1 + SSIM, total variation and sparsity priors on alpha; plane
+pixels fainter than `prune_alpha` made transparent two thirds into the fit). A capture whose views turn more
 than `max_spread_deg` from their mean direction is not forward-facing: the stage warns
 and names the methods made for it.
 
@@ -18,8 +19,8 @@ Output: `mpi_<k>.npz` per MPI with planes (D, H, W, 4) uint8 premultiplied RGBA,
 reference saw each plane pixel (planes.reference_confidence) times how well the fitted MPI
 reproduces its training views there (fit.plane_residuals, falling by 1/e per
 `residual_scale` of error); `mpi.json` with the reference
-cameras (widened grid), the training views each used, the share of each grid seeded from
-the depth maps and the fit's losses;
+cameras (widened grid), the training views each used, the share of each grid seeded with
+a surface and the fit's losses;
 `planes/mpi_<k>/plane_<i>.png` (straight-alpha RGBA, exported to out/mpi/planes/) with
 `planes/mpi_<k>/planes.json` (each plane's depth).
 """
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -38,7 +40,7 @@ from ...core.stage import Stage, StageContext
 from ...geometry.camera import Camera
 from ...geometry.view_selection import spread_cameras
 from ...render import BACKGROUND_HELP, BackgroundChoice, background_rgb
-from ...stages.depth import read_depth
+from ...stages.depth import DepthMaps, read_depth
 from ...stages.ingest import read_manifest
 from ...stages.sfm import read_sfm
 from ...stages.split import read_split
@@ -52,7 +54,8 @@ class MpiParams(Params):
     pad: float = param(0.15, "the planes reach this share of the image beyond the reference's frame on every side", ge=0, le=1)
     depth_margin: float = param(0.15, "near and far bounds widened by this share of the inverse-depth range of the SfM points", ge=0)
     neighbors: int = param(8, "training views each MPI is fitted to (its nearest)", ge=1)
-    surface_alpha: float = param(0.9, "where the reference view has depth (the depth stage), the plane at it starts at this alpha with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
+    surface: Literal["mesh", "depth"] = param("mesh", "where each reference's surface comes from: mesh, the fused mesh (the mesh stage) ray-cast through the MPI's grid (the pad too), its depth map where the mesh misses; depth, its depth map (the depth stage) alone")
+    surface_alpha: float = param(0.9, "where the reference's surface is known (`surface`), the plane at it starts at this alpha with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
     iterations: int = param(60, "gradient steps per MPI after its initialisation, one training view each", ge=0)
     lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
     lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
@@ -73,9 +76,59 @@ def direction_spread_deg(cams: list[Camera]) -> float:
     return float(np.degrees(np.arccos(np.clip(f @ mean, -1, 1))).max())
 
 
-def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarray, seed: int, depth=None, progress=None):
+def mesh_surface(scene, cam: Camera, fallback: np.ndarray) -> np.ndarray:
+    """(h, w) float32 z-depth in `cam` of the mesh in `scene` (an Open3D RaycastingScene,
+    pipeline.geometry.raycast), `fallback` (h, w) where no triangle meets the pixel's ray."""
+    from ...geometry.raycast import cast_rays
+
+    z = cast_rays(scene, cam)[0].reshape(cam.height, cam.width)
+    return np.where(np.isfinite(z), z, fallback).astype(np.float32)
+
+
+@dataclass
+class ReferenceSurfaces:
+    """The surface each reference view sees, which seeds its MPI: its depth map, or where
+    there is a mesh the mesh ray-cast through the MPI's grid, the depth map where the mesh
+    misses. The fused mesh is the consensus of every view's depth map: without one view's
+    outliers at depth edges, closed over its holes, and reaching into the pad beyond the
+    reference's frame, where its depth map has nothing."""
+
+    depth: DepthMaps
+    """the depth stage's maps of (at least) the reference views"""
+    mesh: object | None = None
+    """the mesh stage's fused mesh as an Open3D RaycastingScene, or None"""
+
+    @classmethod
+    def read(cls, inputs: dict[str, Artifact], names: list[str], source: str) -> "ReferenceSurfaces":
+        """The named views' depth maps (the depth artifact) and, where `source` is "mesh",
+        the mesh artifact's mesh."""
+        depth = read_depth(inputs["depth"], names=names)
+        if source != "mesh":
+            return cls(depth)
+        from ...geometry.raycast import raycasting_scene
+        from ..mesh.stage import read_mesh
+
+        mesh = read_mesh(inputs["mesh"], with_atlas=False)
+        return cls(depth, raycasting_scene(mesh.vertices, mesh.faces))
+
+    def on_grid(self, grid) -> np.ndarray | None:
+        """(H, W) z-depth (0 = unknown) of the surface the reference view (the grid camera's
+        name) sees, on the grid's pixels (pipeline.methods.mpi.planes.PlaneGrid); None where
+        neither its depth map nor a mesh knows it."""
+        from .fit import depth_on_grid
+
+        cam = grid.camera
+        d = self.depth.depths.get(cam.name)
+        if d is None and self.mesh is None:
+            return None
+        known = depth_on_grid(grid, self.depth.cameras[cam.name], d) if d is not None else np.zeros((cam.height, cam.width), np.float32)
+        return known if self.mesh is None else mesh_surface(self.mesh, cam, known)
+
+
+def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarray, seed: int,
+            surfaces: ReferenceSurfaces | None = None, progress=None):
     """Fit the MPI of reference camera cams[r] to its p.neighbors nearest training views,
-    its surface seeded from `depth` (pipeline.stages.depth.DepthMaps; None: the plane
+    its surface seeded from `surfaces` (None, or none known for the reference: the plane
     sweep alone). Returns (Mpi, (D, 4, H, W) straight RGBA in [0, 1], info dict), or None
     where the reference sees too few SfM points to bound the planes. progress(step, loss)
     per step."""
@@ -98,10 +151,10 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
                       lambda_sparsity=p.lambda_sparsity, prune_alpha=p.prune_alpha, seed=seed)
     init = plane_sweep_init(grid, views, opts.init_temperature, opts.init_window)
     seeded = 0.0
-    if depth is not None and p.surface_alpha > 0 and ref.name in depth.depths:
+    surface = surfaces.on_grid(grid) if surfaces is not None and p.surface_alpha > 0 else None
+    if surface is not None:
         photo_cam, photo = next((c, img) for c, img in views if c.name == ref.name)
-        seeded = float(seed_surface(init, grid, depth.cameras[ref.name], depth.depths[ref.name], photo_cam, photo,
-                                    p.surface_alpha).mean())
+        seeded = float(seed_surface(init, grid, surface, photo_cam, photo, p.surface_alpha).mean())
     model = MpiModel(grid, init)
     losses = fit(model, views, background, opts, progress=progress)
     trust = residual_trust(plane_residuals(model, views, background), p.residual_scale)
@@ -148,12 +201,11 @@ def run(ctx: StageContext) -> dict:
         )
     background = background_rgb(p.background, read_manifest(ctx.inputs["ingest"]).background)
     references = spread_cameras(cams, p.references)
-    # only the references' depth maps seed their MPIs
-    depth = read_depth(ctx.inputs["depth"], names=[cams[r].name for r in references]) if p.surface_alpha > 0 else None
+    surfaces = ReferenceSurfaces.read(ctx.inputs, [cams[r].name for r in references], p.surface) if p.surface_alpha > 0 else None
     info = {"mpis": [], "direction_spread_deg": spread, "background": background.tolist()}
     for k, r in enumerate(ctx.progress.track(references, "fitting multiplane images")):
         task = ctx.progress.task(f"MPI {k + 1}: {p.iterations} steps", p.iterations)
-        fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k, depth,
+        fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k, surfaces,
                          progress=lambda step, loss: task.advance(1, f"MPI {k + 1}: loss {loss:.4f}"))
         task.done()
         if fitted is None:
@@ -193,11 +245,11 @@ def space_needed(inputs, params: MpiParams, source) -> int:
 
 STAGE = Stage(
     name="mpi",
-    version="5",
+    version="6",
     params=MpiParams,
-    needs=("sfm", "split", "ingest", "depth"),
+    needs=("sfm", "split", "ingest", "depth", "mesh"),
     run=run,
-    summary="multiplane images in one or more reference cameras, seeded from the depth maps and fitted to the training photos",
+    summary="multiplane images in one or more reference cameras, seeded with the fused mesh's surface and fitted to the training photos",
     exports=(("planes", "planes"),),
     space=space_needed,
 )
