@@ -221,10 +221,9 @@ def texture_mesh(ctx: StageContext, mesh, p: MeshParams) -> dict:
     textured.npz, texture.png and the textured mesh.glb."""
     import cv2
 
-    from ...geometry.raycast import cast_rays
+    from ...geometry.raycast import cast_rays, raycasting_scene
     from .texture import bake_texture, make_atlas
 
-    o3d = import_open3d()
     copy = mesh
     if len(mesh.triangles) > p.atlas_faces:
         copy = mesh.simplify_quadric_decimation(target_number_of_triangles=p.atlas_faces)
@@ -236,11 +235,7 @@ def texture_mesh(ctx: StageContext, mesh, p: MeshParams) -> dict:
     vmap, faces, uvs = make_atlas(V, F, p.texture_size)
     task.done()
     verts, vcol = V[vmap], C[vmap]
-    tmesh = o3d.t.geometry.TriangleMesh()
-    tmesh.vertex.positions = o3d.core.Tensor(verts.astype(np.float32))
-    tmesh.triangle.indices = o3d.core.Tensor(faces.astype(np.int32))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(tmesh)
+    scene = raycasting_scene(verts, faces)
 
     def cast_depth(cam):
         return cast_rays(scene, cam)[0].reshape(cam.height, cam.width)
