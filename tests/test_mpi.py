@@ -1,7 +1,8 @@
 """Multiplane images: plane geometry, the renderer (both kernels) against warps of the
 planes and the C++ kernel against the numba one, the torch compositor of the fit against
-the renderer, the plane-sweep initialisation, and the stage's warning on a capture that is
-not forward-facing."""
+the renderer, the fit's numba compositing and alpha priors against torch's, the plane-sweep
+initialisation, the reference's surface from a depth map and a mesh, and the stage's warning
+on a capture that is not forward-facing."""
 
 from __future__ import annotations
 
@@ -13,9 +14,10 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.mpi.fit import (DEAD_LOGIT, FitOptions, MpiModel, composite, depth_on_grid, fit, plane_sweep_init, prune,
-                                      seed_surface)
+from pipeline.methods.mpi.fit import (DEAD_LOGIT, FitOptions, MpiModel, composite, depth_on_grid, fit, plane_sweep_init,
+                                      prune, seed_surface)
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
+from pipeline.methods.mpi.priors import alpha_priors
 from pipeline.methods.mpi import render_cpp
 from pipeline.methods.mpi.render import CONF_FLOOR, T_MIN, MpiRenderer, _Planes, occupancy_tables, render_kernel, render_mpi
 from pipeline.geometry.view_selection import spread_cameras
@@ -228,9 +230,27 @@ def test_fit_compositor_agrees_with_the_renderer():
 
 def test_composite_weights_sum_to_coverage():
     rgba = torch.rand(5, 4, 7, 9)
-    rgb, cover, w = composite(rgba, torch.zeros(3))
+    rgb, cover, w = composite(rgba[:, :3], rgba[:, 3], torch.zeros(3))
     torch.testing.assert_close(w.sum(0), cover)
     assert float(cover.max()) <= 1 + 1e-6
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0, 1), st.floats(0, 1))
+def test_alpha_priors_value_and_gradient_are_autograds_of_the_written_out_priors(seed, lambda_tv, lambda_sparsity):
+    """The hand-written gradient of alpha_priors equals autograd's through the plain
+    expression: lambda_tv (mean |down differences| + mean |across differences|) +
+    lambda_sparsity mean a (1 - a)."""
+    a = torch.rand(4, 6, 7, generator=torch.Generator().manual_seed(seed))
+    a[0, :2, :2] = 0.5  # ties: equal neighbours, where |d| has subgradient 0 on both sides
+    a1, a2 = a.clone().requires_grad_(), a.clone().requires_grad_()
+    plain = lambda_tv * ((a1[:, 1:] - a1[:, :-1]).abs().mean() + (a1[:, :, 1:] - a1[:, :, :-1]).abs().mean()) \
+        + lambda_sparsity * (a1 * (1 - a1)).mean()
+    plain.backward()
+    ours = alpha_priors(a2, lambda_tv, lambda_sparsity)
+    ours.backward()
+    torch.testing.assert_close(ours, plain, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(a2.grad, a1.grad, rtol=1e-5, atol=1e-9)
 
 
 def test_plane_sweep_init_puts_a_textured_plane_on_its_depth():
@@ -579,3 +599,27 @@ def test_plane_residuals_mark_where_the_fitted_mpi_misses_its_photos():
     assert trust[3, 8 + 36, 8 + 48] < 0.01 and trust[3, 8 + 10, 8 + 10] > 0.5
     assert np.isnan(res[3, 0, 0]) and trust[3, 0, 0] == 0.0  # the pad's corner: no view sees it
     assert (residual_trust(res, 0.0) == 1).all()
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 6))
+def test_over_kernel_and_its_gradient_equal_the_torch_compositor(seed, D):
+    """The numba over-compositing (the fit's) draws what fit.composite draws and has its
+    autograd gradient, opaque planes (alpha 1) included."""
+    from pipeline.methods.mpi.over import over
+
+    gen = torch.Generator().manual_seed(seed)
+    colour = torch.rand(D, 3, 5, 11, generator=gen)
+    alpha = torch.rand(D, 5, 11, generator=gen)
+    alpha[0, 0, :3] = 1.0
+    bg = torch.rand(3, generator=gen)
+    weights = torch.rand(3, 5, 11, generator=gen)
+    c1, a1 = colour.clone().requires_grad_(), alpha.clone().requires_grad_()
+    c2, a2 = colour.clone().requires_grad_(), alpha.clone().requires_grad_()
+    ref = composite(c1, a1, bg)[0]
+    (ref * weights).sum().backward()
+    ours = over(c2, a2, bg)
+    (ours * weights).sum().backward()
+    torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(c2.grad, c1.grad, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(a2.grad, a1.grad, rtol=1e-4, atol=1e-5)

@@ -7,16 +7,18 @@ background showing through what is left. The loss is (1 - l) L1 + l (1 - SSIM) a
 photo, plus priors on alpha: total variation (smooth layers, no speckle) and a sparsity
 term that prefers each pixel's opacity on few planes (no fog of floaters). Part way
 through, the faintest plane pixels are made transparent for good (prune), so that the
-renderer finds empty space to skip.
+renderer finds empty space to skip. The steps composite and take the priors in numba
+kernels with their gradients written out (over.py, priors.py): with torch ops each is a
+dozen passes over the stack, bound by memory.
 
 Initialisation is the plane sweep of the photos (Stereo Magnification's input volume): each
 plane's colour is the mean of the photos warped onto it, and its alpha follows their
 agreement (the variance across photos, a softmax over the planes). Where the surface the
-reference view sees is known (a depth map in its camera: the stage takes it from the fused
-mesh or the multi-view stereo), it replaces the sweep in front (seed_surface): the planes before it transparent, the plane at it mostly opaque
-(the stage's surface_alpha, soft enough for the fit to clear it where the depth is wrong)
-with the reference photo's colour; the planes behind keep the sweep, for the views that
-see past the surface's edges.
+reference view sees is known (its depth on the grid: the stage takes it from the fused mesh
+or the multi-view stereo), it replaces the sweep in front (seed_surface): the planes before
+it transparent, the plane at it mostly opaque (the stage's surface_alpha, soft enough for
+the fit to clear it where the depth is wrong) with the reference photo's colour; the planes
+behind keep the sweep, for the views that see past the surface's edges.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ import torch.nn.functional as F
 
 from ...geometry.camera import Camera
 from .planes import PlaneGrid
+from .over import over
+from .priors import alpha_priors
 
 
 @dataclass(frozen=True)
@@ -79,14 +83,14 @@ def _grid(H: np.ndarray, grid: PlaneGrid, target: Camera) -> torch.Tensor:
     return torch.from_numpy(g.reshape(len(H), h, w, 2))
 
 
-def composite(rgba: torch.Tensor, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Front-to-back over of (D, 4, h, w) planes (rgb, alpha in [0, 1], nearest first):
-    (3, h, w) colour over `background` (3,), (h, w) coverage, (D, h, w) plane weights."""
-    a = rgba[:, 3]
-    trans = torch.cumprod(torch.cat([torch.ones_like(a[:1]), 1 - a[:-1]], 0), 0)
-    w = a * trans
+def composite(colour: torch.Tensor, alpha: torch.Tensor, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Front-to-back over of D planes, nearest first: colour (D, 3, h, w) and alpha (D, h, w)
+    in [0, 1]: (3, h, w) colour over `background` (3,), (h, w) coverage, (D, h, w) plane
+    weights. The torch reference of over.over, the numba kernels the fit's steps use."""
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:1]), 1 - alpha[:-1]], 0), 0)
+    w = alpha * trans
     cover = w.sum(0)
-    rgb = (w[:, None] * rgba[:, :3]).sum(0) + (1 - cover)[None] * background[:, None, None]
+    rgb = (w[:, None] * colour).sum(0) + (1 - cover)[None] * background[:, None, None]
     return rgb, cover, w
 
 
@@ -110,7 +114,7 @@ class MpiModel(torch.nn.Module):
     def render(self, target: Camera, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(3, h, w) colour and (h, w) coverage of the MPI seen from `target`."""
         g = _grid(self.grid.homographies(target), self.grid, target)
-        rgb, cover, _ = composite(_warp(self.rgba(), g), background)
+        rgb, cover, _ = composite(_warp(torch.sigmoid(self.colour), g), _warp(torch.sigmoid(self.alpha), g).squeeze(1), background)
         return rgb, cover
 
 
@@ -274,17 +278,12 @@ def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.
         colour, alpha = torch.sigmoid(model.colour), torch.sigmoid(model.alpha)
         loss = 0.0
         for k in rng.choice(len(views), size=min(opt.views_per_step, len(views)), replace=False):
-            warped = torch.cat([_warp(colour, grids[k]), _warp(alpha, grids[k])], 1)
-            rgb, _, _ = composite(warped, bg)
+            rgb = over(_warp(colour, grids[k]), _warp(alpha, grids[k]).squeeze(1), bg)
             target = targets[k]
             l1 = (rgb - target).abs().mean()
             photo = (1 - opt.lambda_ssim) * l1 + opt.lambda_ssim * (1 - ssim(rgb.permute(1, 2, 0), target.permute(1, 2, 0)))
             loss = loss + photo / min(opt.views_per_step, len(views))
-        a = alpha[:, 0]
-        tv = (a[:, 1:] - a[:, :-1]).abs().mean() + (a[:, :, 1:] - a[:, :, :-1]).abs().mean()
-        # sparsity: alpha near 0 or 1 (a pixel's opacity on few planes)
-        sparsity = (a * (1 - a)).mean()
-        loss = loss + opt.lambda_tv * tv + opt.lambda_sparsity * sparsity
+        loss = loss + alpha_priors(alpha.squeeze(1), opt.lambda_tv, opt.lambda_sparsity)
         optim.zero_grad(set_to_none=True)
         loss.backward()
         for g in optim.param_groups:
