@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit, prange
 
 from ...geometry.camera import Camera
 from .planes import PlaneGrid
@@ -66,21 +67,31 @@ class FitOptions:
     """Random seed of the view order."""
 
 
+@njit(cache=True, parallel=True)
+def _plane_coordinates(H, gw, gh, h, w, out):
+    """Fill out (D, h, w, 2) with _grid's coordinates, H (D, 3, 3) float64."""
+    for i in prange(H.shape[0]):
+        for y in range(h):
+            v = y + 0.5
+            for x in range(w):
+                u = x + 0.5
+                z = H[i, 2, 0] * u + H[i, 2, 1] * v + H[i, 2, 2]
+                if z <= 0:  # behind the target: outside the plane, transparent
+                    out[i, y, x, 0] = -2.0
+                    out[i, y, x, 1] = -2.0
+                    continue
+                z = max(z, 1e-12)
+                out[i, y, x, 0] = (H[i, 0, 0] * u + H[i, 0, 1] * v + H[i, 0, 2]) / z * (2.0 / gw) - 1.0
+                out[i, y, x, 1] = (H[i, 1, 0] * u + H[i, 1, 1] * v + H[i, 1, 2]) / z * (2.0 / gh) - 1.0
+
+
 def _grid(H: np.ndarray, grid: PlaneGrid, target: Camera) -> torch.Tensor:
-    """(D, h, w, 2) grid_sample coordinates in the planes' images of the target pixels."""
-    h, w = target.height, target.width
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    pix = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1).reshape(-1, 3)
-    p = pix @ H.astype(np.float32).transpose(0, 2, 1)  # (D, N, 3)
-    z = p[..., 2]
-    behind = z <= 0
-    z = np.where(np.abs(z) < 1e-12, np.float32(1e-12), z)
-    gw, gh = grid.camera.width, grid.camera.height
-    g = np.empty(p.shape[:2] + (2,), np.float32)
-    g[..., 0] = p[..., 0] / z * (2.0 / gw) - 1
-    g[..., 1] = p[..., 1] / z * (2.0 / gh) - 1
-    g[behind] = -2.0  # behind the target: outside the plane, transparent
-    return torch.from_numpy(g.reshape(len(H), h, w, 2))
+    """(D, h, w, 2) grid_sample coordinates in the planes' images of the target pixels,
+    from the (D, 3, 3) homographies `H` (PlaneGrid.homographies)."""
+    out = np.empty((len(H), target.height, target.width, 2), np.float32)
+    _plane_coordinates(np.ascontiguousarray(H, np.float64), float(grid.camera.width), float(grid.camera.height),
+                       target.height, target.width, out)
+    return torch.from_numpy(out)
 
 
 def composite(colour: torch.Tensor, alpha: torch.Tensor, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
