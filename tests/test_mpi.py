@@ -623,3 +623,43 @@ def test_over_kernel_and_its_gradient_equal_the_torch_compositor(seed, D):
     torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(c2.grad, c1.grad, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(a2.grad, a1.grad, rtol=1e-4, atol=1e-5)
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 4))
+def test_warp_kernel_and_its_gradient_equal_grid_sample(seed, D):
+    """The numba warp (the fit's) samples what grid_sample samples (bilinear, zeros outside,
+    align_corners=False) and has its gradient in colour and alpha, for coordinates inside,
+    across the border, far outside and behind the target (-2)."""
+    from pipeline.methods.mpi.fit import _warp
+    from pipeline.methods.mpi.warp import warp
+
+    gen = torch.Generator().manual_seed(seed)
+    colour = torch.rand(D, 3, 6, 9, generator=gen)
+    alpha = torch.rand(D, 6, 9, generator=gen)
+    grid = torch.rand(D, 5, 7, 2, generator=gen) * 2.6 - 1.3  # a band beyond every edge
+    grid[:, 0, :2] = -2.0
+    wc, wa = torch.rand(D, 3, 5, 7, generator=gen), torch.rand(D, 5, 7, generator=gen)
+    c1, a1 = colour.clone().requires_grad_(), alpha.clone().requires_grad_()
+    c2, a2 = colour.clone().requires_grad_(), alpha.clone().requires_grad_()
+    rc, ra = _warp(c1, grid), _warp(a1[:, None], grid)[:, 0]
+    ((rc * wc).sum() + (ra * wa).sum()).backward()
+    oc, oa = warp(c2, a2, grid)
+    ((oc * wc).sum() + (oa * wa).sum()).backward()
+    torch.testing.assert_close(oc, rc, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(oa, ra, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(c2.grad, c1.grad, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(a2.grad, a1.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_warp_kernel_gradient_of_one_output_alone():
+    """Where the loss uses only the warped colour, the alpha planes' gradient is zero."""
+    from pipeline.methods.mpi.warp import warp
+
+    colour = torch.rand(2, 3, 4, 4, requires_grad=True)
+    alpha = torch.rand(2, 4, 4, requires_grad=True)
+    grid = torch.zeros(2, 3, 3, 2)
+    oc, _ = warp(colour, alpha, grid)
+    oc.sum().backward()
+    assert colour.grad.abs().sum() > 0
+    assert alpha.grad is None or float(alpha.grad.abs().sum()) == 0.0

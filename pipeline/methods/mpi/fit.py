@@ -7,9 +7,10 @@ background showing through what is left. The loss is (1 - l) L1 + l (1 - SSIM) a
 photo, plus priors on alpha: total variation (smooth layers, no speckle) and a sparsity
 term that prefers each pixel's opacity on few planes (no fog of floaters). Part way
 through, the faintest plane pixels are made transparent for good (prune), so that the
-renderer finds empty space to skip. The steps composite and take the priors in numba
-kernels with their gradients written out (over.py, priors.py): with torch ops each is a
-dozen passes over the stack, bound by memory.
+renderer finds empty space to skip. The steps warp, composite and take the priors in
+numba kernels with their gradients written out (warp.py, over.py, priors.py): with torch
+ops each is a dozen passes over the stack, bound by memory, and grid_sample's backward
+pass on the CPU is slow.
 
 Initialisation is the plane sweep of the photos (Stereo Magnification's input volume): each
 plane's colour is the mean of the photos warped onto it, and its alpha follows their
@@ -34,6 +35,7 @@ from ...geometry.camera import Camera
 from .planes import PlaneGrid
 from .over import over
 from .priors import alpha_priors
+from .warp import warp
 
 
 @dataclass(frozen=True)
@@ -289,7 +291,7 @@ def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.
         colour, alpha = torch.sigmoid(model.colour), torch.sigmoid(model.alpha)
         loss = 0.0
         for k in rng.choice(len(views), size=min(opt.views_per_step, len(views)), replace=False):
-            rgb = over(_warp(colour, grids[k]), _warp(alpha, grids[k]).squeeze(1), bg)
+            rgb = over(*warp(colour, alpha.squeeze(1), grids[k]), bg)
             target = targets[k]
             l1 = (rgb - target).abs().mean()
             photo = (1 - opt.lambda_ssim) * l1 + opt.lambda_ssim * (1 - ssim(rgb.permute(1, 2, 0), target.permute(1, 2, 0)))
