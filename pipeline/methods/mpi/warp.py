@@ -20,6 +20,24 @@ import torch
 from numba import njit, prange
 
 
+@njit(cache=True, inline="always")
+def _taps(gx, gy, H, W):
+    """The bilinear taps of grid coordinates (gx, gy) in an (H, W) image: the columns xa,
+    xb and rows ya, yb of the four texels (clamped into the image) and their weights along
+    each axis (0 for a texel outside, which the clamp then makes harmless)."""
+    fx = (gx + 1.0) * 0.5 * W - 0.5
+    fy = (gy + 1.0) * 0.5 * H - 0.5
+    x0, y0 = math.floor(fx), math.floor(fy)
+    ax, ay = fx - x0, fy - y0
+    wx0 = 1.0 - ax if 0 <= x0 < W else 0.0
+    wx1 = ax if 0 <= x0 + 1 < W else 0.0
+    wy0 = 1.0 - ay if 0 <= y0 < H else 0.0
+    wy1 = ay if 0 <= y0 + 1 < H else 0.0
+    xa, xb = min(max(x0, 0), W - 1), min(max(x0 + 1, 0), W - 1)
+    ya, yb = min(max(y0, 0), H - 1), min(max(y0 + 1, 0), H - 1)
+    return xa, xb, ya, yb, wx0, wx1, wy0, wy1
+
+
 @njit(cache=True, parallel=True)
 def _warp_forward(colour, alpha, grid, out_colour, out_alpha):
     D, _, H, W = colour.shape
@@ -27,29 +45,12 @@ def _warp_forward(colour, alpha, grid, out_colour, out_alpha):
     for i in prange(D):
         for y in range(h):
             for x in range(w):
-                fx = (grid[i, y, x, 0] + 1.0) * 0.5 * W - 0.5
-                fy = (grid[i, y, x, 1] + 1.0) * 0.5 * H - 0.5
-                x0, y0 = math.floor(fx), math.floor(fy)
-                ax, ay = fx - x0, fy - y0
-                c0 = c1 = c2 = a = 0.0
-                for dy in range(2):
-                    yy = y0 + dy
-                    if yy < 0 or yy >= H:
-                        continue
-                    wy = ay if dy else 1.0 - ay
-                    for dx in range(2):
-                        xx = x0 + dx
-                        if xx < 0 or xx >= W:
-                            continue
-                        wt = wy * (ax if dx else 1.0 - ax)
-                        c0 += wt * colour[i, 0, yy, xx]
-                        c1 += wt * colour[i, 1, yy, xx]
-                        c2 += wt * colour[i, 2, yy, xx]
-                        a += wt * alpha[i, yy, xx]
-                out_colour[i, 0, y, x] = c0
-                out_colour[i, 1, y, x] = c1
-                out_colour[i, 2, y, x] = c2
-                out_alpha[i, y, x] = a
+                xa, xb, ya, yb, wx0, wx1, wy0, wy1 = _taps(grid[i, y, x, 0], grid[i, y, x, 1], H, W)
+                for c in range(3):
+                    out_colour[i, c, y, x] = (wy0 * (wx0 * colour[i, c, ya, xa] + wx1 * colour[i, c, ya, xb])
+                                              + wy1 * (wx0 * colour[i, c, yb, xa] + wx1 * colour[i, c, yb, xb]))
+                out_alpha[i, y, x] = (wy0 * (wx0 * alpha[i, ya, xa] + wx1 * alpha[i, ya, xb])
+                                      + wy1 * (wx0 * alpha[i, yb, xa] + wx1 * alpha[i, yb, xb]))
 
 
 @njit(cache=True, parallel=True)
@@ -61,26 +62,19 @@ def _warp_backward(grad_colour, grad_alpha, grid, plane_grad_colour, plane_grad_
         plane_grad_alpha[i] = 0.0
         for y in range(h):
             for x in range(w):
-                fx = (grid[i, y, x, 0] + 1.0) * 0.5 * W - 0.5
-                fy = (grid[i, y, x, 1] + 1.0) * 0.5 * H - 0.5
-                x0, y0 = math.floor(fx), math.floor(fy)
-                ax, ay = fx - x0, fy - y0
-                g0, g1, g2 = grad_colour[i, 0, y, x], grad_colour[i, 1, y, x], grad_colour[i, 2, y, x]
-                ga = grad_alpha[i, y, x]
-                for dy in range(2):
-                    yy = y0 + dy
-                    if yy < 0 or yy >= H:
-                        continue
-                    wy = ay if dy else 1.0 - ay
-                    for dx in range(2):
-                        xx = x0 + dx
-                        if xx < 0 or xx >= W:
-                            continue
-                        wt = wy * (ax if dx else 1.0 - ax)
-                        plane_grad_colour[i, 0, yy, xx] += wt * g0
-                        plane_grad_colour[i, 1, yy, xx] += wt * g1
-                        plane_grad_colour[i, 2, yy, xx] += wt * g2
-                        plane_grad_alpha[i, yy, xx] += wt * ga
+                xa, xb, ya, yb, wx0, wx1, wy0, wy1 = _taps(grid[i, y, x, 0], grid[i, y, x, 1], H, W)
+                w00, w01, w10, w11 = wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1
+                for c in range(3):
+                    g = grad_colour[i, c, y, x]
+                    plane_grad_colour[i, c, ya, xa] += w00 * g
+                    plane_grad_colour[i, c, ya, xb] += w01 * g
+                    plane_grad_colour[i, c, yb, xa] += w10 * g
+                    plane_grad_colour[i, c, yb, xb] += w11 * g
+                g = grad_alpha[i, y, x]
+                plane_grad_alpha[i, ya, xa] += w00 * g
+                plane_grad_alpha[i, ya, xb] += w01 * g
+                plane_grad_alpha[i, yb, xa] += w10 * g
+                plane_grad_alpha[i, yb, xb] += w11 * g
 
 
 class _Warp(torch.autograd.Function):
