@@ -93,12 +93,10 @@ class _Warp(torch.autograd.Function):
     def backward(ctx, grad_colour: torch.Tensor, grad_alpha: torch.Tensor):
         (g,) = ctx.saved_tensors
         D, H, W = ctx.plane_shape
-        # an output autograd did not use (None) has no gradient: zeros of its shape
-        gc = torch.zeros((D, 3) + tuple(g.shape[1:3])) if grad_colour is None else grad_colour.contiguous()
-        ga = torch.zeros((D,) + tuple(g.shape[1:3])) if grad_alpha is None else grad_alpha.contiguous()
+        # an output the loss does not use comes as zeros (autograd materializes them)
         pc = torch.empty((D, 3, H, W), dtype=torch.float32)
         pa = torch.empty((D, H, W), dtype=torch.float32)
-        _warp_backward(gc.numpy(), ga.numpy(), g.numpy(), pc.numpy(), pa.numpy())
+        _warp_backward(grad_colour.contiguous().numpy(), grad_alpha.contiguous().numpy(), g.numpy(), pc.numpy(), pa.numpy())
         return pc, pa, None
 
 
