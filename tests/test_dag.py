@@ -96,6 +96,24 @@ def test_keys_change_exactly_when_their_causes_do():
     assert keys(plan(stages, ["show"], {"p2": {"n": 5}}, None, m1)) == base
 
 
+def test_needs_for_leaves_out_the_inputs_a_setting_does_not_read(tmp_path):
+    # "b" reads "extra" only while its n is below 2
+    reads_extra = lambda p: ("a", "extra") if p.n < 2 else ("a",)  # noqa: E731
+    stages, m1, _ = toy_world(b=replace(toy("b", ["a", "extra"]), needs_for=reads_extra))
+    base = plan(stages, ["b"], {}, None, m1)
+    assert [s.stage.name for s in base] == ["a", "extra", "b"]
+    less = plan(stages, ["b"], {"b": {"n": 2}}, None, m1)
+    assert [s.stage.name for s in less] == ["a", "b"], "the input it does not read is not planned"
+    assert less[-1].input_keys.keys() == {"a"}
+    _, arts = execute(less, Cache(tmp_path), None, m1, show_progress=False)
+    assert json.loads(arts["b"].file("out.json").read_text())["value"] == "b2(a1())", "nor passed"
+    # without parameters (listings) every declared need counts
+    assert inputs_of(stages["b"], m1) == ["a", "extra"]
+    wrong, _, _ = toy_world(b=replace(toy("b", ["a"]), needs_for=lambda p: ("a", "extra")))
+    with pytest.raises(RuntimeError, match="not among its needs"):
+        plan(wrong, ["b"], {}, None, m1)
+
+
 def test_every_section_is_validated_before_any_fingerprint():
     calls = []
     stages, m1, _ = toy_world(a=toy("a", fingerprint=lambda src, p, m: calls.append(1) or "fp"))

@@ -546,10 +546,27 @@ def test_reference_surfaces_on_the_grid_take_the_mesh_into_the_pad_and_the_depth
     assert ReferenceSurfaces(DepthMaps(None, {}, {}, None)).on_grid(grid) is None
 
 
+def test_the_mpi_stage_plans_the_depth_and_mesh_stages_only_where_they_seed_it():
+    from pipeline.core.dag import resolve_order, validate_config
+    from pipeline.core.params import build_params
+    from pipeline.core.registry import methods, stages
+
+    every = stages()
+
+    def order(config):
+        built = validate_config(every, config)
+        return resolve_order(every, ["proxy"], methods()["mpi"], lambda n: built.get(n) or build_params(n, every[n].params, {}))
+
+    assert order({}) == ["ingest", "sfm", "split", "depth", "mesh", "mpi"]
+    assert order({"mpi": {"surface": "depth"}}) == ["ingest", "sfm", "split", "depth", "mpi"]
+    assert order({"mpi": {"surface_alpha": 0.0}}) == ["ingest", "sfm", "split", "mpi"]
+
+
 @pytest.mark.slow
 def test_mpi_stage_warns_on_a_capture_that_is_not_forward_facing(small_depth_run):
     """The sample capture's arc turns about 90 degrees: the stage warns and names the
-    methods made for it; its planes are exported as PNGs with their depths."""
+    methods made for it; its planes are exported as PNGs with their depths. Seeded from
+    the depth maps alone (mpi.surface=depth), the run computes no mesh."""
     import json
 
     from conftest import SMALL_DEPTH
@@ -558,8 +575,10 @@ def test_mpi_stage_warns_on_a_capture_that_is_not_forward_facing(small_depth_run
     from test_methods import SMALL
 
     photos, wd = small_depth_run
-    cfg = build_config(None, SMALL_DEPTH + SMALL["mpi"], {("run", "method"): "mpi"})
+    cfg = build_config(None, SMALL_DEPTH + SMALL["mpi"] + ("mpi.surface=depth",), {("run", "method"): "mpi"})
     _, arts = run_pipeline(photos, wd, cfg, until="mpi", show_progress=False)
+    assert "mesh" not in arts and set(arts["mpi"].meta["inputs"]) == {"sfm", "split", "ingest", "depth"}
+    assert json.loads(arts["mpi"].file("mpi.json").read_text())["mpis"][0]["seeded_share"] > 0
     warnings = " ".join(arts["mpi"].meta["warnings"])
     assert "not forward-facing" in warnings and "--method gs" in warnings
     folder = arts["mpi"].path / "planes" / "mpi_0"

@@ -20,6 +20,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from .cache import Artifact, Cache, folder_size, stage_key
 from .errors import IbrError, InputError, StageFailed, StageInterrupted
@@ -54,10 +55,16 @@ class StageRecord:
     warnings: list[str] = field(default_factory=list)
 
 
-def inputs_of(stage: Stage, method: Method | None) -> list[str]:
-    """The real stage names `stage` needs, PROXY and RENDERER expanded with `method`."""
+def inputs_of(stage: Stage, method: Method | None, params=None) -> list[str]:
+    """The real stage names `stage` needs, PROXY and RENDERER expanded with `method`; with
+    its `params`, only those Stage.needs_for says they read."""
+    needs = stage.needs
+    if params is not None and stage.needs_for is not None:
+        needs = tuple(stage.needs_for(params))
+        if not set(needs) <= set(stage.needs):
+            raise RuntimeError(f"stage {stage.name}: needs_for names {sorted(set(needs) - set(stage.needs))}, which are not among its needs")
     out: list[str] = []
-    for dep in stage.needs:
+    for dep in needs:
         if dep in (PROXY, RENDERER):
             if method is None:
                 raise InputError(f"stage {stage.name} needs a method's proxy: pass --method")
@@ -68,8 +75,10 @@ def inputs_of(stage: Stage, method: Method | None) -> list[str]:
     return out
 
 
-def resolve_order(stages: dict[str, Stage], targets: list[str], method: Method | None) -> list[str]:
-    """Stage names needed for `targets` (stage names or PROXY), in dependency order."""
+def resolve_order(stages: dict[str, Stage], targets: list[str], method: Method | None,
+                  params_of: Callable[[str], object] | None = None) -> list[str]:
+    """Stage names needed for `targets` (stage names or PROXY), in dependency order;
+    params_of(name), where given, gives each stage's parameters for its needs_for."""
     order: list[str] = []
     visiting: set[str] = set()
 
@@ -85,7 +94,7 @@ def resolve_order(stages: dict[str, Stage], targets: list[str], method: Method |
         if name in visiting:
             raise RuntimeError(f"stage dependency cycle through {name}")
         visiting.add(name)
-        for dep in inputs_of(stages[name], method):
+        for dep in inputs_of(stages[name], method, params_of(name) if params_of else None):
             visit(dep)
         visiting.discard(name)
         order.append(name)
@@ -117,13 +126,19 @@ def plan(
 ) -> list[PlannedStage]:
     """Parameters and keys of every stage the targets need. Computes no stage; every
     parameter is validated before any fingerprint (which may hash the photos) is taken."""
-    order = resolve_order(stages, targets, method)
     built = validate_config(stages, config)
-    params = {name: built[name] if name in built else build_params(name, stages[name].params, {}) for name in order}
+
+    def params_of(name: str):
+        if name not in built:
+            built[name] = build_params(name, stages[name].params, {})
+        return built[name]
+
+    order = resolve_order(stages, targets, method, params_of)
+    params = {name: params_of(name) for name in order}
     planned: dict[str, PlannedStage] = {}
     for name in order:
         st = stages[name]
-        input_keys = {dep: planned[dep].key for dep in inputs_of(st, method)}
+        input_keys = {dep: planned[dep].key for dep in inputs_of(st, method, params[name])}
         fp = st.fingerprint(source, params[name], method) if st.fingerprint else None
         key = stage_key(name, st.version, params_dict(params[name]), input_keys, fp)
         planned[name] = PlannedStage(st, params[name], key, input_keys, fp)

@@ -37,8 +37,10 @@ RENDERER = "renderer"
 class Stage:
     """Declaration of one stage.
 
-    needs: stage names, PROXY or RENDERER. summary: one line for `ibr methods` and
-    `ibr params`. fingerprint(source, params, method) -> JSON value: what outside the cache
+    needs: stage names, PROXY or RENDERER. needs_for(params) -> the part of `needs` a
+    run with these parameters reads (default: all of it); the rest is neither planned nor
+    passed, so a setting that reads less computes less. summary: one line for `ibr methods`
+    and `ibr params`. fingerprint(source, params, method) -> JSON value: what outside the cache
     decides the output (ingest: the photos' hashes; video/evaluate: the renderer's version).
     exports: (file in the artifact, path under <workdir>/out/) copied after each run.
     isolated: run in a child process (pipeline.core.isolate), for stages whose native code
@@ -56,6 +58,7 @@ class Stage:
     exports: tuple[tuple[str, str], ...] = ()
     isolated: bool = False
     space: Callable[[dict[str, Artifact], object, Path | None], int] | None = None
+    needs_for: Callable[[object], tuple[str, ...]] | None = None
 
     def params_of(self, artifact: Artifact):
         """The parameter dataclass an artifact of this stage was computed with."""

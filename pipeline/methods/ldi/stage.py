@@ -224,6 +224,9 @@ STAGE = Stage(
     needs=("depth", "sfm", "split", "path"),
     run=run,
     summary="layered depth images in reference cameras from the filtered depth maps",
+    # the fly-through only where the references are chosen to cover it: a spread choice
+    # keeps its LDIs when the path changes
+    needs_for=lambda p: ("depth", "sfm", "split") + (("path",) if p.choose_references == "path" else ()),
 )
 
 

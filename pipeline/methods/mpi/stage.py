@@ -8,7 +8,8 @@ from the SfM points it sees (robust percentiles, widened by `depth_margin`), on 
 grid at `max_size` pixels widened by `pad` on every side. Each MPI is initialised from the
 plane sweep of its `neighbors` nearest training views, with the reference's own surface
 (`surface_alpha`) put in where it is known: the fused mesh (the mesh stage) ray-cast through
-the MPI's grid, the reference's depth map where the mesh misses (`surface`); then optimised
+the MPI's grid, the reference's depth map where the mesh misses (`surface`; the stage
+reads the mesh, and the depth maps, only where they seed it); then optimised
 on those views (fit.py: L1 + SSIM, total variation and sparsity priors on alpha; plane
 pixels fainter than `prune_alpha` made transparent two thirds into the fit). A capture whose views turn more
 than `max_spread_deg` from their mean direction is not forward-facing: the stage warns
@@ -243,6 +244,15 @@ def space_needed(inputs, params: MpiParams, source) -> int:
     return int(params.references * params.planes * side * side * (4 * 2 + 1))
 
 
+def surface_needs(p: MpiParams) -> tuple[str, ...]:
+    """The stages an mpi run reads: the depth maps and the mesh only where its surfaces
+    come from them."""
+    base = ("sfm", "split", "ingest")
+    if p.surface_alpha <= 0:
+        return base
+    return base + (("depth", "mesh") if p.surface == "mesh" else ("depth",))
+
+
 STAGE = Stage(
     name="mpi",
     version="6",
@@ -252,4 +262,5 @@ STAGE = Stage(
     summary="multiplane images in one or more reference cameras, seeded with the fused mesh's surface and fitted to the training photos",
     exports=(("planes", "planes"),),
     space=space_needed,
+    needs_for=surface_needs,
 )
