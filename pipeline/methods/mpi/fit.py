@@ -170,8 +170,10 @@ def plane_residuals(model: MpiModel, views: list[tuple[Camera, np.ndarray]], bac
     total = np.zeros((D, H, W), np.float32)
     count = np.zeros((D, H, W), np.float32)
     with torch.no_grad():
+        colour, alpha = torch.sigmoid(model.colour), torch.sigmoid(model.alpha).squeeze(1)
         for cam, img in views:
-            rgb, _ = model.render(cam, bg)
+            # the fit's kernels: MpiModel.render's images, without its two grid_sample calls
+            rgb = over(*warp(colour, alpha, _grid(model.grid.homographies(cam), model.grid, cam)), bg)
             err = np.ascontiguousarray(np.abs(rgb.numpy().transpose(1, 2, 0) - img).mean(-1), np.float32)
             for i, (inside, warped) in enumerate(_onto_planes(model.grid, cam, err)):
                 total[i] += warped
