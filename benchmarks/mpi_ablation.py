@@ -71,7 +71,11 @@ def main() -> None:
 
     torch.set_num_threads(2)
     keep_freed_memory()  # as run_pipeline does
-    keys = {s["stage"]: s["key"] for s in json.loads((a.workdir / "out" / "run.json").read_text())["stages"]}
+    run = json.loads((a.workdir / "out" / "run.json").read_text())
+    if run["config"].get("method") != "mpi":
+        sys.exit(f"{a.workdir}: its last run was --method {run['config'].get('method')}, not mpi; "
+                 f"run `ibr run PHOTOS --workdir {a.workdir} --method mpi` first")
+    keys = {s["stage"]: s["key"] for s in run["stages"]}
     cache = Cache(a.workdir)
     sfm = read_sfm(cache.load("sfm", keys["sfm"]))
     split = read_split(cache.load("split", keys["split"]))
@@ -80,6 +84,11 @@ def main() -> None:
     if "depth" not in surface_inputs:
         print("no depth stage in the workdir's last run: the MPIs start from the plane sweep alone", flush=True)
     cams = [c for c in sfm.cameras if c.name in set(split.train)]
+    # read once for every configuration: the training views' depth maps (any may be a
+    # reference) and, where the last run had one, the mesh
+    every_surface = None
+    if "depth" in surface_inputs:
+        every_surface = ReferenceSurfaces.read(surface_inputs, [c.name for c in cams], "mesh" if "mesh" in surface_inputs else "depth")
     heldout = list(sfm.iter_views(split.test))
     path = fly_through_cameras(cache.load("path", keys["path"]), 20)
     background = np.full(3, 0.5, np.float32)
@@ -91,8 +100,10 @@ def main() -> None:
         fitted_views = []
         references = spread_cameras(cams, p.references)
         surfaces = None
-        if "depth" in surface_inputs and p.surface_alpha > 0:
-            surfaces = ReferenceSurfaces.read(surface_inputs, [cams[r].name for r in references], p.surface)
+        if every_surface is not None and p.surface_alpha > 0:
+            if p.surface == "mesh" and every_surface.mesh is None:
+                sys.exit(f"{name}: mpi.surface=mesh, but the workdir's last run computed no mesh")
+            surfaces = every_surface if p.surface == "mesh" else ReferenceSurfaces(every_surface.depth)
         for k, r in enumerate(references):
             fitted = fit_mpi(sfm, cams, r, p, background, p.seed + k, surfaces)
             if fitted is not None:
