@@ -312,6 +312,48 @@ def test_pruned_plane_pixels_stay_transparent_and_the_fit_still_fits():
         assert err < 0.03, err
 
 
+def test_colour_sweeps_reach_the_photos_colours_with_the_alphas_held():
+    """An MPI with the true alphas (plane 4 opaque in front of a half-transparent plane 6)
+    and grey colours: a few least-squares sweeps over the colours bring its views to the
+    photos, which gradient steps do not in as many passes, and leave the alphas as they
+    were; a prior towards the current colours slows them."""
+    from pipeline.methods.mpi.fit import solve_colours
+
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 8, pad=0)
+    planes = _textured_plane(grid, 6, seed=3)
+    planes[6] = (planes[6].astype(np.float32) * 0.5).astype(np.uint8)  # half transparent, premultiplied
+    front = _textured_plane(grid, 4, seed=5)
+    planes[4, :, : W // 2] = front[4, :, : W // 2]  # opaque on the left half only
+    truth = Mpi(grid, planes)
+    bg = np.array([0.2, 0.3, 0.4], np.float32)
+    views = []
+    for k, eye in enumerate([(0, 0, 0), (0.3, 0, 0), (-0.3, 0.1, 0), (0, -0.3, 0.05)]):
+        cam = _camera(eye, name=f"v{k}")
+        views.append((cam, render_mpi(truth, cam, bg).rgb))
+    rgba = np.zeros((len(grid.depths), 4, H, W), np.float32)
+    rgba[:, :3] = 0.5
+    rgba[:, 3] = planes[..., 3] / 255
+    model = MpiModel(grid, rgba)
+    alpha_before = model.alpha.detach().clone()
+
+    def error(m):
+        with torch.no_grad():
+            return np.mean([np.abs(m.render(cam, torch.from_numpy(bg))[0].numpy().transpose(1, 2, 0) - img).mean() for cam, img in views])
+
+    start = error(model)
+    solve_colours(model, views, bg, sweeps=4, prior=0.0)
+    assert error(model) < 0.1 * start, (error(model), start)
+    assert torch.equal(model.alpha, alpha_before)
+    stepped = MpiModel(grid, rgba)
+    fit(stepped, views, bg, FitOptions(iterations=16, lambda_tv=0, lambda_sparsity=0))
+    assert error(model) < 0.5 * error(stepped)
+    # a prior worth as many views as see each pixel halves the first sweep's step
+    full, pulled = MpiModel(grid, rgba), MpiModel(grid, rgba)
+    solve_colours(full, views, bg, sweeps=1, prior=0.0)
+    solve_colours(pulled, views, bg, sweeps=1, prior=len(views))
+    assert error(full) < error(pulled) < 0.8 * start
+
+
 def test_prune_clears_below_the_threshold_only():
     grid = PlaneGrid.around(REF, 2.0, 20.0, 3, pad=0)
     rgba = np.full((3, 4, grid.camera.height, grid.camera.width), 0.5, np.float32)

@@ -7,10 +7,12 @@ background showing through what is left. The loss is (1 - l) L1 + l (1 - SSIM) a
 photo, plus priors on alpha: total variation (smooth layers, no speckle) and a sparsity
 term that prefers each pixel's opacity on few planes (no fog of floaters). Part way
 through, the faintest plane pixels are made transparent for good (prune), so that the
-renderer finds empty space to skip. The steps warp, composite and take the priors in
-numba kernels with their gradients written out (warp.py, over.py, priors.py): with torch
-ops each is a dozen passes over the stack, bound by memory, and grid_sample's backward
-pass on the CPU is slow.
+renderer finds empty space to skip. After the steps, a few least-squares sweeps over the
+colours with the alphas held (solve_colours) fit what the short descent leaves of them:
+the rendered colour is linear in the plane colours. The steps warp, composite and take
+the priors in numba kernels with their gradients written out (warp.py, over.py,
+priors.py): with torch ops each is a dozen passes over the stack, bound by memory, and
+grid_sample's backward pass on the CPU is slow.
 
 Initialisation is the plane sweep of the photos (Stereo Magnification's input volume): each
 plane's colour is the mean of the photos warped onto it, and its alpha follows their
@@ -65,6 +67,11 @@ class FitOptions:
     with no steps, the initialisation itself is pruned)."""
     prune_at: float = 2 / 3
     """The share of the steps after which the pruning happens."""
+    colour_sweeps: int = 0
+    """After the steps, this many least-squares sweeps over the plane colours with the
+    alphas held (solve_colours)."""
+    colour_prior: float = 4.0
+    """Each sweep's pull towards the current colour, worth this many views (solve_colours)."""
     seed: int = 0
     """Random seed of the view order."""
 
@@ -309,7 +316,50 @@ def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.
             progress(step, losses[-1])
     if opt.prune_alpha > 0 and opt.iterations == 0:
         prune(model, opt.prune_alpha)
+    if opt.colour_sweeps > 0:
+        solve_colours(model, views, background, opt.colour_sweeps, opt.colour_prior)
     return losses
+
+
+def solve_colours(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray, sweeps: int,
+                  prior: float) -> None:
+    """Move the plane colours towards the least-squares fit of `views` with the alphas
+    held, in place: `sweeps` simultaneous (SIRT) sweeps. The rendered colour is linear in
+    the plane colours, C = sum_i w_i c_i + T b with w_i the plane weights; each sweep
+    moves every plane pixel's colour by the views' residuals t - C carried back onto it,
+    each weighted by w_i, over the same sum of w_i times the pixel's coverage plus
+    `prior`, which corrects a pixel that one plane shows by its whole residual (prior 0)
+    and shares it among the planes that show it together. The sum is about the number of
+    views that see the plane pixel, so `prior` is a pull towards the current colour worth
+    that many views: a pixel few views see, such as in the pad, where a wrong alpha lets
+    their residuals bake in, moves less. A gradient step moves a logit by about the
+    learning rate; a sweep moves a colour all the way where many views see it."""
+    bg = torch.from_numpy(np.asarray(background, np.float32))[:, None, None]
+    grids = [_grid(model.grid.homographies(cam), model.grid, cam) for cam, _ in views]
+    targets = [torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), np.float32)) for _, img in views]
+    with torch.no_grad():
+        alpha = torch.sigmoid(model.alpha).squeeze(1)
+        colour = torch.sigmoid(model.colour)
+    for _ in range(sweeps):
+        num, den = torch.zeros_like(colour), torch.zeros_like(alpha)
+        c, a = colour.clone().requires_grad_(), alpha.clone().requires_grad_()
+        for g, t in zip(grids, targets):
+            wc, wa = warp(c, a, g)
+            with torch.no_grad():
+                trans = torch.cumprod(torch.cat([torch.ones_like(wa[:1]), 1 - wa[:-1]]), 0)
+                wt = wa * trans
+                cover = wt.sum(0)
+                rgb = (wt[:, None] * wc).sum(0) + (1 - cover)[None] * bg
+            # the warp is linear in the planes: its backward carries target pixels back
+            # onto the plane pixels they sample (the transpose of the warp)
+            back_c, back_a = torch.autograd.grad((wc, wa), (c, a), (wt[:, None] * (t - rgb)[None], wt * cover[None]))
+            num += back_c
+            den += back_a
+        with torch.no_grad():
+            step = num / (den + prior).clamp_min(1e-6)[:, None]
+            colour = torch.where(den[:, None] > 1e-4, colour + step, colour).clamp(1e-4, 1 - 1e-4)
+    with torch.no_grad():
+        model.colour.copy_(torch.logit(colour))
 
 
 # an alpha logit this low is 0 in the stored uint8 and has no gradient left to revive it

@@ -11,7 +11,8 @@ plane sweep of its `neighbors` nearest training views, with the reference's own 
 the MPI's grid, the reference's depth map where the mesh misses (`surface`; the stage
 reads the mesh, and the depth maps, only where they seed it); then optimised
 on those views (fit.py: L1 + SSIM, total variation and sparsity priors on alpha; plane
-pixels fainter than `prune_alpha` made transparent two thirds into the fit). A capture whose views turn more
+pixels fainter than `prune_alpha` made transparent two thirds into the fit; then
+`colour_sweeps` least-squares sweeps over the colours). A capture whose views turn more
 than `max_spread_deg` from their mean direction is not forward-facing: the stage warns
 and names the methods made for it.
 
@@ -59,6 +60,8 @@ class MpiParams(Params):
     surface_alpha: float = param(0.9, "where the reference's surface is known (`surface`), the plane at it starts at this alpha with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
     iterations: int = param(60, "gradient steps per MPI after its initialisation, one training view each", ge=0)
     lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
+    colour_sweeps: int = param(2, "least-squares sweeps over the plane colours after the gradient steps, the alphas held (0: none)", ge=0)
+    colour_prior: float = param(4.0, "each colour sweep's pull towards the fitted colour, worth this many training views: plane pixels few views see move less (0: the full least-squares step)", ge=0)
     lambda_ssim: float = param(0.2, "loss = (1 - l) L1 + l (1 - SSIM)", ge=0, le=1)
     lambda_tv: float = param(0.01, "weight of the total variation of alpha (smooth layers)", ge=0)
     lambda_sparsity: float = param(0.002, "weight of a (1 - a): alpha near 0 or 1 (no fog)", ge=0)
@@ -149,7 +152,8 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     names = [cams[i].name for i in np.argsort(np.linalg.norm(centers - cams[r].center, axis=1))[: p.neighbors]]
     views = list(sfm.iter_views(names, max_size=p.max_size))
     opts = FitOptions(iterations=p.iterations, lr=p.lr, lambda_ssim=p.lambda_ssim, lambda_tv=p.lambda_tv,
-                      lambda_sparsity=p.lambda_sparsity, prune_alpha=p.prune_alpha, seed=seed)
+                      lambda_sparsity=p.lambda_sparsity, prune_alpha=p.prune_alpha,
+                      colour_sweeps=p.colour_sweeps, colour_prior=p.colour_prior, seed=seed)
     init = plane_sweep_init(grid, views, opts.init_temperature, opts.init_window)
     seeded = 0.0
     surface = surfaces.on_grid(grid) if surfaces is not None and p.surface_alpha > 0 else None
@@ -255,7 +259,7 @@ def surface_needs(p: MpiParams) -> tuple[str, ...]:
 
 STAGE = Stage(
     name="mpi",
-    version="6",
+    version="7",
     params=MpiParams,
     needs=("sfm", "split", "ingest", "depth", "mesh"),
     run=run,
