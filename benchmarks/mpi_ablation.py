@@ -72,10 +72,11 @@ def main() -> None:
     torch.set_num_threads(2)
     keep_freed_memory()  # as run_pipeline does
     run = json.loads((a.workdir / "out" / "run.json").read_text())
-    if run["config"].get("method") != "mpi":
-        sys.exit(f"{a.workdir}: its last run was --method {run['config'].get('method')}, not mpi; "
-                 f"run `ibr run PHOTOS --workdir {a.workdir} --method mpi` first")
     keys = {s["stage"]: s["key"] for s in run["stages"]}
+    if run["config"].get("method") != "mpi" or not {"sfm", "split", "path"} <= keys.keys():
+        # benchmarks/path_fidelity.py, for one, leaves a run.json of the stages up to the path
+        sys.exit(f"{a.workdir}: its last run was not a whole `--method mpi` run (its stages: {', '.join(keys)}); "
+                 f"run `ibr run PHOTOS --workdir {a.workdir} --method mpi` first")
     cache = Cache(a.workdir)
     sfm = read_sfm(cache.load("sfm", keys["sfm"]))
     split = read_split(cache.load("split", keys["split"]))
