@@ -43,7 +43,7 @@ from .warp import warp
 @dataclass(frozen=True)
 class FitOptions:
     """How one MPI is fitted (the stage's MpiParams set iterations, lr, the lambdas,
-    prune_alpha and seed)."""
+    prune_alpha, the colour sweeps and their prior, and seed)."""
 
     iterations: int = 600
     """Adam steps after the plane-sweep initialisation (0: the initialisation alone)."""
