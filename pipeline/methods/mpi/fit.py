@@ -203,7 +203,9 @@ def plane_sweep_init(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]], te
     for cam, img in views:
         for i, (inside, warped) in enumerate(_onto_planes(grid, cam, img)):
             total[i] += warped
-            sq[i] += (warped * warped).sum(-1)
+            # three products summed: numpy's reduction over a last axis of length 3 is
+            # several times slower
+            sq[i] += warped[..., 0] * warped[..., 0] + warped[..., 1] * warped[..., 1] + warped[..., 2] * warped[..., 2]
             count[i] += inside
     mean = total
     seen = count > 0
