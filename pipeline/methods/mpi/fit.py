@@ -319,12 +319,12 @@ def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.
     if opt.prune_alpha > 0 and opt.iterations == 0:
         prune(model, opt.prune_alpha)
     if opt.colour_sweeps > 0:
-        solve_colours(model, views, background, opt.colour_sweeps, opt.colour_prior)
+        solve_colours(model, views, background, opt.colour_sweeps, opt.colour_prior, grids)
     return losses
 
 
 def solve_colours(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray, sweeps: int,
-                  prior: float) -> None:
+                  prior: float, grids: list[torch.Tensor] | None = None) -> None:
     """Move the plane colours towards the least-squares fit of `views` with the alphas
     held, in place: `sweeps` simultaneous (SIRT) sweeps. The rendered colour is linear in
     the plane colours, C = sum_i w_i c_i + T b with w_i the plane weights; each sweep
@@ -335,9 +335,11 @@ def solve_colours(model: MpiModel, views: list[tuple[Camera, np.ndarray]], backg
     views that see the plane pixel, so `prior` is a pull towards the current colour worth
     that many views: a pixel few views see, such as in the pad, where a wrong alpha lets
     their residuals bake in, moves less. A gradient step moves a logit by about the
-    learning rate; a sweep moves a colour all the way where many views see it."""
-    bg = torch.from_numpy(np.asarray(background, np.float32))[:, None, None]
-    grids = [_grid(model.grid.homographies(cam), model.grid, cam) for cam, _ in views]
+    learning rate; a sweep moves a colour all the way where many views see it. grids: the
+    views' _grid coordinates where the caller has them (the fit does)."""
+    bg = torch.from_numpy(np.asarray(background, np.float32))
+    if grids is None:
+        grids = [_grid(model.grid.homographies(cam), model.grid, cam) for cam, _ in views]
     targets = [torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), np.float32)) for _, img in views]
     with torch.no_grad():
         alpha = torch.sigmoid(model.alpha).squeeze(1)
@@ -348,10 +350,7 @@ def solve_colours(model: MpiModel, views: list[tuple[Camera, np.ndarray]], backg
         for g, t in zip(grids, targets):
             wc, wa = warp(c, a, g)
             with torch.no_grad():
-                trans = torch.cumprod(torch.cat([torch.ones_like(wa[:1]), 1 - wa[:-1]]), 0)
-                wt = wa * trans
-                cover = wt.sum(0)
-                rgb = (wt[:, None] * wc).sum(0) + (1 - cover)[None] * bg
+                rgb, cover, wt = composite(wc, wa, bg)
             # the warp is linear in the planes: its backward carries target pixels back
             # onto the plane pixels they sample (the transpose of the warp)
             back_c, back_a = torch.autograd.grad((wc, wa), (c, a), (wt[:, None] * (t - rgb)[None], wt * cover[None]))
