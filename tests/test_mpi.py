@@ -589,15 +589,13 @@ def test_reference_surfaces_on_the_grid_take_the_mesh_into_the_pad_and_the_depth
 
 
 def test_the_mpi_stage_plans_the_depth_and_mesh_stages_only_where_they_seed_it():
-    from pipeline.core.dag import resolve_order, validate_config
-    from pipeline.core.params import build_params
+    from pipeline.core.dag import params_lookup, resolve_order
     from pipeline.core.registry import methods, stages
 
     every = stages()
 
     def order(config):
-        built = validate_config(every, config)
-        return resolve_order(every, ["proxy"], methods()["mpi"], lambda n: built.get(n) or build_params(n, every[n].params, {}))
+        return resolve_order(every, ["proxy"], methods()["mpi"], params_lookup(every, config))
 
     assert order({}) == ["ingest", "sfm", "split", "depth", "mesh", "mpi"]
     assert order({"mpi": {"surface": "depth"}}) == ["ingest", "sfm", "split", "depth", "mpi"]

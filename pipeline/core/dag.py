@@ -117,6 +117,20 @@ def validate_config(stages: dict[str, Stage], config: dict) -> dict[str, object]
     return out
 
 
+def params_lookup(stages: dict[str, Stage], config: dict) -> Callable[[str], object]:
+    """name -> that stage's parameter dataclass under `config`: every section validated
+    now, a stage without one given its defaults when first asked (resolve_order's
+    params_of)."""
+    built = validate_config(stages, config)
+
+    def params_of(name: str):
+        if name not in built:
+            built[name] = build_params(name, stages[name].params, {})
+        return built[name]
+
+    return params_of
+
+
 def plan(
     stages: dict[str, Stage],
     targets: list[str],
@@ -126,13 +140,7 @@ def plan(
 ) -> list[PlannedStage]:
     """Parameters and keys of every stage the targets need. Computes no stage; every
     parameter is validated before any fingerprint (which may hash the photos) is taken."""
-    built = validate_config(stages, config)
-
-    def params_of(name: str):
-        if name not in built:
-            built[name] = build_params(name, stages[name].params, {})
-        return built[name]
-
+    params_of = params_lookup(stages, config)
     order = resolve_order(stages, targets, method, params_of)
     params = {name: params_of(name) for name in order}
     planned: dict[str, PlannedStage] = {}
