@@ -186,8 +186,37 @@ def test_cpp_kernel_draws_what_the_numba_kernel_draws(dx, dy, dz, seed, size):
             _Planes(Mpi(grid, planes, confidence), kernel).draw(target, 0.5, *acc)
             sums.append(acc[3])
         assert sums[0].max() > 0.1 and sums[0].min() >= 0.5 * CONF_FLOOR - 1e-7
-        # a pixel whose transmittance is one half within rounding may take the next plane's
-        assert np.mean(np.abs(sums[1] - sums[0]) < 2e-3) > 0.99
+        np.testing.assert_allclose(sums[1], sums[0], atol=2e-3)
+
+
+def test_a_pixels_confidence_is_composited_as_its_colour(kernels):
+    """The weight an MPI draws a pixel with is CONF_FLOOR plus its planes' confidences
+    averaged by their weights in the composite: the pixel's colour, were each plane
+    pixel's colour its confidence. Seen from the reference camera, where every plane's
+    texel falls on the pixel and no sample interpolates."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 6, pad=12)
+    rng = np.random.default_rng(3)
+    planes = _sparse_planes(grid, 6, rng)
+    planes[-1, ..., 3] = 255
+    confidence = rng.integers(0, 256, planes.shape[:3]).astype(np.uint8)
+    probe = planes.copy()  # the same alphas, the confidence as the (premultiplied) red
+    probe[..., 0] = np.round(confidence * (planes[..., 3] / 255.0))
+
+    def draw(mpi):
+        acc = [np.zeros((H, W, 3), np.float32)] + [np.zeros((H, W), np.float32) for _ in range(3)]
+        _Planes(mpi, kernels).draw(REF, 1.0, *acc)
+        return acc
+
+    weighted, shown = draw(Mpi(grid, planes, confidence)), draw(Mpi(grid, probe))
+    expected = shown[0][..., 0] / shown[1] + CONF_FLOOR
+    np.testing.assert_allclose(weighted[3], expected, atol=3e-3)
+    # not the confidence of one plane, such as the one where the transmittance falls below
+    # one half (the surface the pixel mostly shows)
+    a = planes[:, 12:-12, 12:-12, 3] / 255.0
+    before = np.cumprod(np.concatenate([np.ones_like(a[:1]), 1 - a[:-1]]), 0)
+    crossing = np.argmax(before * (1 - a) < 0.5, axis=0)
+    mostly = np.take_along_axis(confidence[:, 12:-12, 12:-12], crossing[None], 0)[0] / 255.0 + CONF_FLOOR
+    assert np.mean(np.abs(weighted[3] - mostly) > 0.05) > 0.02
 
 
 def test_without_the_cpp_kernel_the_numba_one_renders(monkeypatch, tmp_path, caplog):

@@ -4,10 +4,11 @@ back until a pixel is opaque, which also gives the coverage and the expected dep
 plane is skipped for a whole tile where the tile's footprint on it (the hull of its
 corners' images) holds no alpha, looked up in a summed-area table of the plane's occupied
 blocks. With several MPIs the nearest two (pipeline.render.view_costs) are rendered and
-blended per pixel: each by its inverse cost times its confidence where the pixel's
-transmittance falls below one half (how surely its reference saw the surface the pixel
-mostly shows and how well the MPI reproduced its training views there, Mpi.confidence),
-so that where one MPI shows what its reference could not see (behind a foreground edge,
+blended per pixel: each by its inverse cost times its confidence there (how surely its
+reference saw the surfaces the pixel shows and how well the MPI reproduced its training
+views there, Mpi.confidence: the planes' confidences composited as their colours are,
+over the pixel's coverage, so that the weight changes as smoothly as the image across an
+outline), so that where one MPI shows what its reference could not see (behind a foreground edge,
 beyond its frame) or fits badly, the other's view of it wins; where neither is sure, the
 third nearest joins the blend there.
 
@@ -88,9 +89,8 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
     GW + 1) their occupancy_tables; homographies (D, 3, 3) take target pixels to plane
     pixels (COLMAP convention, centres at +0.5); plane i's z-depth at target pixel (u, v)
     is num[i] / (den_coeffs . (u, v, 1)). Adds the composite to the accumulators, weighted
-    by `weight` (where use_confidence, times CONF_FLOOR plus the confidence (D, PH, PW)
-    uint8 of the plane where the pixel's transmittance falls below one half, the surface
-    it mostly shows; where use_gate, times the pixel of `gate` (H, W), and pixels whose
+    by `weight` (where use_confidence, times CONF_FLOOR plus the planes' confidence (D,
+    PH, PW) uint8 averaged by their weights in the pixel's composite; where use_gate, times the pixel of `gate` (H, W), and pixels whose
     gate is 0 are not drawn): rgb (H, W, 3) the premultiplied colour, cover (H, W)
     the coverage, depth (H, W) coverage times the expected depth and wsum (H, W) the
     weights (finish_composite turns them into an image); where use_surest, surest (H, W)
@@ -219,9 +219,8 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
                     G[k] += ts * s1
                     Bl[k] += ts * s2
                     Z[k] += t * a * num[i]
-                    if use_confidence and t >= 0.5 and t * (1.0 - a) < 0.5:
-                        # the surface the pixel mostly shows: its confidence weighs the pixel
-                        Cf[k] = bilinear_tap(confidence[i], x0, y0, fx, fy) * (1.0 / 255.0)
+                    if use_confidence:  # weighted as the plane's colour is
+                        Cf[k] += t * a * bilinear_tap(confidence[i], x0, y0, fx, fy) * (1.0 / 255.0)
                     t *= 1.0 - a
                     T[k] = t
                     if t < T_MIN:
@@ -232,7 +231,7 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
             if use_gate and not gate[y, x] > 0.0:
                 continue
             c = 1.0 - T[k]
-            conf = Cf[k] + CONF_FLOOR if use_confidence else 1.0
+            conf = (Cf[k] / c if c > 1e-6 else 0.0) + CONF_FLOOR if use_confidence else 1.0
             wk = weight * conf
             if use_gate:
                 wk *= gate[y, x]

@@ -8,7 +8,7 @@
 // composited until a pixel's transmittance is below T_MIN; a plane is skipped for a
 // whole tile where the tile's footprint on it holds no alpha (the summed-area table of
 // its occupied blocks). With confidence planes, each pixel's composite is added with the
-// weight times the confidence where its transmittance falls below one half (plus
+// weight times the planes' confidences averaged by their weights in the composite (plus
 // CONF_FLOOR), and that weight to `wsum`; with a gate, the weight is also times the
 // gate's pixel, and pixels whose gate is 0 are not drawn. `surest`, where given, keeps
 // each drawn pixel's largest confidence (plus CONF_FLOOR; 1 without confidence planes).
@@ -188,7 +188,7 @@ struct Bilinear {
 
 // A tile's composite: per pixel (row-major, TILE x TILE) the transmittance, the
 // premultiplied colour, the sum of the planes' z-depths times their contributions, and
-// the confidence where the transmittance fell below one half.
+// the planes' confidences averaged by their contributions.
 struct Composite {
     const float *T, *R, *G, *B, *Z, *C;
 };
@@ -271,10 +271,6 @@ void render_tile(const Frame& f, int64_t tile) {
     const int64_t xa = (tile % ntx) * TILE, ya = (tile / ntx) * TILE;
     const int64_t xb = std::min(f.W, xa + TILE), yb = std::min(f.H, ya + TILE);
     alignas(32) float T[NPX], R[NPX], G[NPX], B[NPX], Z[NPX], C[NPX];
-    // where each pixel's transmittance fell below one half: the confidence texel (plane
-    // and texel, -1: nowhere) and the bilinear fractions, sampled once after the planes
-    alignas(32) int32_t CK[NPX];
-    alignas(32) float CX[NPX], CY[NPX];
     int row_live[TILE];  // pixels of each tile row still compositing
     int active = 0;
     for (int r = 0; r < TILE; ++r) {
@@ -284,8 +280,7 @@ void render_tile(const Frame& f, int64_t tile) {
             // pixels outside the image, or closed by the gate, start (and stay) finished
             const bool inside = xa + l < xb && ya + r < yb && (!f.gate || f.gate[(ya + r) * f.W + xa + l] > 0.f);
             T[p] = inside ? 1.f : 0.f;
-            R[p] = G[p] = B[p] = Z[p] = C[p] = CX[p] = CY[p] = 0.f;
-            CK[p] = -1;
+            R[p] = G[p] = B[p] = Z[p] = C[p] = 0.f;
             row_live[r] += inside;
         }
         active += row_live[r];
@@ -304,8 +299,12 @@ void render_tile(const Frame& f, int64_t tile) {
     const __m256 half = _mm256_set1_ps(0.5f), t_min = _mm256_set1_ps(T_MIN), inv255 = _mm256_set1_ps(1.f / 255.f);
     const __m256 plane_w = _mm256_set1_ps(float(f.PW)), plane_h = _mm256_set1_ps(float(f.PH));
     const __m256i one_i = _mm256_set1_epi32(1), stride_i = _mm256_set1_epi32(stride);
+    const __m256i byte = _mm256_set1_epi32(255);
+    auto conf_lo = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(v, byte)); };
+    auto conf_hi = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32(v, 8), byte)); };
     for (int j = 0; j < n_seen && active > 0; ++j) {
         const int64_t i = seen[j];
+        const __m256i conf_offset = _mm256_set1_epi32(int(i * (f.PH + 2) * (f.PW + 2)));
         // a gated draw samples a few pixels of the tile: their whole footprints would be
         // read for nothing
         if (!f.gate && j + 1 < n_seen && footprints[j + 1].x1 >= footprints[j + 1].x0) prefetch(f, seen[j + 1], footprints[j + 1]);
@@ -356,48 +355,29 @@ void render_tile(const Frame& f, int64_t tile) {
             const __m256 t_next = _mm256_blendv_ps(t, _mm256_mul_ps(t, _mm256_sub_ps(one, alpha)), hit);
             _mm256_store_ps(Tr, t_next);
             if (f.conf) {
-                // the surface the pixel mostly shows, where its transmittance falls below one
-                // half: its confidence texel is read after the planes
-                const __m256 crossing = _mm256_and_ps(_mm256_cmp_ps(t, half, _CMP_GE_OQ), _mm256_cmp_ps(t_next, half, _CMP_LT_OQ));
-                if (_mm256_movemask_ps(crossing)) {
-                    const __m256i ck = _mm256_add_epi32(k, _mm256_set1_epi32(int(i * (f.PH + 2) * (f.PW + 2))));
-                    int32_t* CKr = CK + r * TILE;
-                    float *CXr = CX + r * TILE, *CYr = CY + r * TILE;
-                    _mm256_store_si256(reinterpret_cast<__m256i*>(CKr), _mm256_castps_si256(_mm256_blendv_ps(
-                        _mm256_castsi256_ps(_mm256_load_si256(reinterpret_cast<const __m256i*>(CKr))), _mm256_castsi256_ps(ck), crossing)));
-                    _mm256_store_ps(CXr, _mm256_blendv_ps(_mm256_load_ps(CXr), fx, crossing));
-                    _mm256_store_ps(CYr, _mm256_blendv_ps(_mm256_load_ps(CYr), fy, crossing));
-                }
+                // the plane's confidence, bilinear as its texels, weighted as its colour; a
+                // 32-bit load at byte k holds texel k's and its right neighbour's
+                alignas(32) int32_t cat[TILE];
+                _mm256_store_si256(reinterpret_cast<__m256i*>(cat), _mm256_add_epi32(k, conf_offset));
+                const __m256i c0 = load4(f.conf, cat, 0), c1 = load4(f.conf, cat, stride);
+                __m256 cs = _mm256_mul_ps(b.w00, conf_lo(c0));
+                cs = _mm256_fmadd_ps(b.w01, conf_hi(c0), cs);
+                cs = _mm256_fmadd_ps(b.w10, conf_lo(c1), cs);
+                cs = _mm256_fmadd_ps(b.w11, conf_hi(c1), cs);
+                float* Cr = C + r * TILE;
+                _mm256_store_ps(Cr, _mm256_fmadd_ps(_mm256_and_ps(hit, _mm256_mul_ps(t, alpha)), _mm256_mul_ps(cs, inv255),
+                                                    _mm256_load_ps(Cr)));
             }
             const int ended = __builtin_popcount(_mm256_movemask_ps(_mm256_and_ps(hit, _mm256_cmp_ps(t_next, t_min, _CMP_LT_OQ))));
             row_live[r] -= ended;
             active -= ended;
         }
     }
-    if (f.conf) {
-        // each pixel's confidence at its crossing, bilinear; a 32-bit load at byte k holds
-        // texel k's and its right neighbour's
-        const __m256i byte = _mm256_set1_epi32(255), none = _mm256_set1_epi32(-1);
-        const __m256 one = _mm256_set1_ps(1.f), inv255 = _mm256_set1_ps(1.f / 255.f);
-        auto lo = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(v, byte)); };
-        auto hi = [&](__m256i v) { return _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32(v, 8), byte)); };
-        for (int r = 0; r < TILE; ++r) {
-            const __m256i ck = _mm256_load_si256(reinterpret_cast<const __m256i*>(CK + r * TILE));
-            const __m256i crossed = _mm256_cmpgt_epi32(ck, none);
-            if (_mm256_movemask_epi8(crossed) == 0) continue;
-            alignas(32) int32_t at[TILE];  // lanes that never crossed read texel 0, then are cleared
-            _mm256_store_si256(reinterpret_cast<__m256i*>(at), _mm256_and_si256(ck, crossed));
-            const __m256i c0 = _mm256_and_si256(crossed, load4(f.conf, at, 0));
-            const __m256i c1 = _mm256_and_si256(crossed, load4(f.conf, at, stride));
-            const __m256 fx = _mm256_load_ps(CX + r * TILE), fy = _mm256_load_ps(CY + r * TILE);
-            const __m256 gx = _mm256_sub_ps(one, fx), gy = _mm256_sub_ps(one, fy);
-            __m256 cs = _mm256_mul_ps(_mm256_mul_ps(gx, gy), lo(c0));
-            cs = _mm256_fmadd_ps(_mm256_mul_ps(fx, gy), hi(c0), cs);
-            cs = _mm256_fmadd_ps(_mm256_mul_ps(gx, fy), lo(c1), cs);
-            cs = _mm256_fmadd_ps(_mm256_mul_ps(fx, fy), hi(c1), cs);
-            _mm256_store_ps(C + r * TILE, _mm256_mul_ps(cs, inv255));
+    if (f.conf)  // the planes' confidences averaged by their weights in the composite
+        for (int p = 0; p < NPX; ++p) {
+            const float c = 1.f - T[p];
+            C[p] = c > 1e-6f ? C[p] / c : 0.f;
         }
-    }
     const Composite tc{T, R, G, B, Z, C};
     for (int64_t y = ya; y < yb; ++y) {
         if (xb - xa == TILE) {
