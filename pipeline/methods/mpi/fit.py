@@ -103,6 +103,12 @@ def _grid(H: np.ndarray, grid: PlaneGrid, target: Camera) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def view_grids(grid: PlaneGrid, views: list[tuple[Camera, np.ndarray]]) -> list[torch.Tensor]:
+    """Each view's (D, h, w, 2) _grid coordinates, which the fit's steps, its colour
+    sweeps and plane_residuals all sample the planes at."""
+    return [_grid(grid.homographies(cam), grid, cam) for cam, _ in views]
+
+
 def composite(colour: torch.Tensor, alpha: torch.Tensor, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Front-to-back over of D planes, nearest first: colour (D, 3, h, w) and alpha (D, h, w)
     in [0, 1]: (3, h, w) colour over `background` (3,), (h, w) coverage, (D, h, w) plane
@@ -166,11 +172,13 @@ def _onto_planes(grid: PlaneGrid, cam: Camera, img: np.ndarray, nearest: bool = 
         yield inside, warped
 
 
-def plane_residuals(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray) -> np.ndarray:
+def plane_residuals(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray,
+                    grids: list[torch.Tensor] | None = None) -> np.ndarray:
     """(D, H, W) how badly the fitted MPI reproduces its own training views at each plane
     pixel: the views' absolute error (mean over RGB in [0, 1]) carried onto every plane and
     averaged over the views that see the plane pixel; NaN where none does. On the plane a
-    pixel shows, this is the error of the views where they see that surface."""
+    pixel shows, this is the error of the views where they see that surface. grids: the
+    views' view_grids where the caller has them."""
     bg = torch.from_numpy(np.asarray(background, np.float32))
     D = len(model.grid.depths)
     W, H = model.grid.camera.width, model.grid.camera.height
@@ -178,9 +186,11 @@ def plane_residuals(model: MpiModel, views: list[tuple[Camera, np.ndarray]], bac
     count = np.zeros((D, H, W), np.float32)
     with torch.no_grad():
         colour, alpha = torch.sigmoid(model.colour), torch.sigmoid(model.alpha).squeeze(1)
-        for cam, img in views:
+        if grids is None:
+            grids = view_grids(model.grid, views)
+        for (cam, img), g in zip(views, grids):
             # the fit's kernels: MpiModel.render's images, without its two grid_sample calls
-            rgb = over(*warp(colour, alpha, _grid(model.grid.homographies(cam), model.grid, cam)), bg)
+            rgb = over(*warp(colour, alpha, g), bg)
             err = np.ascontiguousarray(np.abs(rgb.numpy().transpose(1, 2, 0) - img).mean(-1), np.float32)
             for i, (inside, warped) in enumerate(_onto_planes(model.grid, cam, err)):
                 total[i] += warped
@@ -284,8 +294,10 @@ def _adam(params, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr)
 
 
-def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray, opt: FitOptions, progress=None) -> list[float]:
-    """Optimize the MPI on `views` [(camera, (h, w, 3) float32 photo)]; returns the losses."""
+def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.ndarray, opt: FitOptions, progress=None,
+        grids: list[torch.Tensor] | None = None) -> list[float]:
+    """Optimize the MPI on `views` [(camera, (h, w, 3) float32 photo)]; returns the losses.
+    grids: the views' view_grids where the caller has them."""
     from ...render.losses import ssim
 
     torch.manual_seed(opt.seed)
@@ -293,7 +305,8 @@ def fit(model: MpiModel, views: list[tuple[Camera, np.ndarray]], background: np.
     bg = torch.from_numpy(np.asarray(background, np.float32))
     optim = _adam(model.parameters(), opt.lr)
     targets = [torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))) for _, img in views]
-    grids = [_grid(model.grid.homographies(cam), model.grid, cam) for cam, _ in views]
+    if grids is None:
+        grids = view_grids(model.grid, views)
     losses = []
     prune_step = int(opt.prune_at * opt.iterations) if opt.prune_alpha > 0 else -1
     for step in range(opt.iterations):
@@ -336,10 +349,10 @@ def solve_colours(model: MpiModel, views: list[tuple[Camera, np.ndarray]], backg
     that many views: a pixel few views see, such as in the pad, where a wrong alpha lets
     their residuals bake in, moves less. A gradient step moves a logit by about the
     learning rate; a sweep moves a colour all the way where many views see it. grids: the
-    views' _grid coordinates where the caller has them (the fit does)."""
+    views' view_grids where the caller has them (the fit does)."""
     bg = torch.from_numpy(np.asarray(background, np.float32))
     if grids is None:
-        grids = [_grid(model.grid.homographies(cam), model.grid, cam) for cam, _ in views]
+        grids = view_grids(model.grid, views)
     targets = [torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), np.float32)) for _, img in views]
     with torch.no_grad():
         alpha = torch.sigmoid(model.alpha).squeeze(1)

@@ -138,7 +138,7 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     per step."""
     import torch
 
-    from .fit import FitOptions, MpiModel, fit, plane_residuals, plane_sweep_init, seed_surface, working_camera
+    from .fit import FitOptions, MpiModel, fit, plane_residuals, plane_sweep_init, seed_surface, view_grids, working_camera
     from .planes import Mpi, PlaneGrid, plane_bounds, residual_trust
 
     xyz = sfm.points[0]
@@ -161,8 +161,10 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
         photo_cam, photo = next((c, img) for c, img in views if c.name == ref.name)
         seeded = float(seed_surface(init, grid, surface, photo_cam, photo, p.surface_alpha).mean())
     model = MpiModel(grid, init)
-    losses = fit(model, views, background, opts, progress=progress)
-    trust = residual_trust(plane_residuals(model, views, background), p.residual_scale)
+    grids = view_grids(grid, views)
+    losses = fit(model, views, background, opts, progress=progress, grids=grids)
+    trust = residual_trust(plane_residuals(model, views, background, grids), p.residual_scale)
+    del grids  # the views' coordinates (tens of MB each), freed before the planes are packed
     with torch.no_grad():
         rgba = model.rgba().numpy()
     info = {"reference": ref.name, "camera": grid.camera.to_json(), "near": bounds[0], "far": bounds[1], "views": names,
