@@ -575,6 +575,39 @@ def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colou
     np.testing.assert_array_equal(rgba[(slice(None), slice(None)) + right], sweep[(slice(None), slice(None)) + right])
 
 
+def test_snap_moves_a_depth_jump_onto_the_photos_edge_and_leaves_the_rest():
+    """A foreground square whose depth map reaches 3 px past its outline in the photo on
+    one side and stops 2 px short of it on another: near the jumps the depth takes the
+    side whose colour the pixel has, so the jumps land on the outline; pixels away from
+    the jumps, unknown ones and those the photo does not see keep their depth."""
+    from pipeline.methods.mpi.edges import depth_jumps, snap_to_photo_edges
+
+    rng = np.random.default_rng(4)
+    h, w = 60, 80
+    photo = np.zeros((h, w, 3), np.float32)
+    photo[...] = 0.2 + 0.02 * rng.uniform(size=(h, w, 1))  # a dark, slightly noisy background
+    photo[20:40, 30:50] = (0.9, 0.3, 0.1)  # the square
+    depth = np.full((h, w), 8.0, np.float32)
+    depth += 0.02 * np.arange(w, dtype=np.float32)[None]  # a slanted background, no jump
+    depth[20:40, 27:48] = 2.0  # past the left outline by 3, short of the right one by 2
+    depth[5:8, 5:8] = 0  # a hole: no depth, not a jump
+    seen = np.ones((h, w), bool)
+    seen[:, 75:] = False
+    snapped = snap_to_photo_edges(depth, photo, seen, radius=7, zone=5)
+    np.testing.assert_allclose(snapped[22:38, 30:50], 2.0, rtol=1e-5)  # the square's rows, inside its outline
+    background = 8.0 + 0.02 * np.arange(24, 30)
+    # the overhang on the left back on the background (a median of its slant, biased a
+    # little towards the side the window holds more of)
+    np.testing.assert_allclose(snapped[22:38, 24:30], np.broadcast_to(background, (16, 6)), rtol=0.02)
+    assert (snapped[22:38, 48:50] < 2.1).all()  # the gap on the right filled by the square
+    far = np.ones((h, w), bool)
+    far[10:50, 15:62] = False
+    np.testing.assert_array_equal(snapped[far], depth[far])  # away from the jumps: untouched
+    assert not depth_jumps(depth)[3:10, 3:10].any()  # the hole's border is no jump
+    np.testing.assert_array_equal(snapped[5:8, 5:8], 0)
+    np.testing.assert_array_equal(snap_to_photo_edges(depth, photo, seen, radius=0, zone=5), depth)
+
+
 def _square_left_of_ref(z: float = 5.0):
     """An Open3D RaycastingScene of a square at depth z in front of REF's left half (REF
     looks down +z from the origin: x = 0 splits its image), reaching far beyond its frame."""

@@ -247,6 +247,14 @@ def depth_on_grid(grid: PlaneGrid, cam: Camera, depth: np.ndarray) -> np.ndarray
     return d
 
 
+def photo_on_grid(grid: PlaneGrid, cam: Camera, photo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (h, w, 3) `photo` of a camera `cam` with the grid camera's pose (the reference
+    view at another size) on the grid's pixels: (H, W) bool where the photo sees the
+    pixel, (H, W, 3) float32 its colour (0 outside)."""
+    inside, colour = next(_onto_planes(grid, cam, photo.astype(np.float32)))
+    return inside.astype(bool), colour
+
+
 def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, photo_cam: Camera, photo: np.ndarray,
                  alpha: float) -> np.ndarray:
     """The initial (D, 4, H, W) straight RGBA `rgba` (plane_sweep_init's) with the reference's
@@ -262,9 +270,9 @@ def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, photo_cam
     rgba[:, 3][(planes < at) & known] = 0.0
     on = (planes == at) & known
     rgba[:, 3][on] = alpha
-    # the photo shares the grid camera's pose: every plane takes it alike, the first one's warp serves all
-    inside, colour = next(_onto_planes(grid, photo_cam, photo.astype(np.float32)))
-    on &= inside.astype(bool)
+    # the photo shares the grid camera's pose: every plane takes it alike
+    inside, colour = photo_on_grid(grid, photo_cam, photo)
+    on &= inside
     for c in range(3):
         rgba[:, c][on] = np.broadcast_to(colour[..., c], on.shape)[on]
     return known

@@ -9,7 +9,8 @@ grid at `max_size` pixels widened by `pad` on every side. Each MPI is initialise
 plane sweep of its `neighbors` nearest training views, with the reference's own surface
 (`surface_alpha`) put in where it is known: the fused mesh (the mesh stage) ray-cast through
 the MPI's grid, the reference's depth map where the mesh misses (`surface`; the stage
-reads the mesh, and the depth maps, only where they seed it); then optimised
+reads the mesh, and the depth maps, only where they seed it), its outlines moved onto the
+reference photo's edges (`surface_snap`, edges.py); then optimised
 on those views (fit.py: L1 + SSIM, total variation and sparsity priors on alpha; plane
 pixels fainter than `prune_alpha` made transparent two thirds into the fit; then
 `colour_sweeps` least-squares sweeps over the colours). A capture whose views turn more
@@ -57,6 +58,7 @@ class MpiParams(Params):
     depth_margin: float = param(0.15, "near and far bounds widened by this share of the inverse-depth range of the SfM points", ge=0)
     neighbors: int = param(8, "training views each MPI is fitted to (its nearest)", ge=1)
     surface: Literal["mesh", "depth"] = param("mesh", "where each reference's surface comes from: mesh, the fused mesh (the mesh stage) ray-cast through the MPI's grid (the pad too), its depth map where the mesh misses; depth, its depth map (the depth stage) alone")
+    surface_snap: int = param(7, "where the reference's surface jumps in depth, its pixels near the jump take the weighted median of the inverse depths within this many pixels, weighted by colour likeness in the reference photo: the outline moved onto the photo's edge (0: the surface as it is)", ge=0)
     surface_alpha: float = param(0.9, "where the reference's surface is known (`surface`), the plane at it starts at this alpha with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
     iterations: int = param(60, "gradient steps per MPI after its initialisation, one training view each", ge=0)
     lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
@@ -129,6 +131,13 @@ class ReferenceSurfaces:
         return known if self.mesh is None else mesh_surface(self.mesh, cam, known)
 
 
+def snap_zone(radius: int) -> int:
+    """How far from a jump in the surface's depth snap_to_photo_edges re-chooses pixels,
+    for a window of `radius`: close enough to the jump that the window holds pixels of
+    both sides."""
+    return max(1, radius - 2)
+
+
 def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarray, seed: int,
             surfaces: ReferenceSurfaces | None = None, progress=None):
     """Fit the MPI of reference camera cams[r] to its p.neighbors nearest training views,
@@ -138,7 +147,9 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     per step."""
     import torch
 
-    from .fit import FitOptions, MpiModel, fit, plane_residuals, plane_sweep_init, seed_surface, view_grids, working_camera
+    from .edges import snap_to_photo_edges
+    from .fit import (FitOptions, MpiModel, fit, photo_on_grid, plane_residuals, plane_sweep_init, seed_surface, view_grids,
+                      working_camera)
     from .planes import Mpi, PlaneGrid, plane_bounds, residual_trust
 
     xyz = sfm.points[0]
@@ -159,6 +170,9 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     surface = surfaces.on_grid(grid) if surfaces is not None and p.surface_alpha > 0 else None
     if surface is not None:
         photo_cam, photo = next((c, img) for c, img in views if c.name == ref.name)
+        if p.surface_snap > 0:
+            seen, colour = photo_on_grid(grid, photo_cam, photo)
+            surface = snap_to_photo_edges(surface, colour, seen, p.surface_snap, snap_zone(p.surface_snap))
         seeded = float(seed_surface(init, grid, surface, photo_cam, photo, p.surface_alpha).mean())
     model = MpiModel(grid, init)
     grids = view_grids(grid, views)
@@ -261,7 +275,7 @@ def surface_needs(p: MpiParams) -> tuple[str, ...]:
 
 STAGE = Stage(
     name="mpi",
-    version="7",
+    version="8",
     params=MpiParams,
     needs=("sfm", "split", "ingest", "depth", "mesh"),
     run=run,
