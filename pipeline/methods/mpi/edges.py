@@ -23,9 +23,9 @@ SIGMA = 25.5
 
 
 def depth_jumps(depth: np.ndarray) -> np.ndarray:
-    """(H, W) bool: pixels whose z-depth differs from the one above or to the left of it by
-    more than JUMP in log depth (0 = unknown counts as no depth, so its borders are not
-    jumps)."""
+    """(H, W) bool: the pixels on either side of a step of more than JUMP in log z-depth
+    between vertical or horizontal neighbours (0 = unknown: the border of a hole is no
+    jump)."""
     known = depth > 0
     log = np.log(np.where(known, depth, 1.0))
     jump = np.zeros(depth.shape, bool)
@@ -47,9 +47,8 @@ def snap_to_photo_edges(depth: np.ndarray, photo: np.ndarray, seen: np.ndarray, 
     `photo` (H, W, 3) float RGB in [0, 1] on the same pixels, where `seen` (H, W) bool (the
     pixels the photo covers): each known, seen pixel within `zone` px of a jump takes the
     weighted median of the inverse depths of the known, seen pixels within `radius` px
-    (a square window), weighted by colour likeness (SIGMA). The median is of inverse
-    depth, the MPI's plane spacing, which the filter's bins of its value range resolve
-    finer than the planes."""
+    (a square window), weighted by colour likeness (SIGMA). The median is taken of inverse
+    depth, in which the MPI's planes are uniform (the filter works on binned values)."""
     import cv2
     from scipy.ndimage import binary_dilation
 

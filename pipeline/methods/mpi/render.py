@@ -8,9 +8,9 @@ blended per pixel: each by its inverse cost times its confidence there (how sure
 reference saw the surfaces the pixel shows and how well the MPI reproduced its training
 views there, Mpi.confidence: the planes' confidences composited as their colours are,
 over the pixel's coverage, so that the weight changes as smoothly as the image across an
-outline), so that where one MPI shows what its reference could not see (behind a foreground edge,
-beyond its frame) or fits badly, the other's view of it wins; where neither is sure, the
-third nearest joins the blend there.
+outline), so that where one MPI shows what its reference could not see (behind a
+foreground edge, beyond its frame) or fits badly, the other's view of it wins; where
+neither is sure, the third nearest joins the blend there.
 
 Two kernels draw the same images: the C++ one of pipeline.methods.mpi.render_cpp
 (vectorized over pixels; used where it builds) and the numba one here (the fallback and
