@@ -14,8 +14,8 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from pipeline.geometry.camera import Camera, intrinsics, look_at
-from pipeline.methods.mpi.fit import (DEAD_LOGIT, FitOptions, MpiModel, composite, depth_on_grid, fit, plane_sweep_init,
-                                      prune, seed_surface)
+from pipeline.methods.mpi.fit import (DEAD_LOGIT, FitOptions, MpiModel, composite, depth_on_grid, fit, photo_on_grid,
+                                      plane_sweep_init, prune, seed_surface)
 from pipeline.methods.mpi.planes import Mpi, PlaneGrid, plane_bounds
 from pipeline.methods.mpi.priors import alpha_priors
 from pipeline.methods.mpi import render_cpp
@@ -564,7 +564,7 @@ def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colou
     rgba = sweep.copy()
     on_grid = depth_on_grid(grid, half, depth)
     assert on_grid.shape == (grid.camera.height, grid.camera.width) and not on_grid[:6].any()
-    known = seed_surface(rgba, grid, on_grid, REF, photo, alpha=0.9)
+    known = seed_surface(rgba, grid, on_grid, *photo_on_grid(grid, REF, photo), alpha=0.9)
     left = (slice(6, 6 + H), slice(6, 6 + W // 2 - 2))  # inside the frame, clear of the edge
     assert known[left].all() and not known[6:6 + H, 6 + W // 2 + 2:6 + W].any() and not known[:, :6].any()
     assert (rgba[:6, 3][(slice(None),) + left] == 0).all()
@@ -593,7 +593,7 @@ def test_snap_moves_a_depth_jump_onto_the_photos_edge_and_leaves_the_rest():
     depth[5:8, 5:8] = 0  # a hole: no depth, not a jump
     seen = np.ones((h, w), bool)
     seen[:, 75:] = False
-    snapped = snap_to_photo_edges(depth, photo, seen, radius=7, zone=5)
+    snapped = snap_to_photo_edges(depth, photo, seen, radius=7)
     np.testing.assert_allclose(snapped[22:38, 30:50], 2.0, rtol=1e-5)  # the square's rows, inside its outline
     background = 8.0 + 0.02 * np.arange(24, 30)
     # the overhang on the left back on the background (a median of its slant, biased a
@@ -605,7 +605,7 @@ def test_snap_moves_a_depth_jump_onto_the_photos_edge_and_leaves_the_rest():
     np.testing.assert_array_equal(snapped[far], depth[far])  # away from the jumps: untouched
     assert not depth_jumps(depth)[3:10, 3:10].any()  # the hole's border is no jump
     np.testing.assert_array_equal(snapped[5:8, 5:8], 0)
-    np.testing.assert_array_equal(snap_to_photo_edges(depth, photo, seen, radius=0, zone=5), depth)
+    np.testing.assert_array_equal(snap_to_photo_edges(depth, photo, seen, radius=0), depth)
 
 
 def _square_left_of_ref(z: float = 5.0):

@@ -42,20 +42,21 @@ def depth_jumps(depth: np.ndarray) -> np.ndarray:
     return jump
 
 
-def snap_to_photo_edges(depth: np.ndarray, photo: np.ndarray, seen: np.ndarray, radius: int, zone: int) -> np.ndarray:
+def snap_to_photo_edges(depth: np.ndarray, photo: np.ndarray, seen: np.ndarray, radius: int) -> np.ndarray:
     """(H, W) float32 z-depth `depth` (0 = unknown) with its jumps moved onto the edges of
     `photo` (H, W, 3) float RGB in [0, 1] on the same pixels, where `seen` (H, W) bool (the
-    pixels the photo covers): each known, seen pixel within `zone` px of a jump takes the
-    weighted median of the inverse depths of the known, seen pixels within `radius` px
-    (a square window), weighted by colour likeness (SIGMA). The median is taken of inverse
+    pixels the photo covers): each known, seen pixel within radius - 2 px of a jump (near
+    enough that its window holds pixels of both sides) takes the weighted median of the
+    inverse depths of the known, seen pixels within `radius` px (a square window), weighted
+    by colour likeness (SIGMA); radius 0: `depth` as it is. The median is taken of inverse
     depth, in which the MPI's planes are uniform (the filter works on binned values)."""
     import cv2
     from scipy.ndimage import binary_dilation
 
-    if radius <= 0 or zone <= 0:
+    if radius <= 0:
         return depth
     use = (depth > 0) & seen
-    near = binary_dilation(depth_jumps(depth), iterations=zone) & use
+    near = binary_dilation(depth_jumps(depth), iterations=max(1, radius - 2)) & use
     if not near.any():
         return depth
     inv = np.where(use, 1.0 / np.where(use, depth, 1.0), 0.0).astype(np.float32)

@@ -255,14 +255,15 @@ def photo_on_grid(grid: PlaneGrid, cam: Camera, photo: np.ndarray) -> tuple[np.n
     return inside.astype(bool), colour
 
 
-def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, photo_cam: Camera, photo: np.ndarray,
+def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, seen: np.ndarray, photo: np.ndarray,
                  alpha: float) -> np.ndarray:
     """The initial (D, 4, H, W) straight RGBA `rgba` (plane_sweep_init's) with the reference's
     surface put in, in place: where depth (H, W), the z-depth of the surface on the grid's
     pixels (0 = none), is known, the planes in front of the plane nearest it in inverse
-    depth get alpha 0 and that plane alpha `alpha`, with the colour of `photo` (h, w, 3) in
-    photo_cam (the reference view at another size) where the photo sees the pixel; the pad
-    keeps the sweep's colour. Returns the (H, W) bool plane pixels that took a surface."""
+    depth get alpha 0 and that plane alpha `alpha`, with the colour of `photo` (H, W, 3),
+    the reference photo on the grid's pixels (photo_on_grid), where it sees the pixel
+    (`seen` (H, W) bool); the pad keeps the sweep's colour. Returns the (H, W) bool plane
+    pixels that took a surface."""
     known = depth > 0
     inv = 1.0 / grid.depths
     at = np.abs(inv[:, None, None] - 1.0 / np.where(known, depth, 1.0)[None]).argmin(0)
@@ -271,10 +272,9 @@ def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, photo_cam
     on = (planes == at) & known
     rgba[:, 3][on] = alpha
     # the photo shares the grid camera's pose: every plane takes it alike
-    inside, colour = photo_on_grid(grid, photo_cam, photo)
-    on &= inside
+    on &= seen
     for c in range(3):
-        rgba[:, c][on] = np.broadcast_to(colour[..., c], on.shape)[on]
+        rgba[:, c][on] = np.broadcast_to(photo[..., c], on.shape)[on]
     return known
 
 

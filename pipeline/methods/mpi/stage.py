@@ -131,13 +131,6 @@ class ReferenceSurfaces:
         return known if self.mesh is None else mesh_surface(self.mesh, cam, known)
 
 
-def snap_zone(radius: int) -> int:
-    """How far from a jump in the surface's depth snap_to_photo_edges re-chooses pixels,
-    for a window of `radius`: close enough to the jump that the window holds pixels of
-    both sides."""
-    return max(1, radius - 2)
-
-
 def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarray, seed: int,
             surfaces: ReferenceSurfaces | None = None, progress=None):
     """Fit the MPI of reference camera cams[r] to its p.neighbors nearest training views,
@@ -170,10 +163,9 @@ def fit_mpi(sfm, cams: list[Camera], r: int, p: MpiParams, background: np.ndarra
     surface = surfaces.on_grid(grid) if surfaces is not None and p.surface_alpha > 0 else None
     if surface is not None:
         photo_cam, photo = next((c, img) for c, img in views if c.name == ref.name)
-        if p.surface_snap > 0:
-            seen, colour = photo_on_grid(grid, photo_cam, photo)
-            surface = snap_to_photo_edges(surface, colour, seen, p.surface_snap, snap_zone(p.surface_snap))
-        seeded = float(seed_surface(init, grid, surface, photo_cam, photo, p.surface_alpha).mean())
+        seen, colour = photo_on_grid(grid, photo_cam, photo)
+        surface = snap_to_photo_edges(surface, colour, seen, p.surface_snap)
+        seeded = float(seed_surface(init, grid, surface, seen, colour, p.surface_alpha).mean())
     model = MpiModel(grid, init)
     grids = view_grids(grid, views)
     losses = fit(model, views, background, opts, progress=progress, grids=grids)
