@@ -1,6 +1,6 @@
 """Multiplane images: ablations side by side on one capture's held-out views.
 
-    .venv/bin/python benchmarks/mpi_ablation.py WORKDIR [NAME:param=value,param=value ...]
+    .venv/bin/python benchmarks/mpi_ablation.py WORKDIR [NAME:param=value,param=value ...] [--renders DIR]
 
 WORKDIR is a workdir whose last `ibr run` was `--method mpi` (it computed sfm, split, depth
 and the mesh the MPIs' surfaces come from). Each configuration is the stage's parameters (MpiParams defaults) with its
@@ -12,7 +12,8 @@ that cannot reproduce its own photos underfits; one far above the held-out figur
 overfits). Without configurations: the default, one MPI, no alpha priors, 64 planes, the
 initialisation alone, the surfaces from the depth maps alone, and the plane sweep without
 surfaces. Appends to
-benchmarks/results/mpi_ablation.json with the fit time of each.
+benchmarks/results/mpi_ablation.json with the fit time of each. With --renders, each
+configuration's held-out renders are written as PNGs, to compare where two differ.
 """
 
 from __future__ import annotations
@@ -55,8 +56,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("workdir", type=Path)
     ap.add_argument("configs", nargs="*", default=CONFIGS)
+    ap.add_argument("--renders", type=Path, help="write each configuration's held-out renders to RENDERS/NAME/VIEW.png")
     a = ap.parse_args()
 
+    import imageio.v3 as iio
     import torch
 
     from pipeline.core.cache import Cache
@@ -117,7 +120,13 @@ def main() -> None:
             train_psnr += [score(np.clip(alone.render(cam).rgb, 0, 1).astype(np.float64), img.astype(np.float64))[0]
                            for cam, img in sfm.iter_views(names)]
         renderer = MpiRenderer(mpis, sfm.radius, background=background)
-        scores = [score(np.clip(renderer.render(cam).rgb, 0, 1).astype(np.float64), img.astype(np.float64)) for cam, img in heldout]
+        scores = []
+        for cam, img in heldout:
+            rgb = np.clip(renderer.render(cam).rgb, 0, 1).astype(np.float64)
+            scores.append(score(rgb, img.astype(np.float64)))
+            if a.renders is not None:
+                (a.renders / name).mkdir(parents=True, exist_ok=True)
+                iio.imwrite(a.renders / name / Path(cam.name).with_suffix(".png").name, np.round(rgb * 255).astype(np.uint8))
         fps = frames_per_second(renderer, path)
         row = {"config": name, "overrides": config.partition(":")[2], "mpis": len(mpis), "fit_s": round(fit_s, 1),
                "heldout_psnr": float(np.mean([s[0] for s in scores])), "heldout_ssim": float(np.mean([s[1] for s in scores])),
