@@ -191,11 +191,12 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
                     y0 = int(np.floor(py))
                     fx = px - x0
                     fy = py - y0
-                    if x0 >= 0 and y0 >= 0 and x0 + 1 < PW and y0 + 1 < PH:
-                        w00 = (1.0 - fx) * (1.0 - fy)
-                        w01 = fx * (1.0 - fy)
-                        w10 = (1.0 - fx) * fy
-                        w11 = fx * fy
+                    w00 = (1.0 - fx) * (1.0 - fy)
+                    w01 = fx * (1.0 - fy)
+                    w10 = (1.0 - fx) * fy
+                    w11 = fx * fy
+                    inner = x0 >= 0 and y0 >= 0 and x0 + 1 < PW and y0 + 1 < PH
+                    if inner:
                         s3 = (w00 * planes[i, y0, x0, 3] + w01 * planes[i, y0, x0 + 1, 3]
                               + w10 * planes[i, y0 + 1, x0, 3] + w11 * planes[i, y0 + 1, x0 + 1, 3])
                         if s3 <= 0.0:
@@ -219,8 +220,13 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
                     G[k] += ts * s1
                     Bl[k] += ts * s2
                     Z[k] += t * a * num[i]
-                    if use_confidence:  # weighted as the plane's colour is
-                        Cf[k] += t * a * bilinear_tap(confidence[i], x0, y0, fx, fy) * (1.0 / 255.0)
+                    if use_confidence:  # weighted as the plane's colour is, from the same taps
+                        if inner:
+                            c = (w00 * confidence[i, y0, x0] + w01 * confidence[i, y0, x0 + 1]
+                                 + w10 * confidence[i, y0 + 1, x0] + w11 * confidence[i, y0 + 1, x0 + 1])
+                        else:
+                            c = bilinear_tap(confidence[i], x0, y0, fx, fy)
+                        Cf[k] += t * a * c * (1.0 / 255.0)
                     t *= 1.0 - a
                     T[k] = t
                     if t < T_MIN:
