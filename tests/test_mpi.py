@@ -279,7 +279,9 @@ def test_alpha_priors_value_and_gradient_are_autograds_of_the_written_out_priors
     ours = alpha_priors(a2, lambda_tv, lambda_sparsity)
     ours.backward()
     torch.testing.assert_close(ours, plain, rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(a2.grad, a1.grad, rtol=1e-5, atol=1e-9)
+    # an element is a sum of float32 terms up to the largest gradient's size, which can
+    # cancel to near 0: its rounding is a few ulps of that size, not of the element
+    torch.testing.assert_close(a2.grad, a1.grad, rtol=1e-5, atol=1e-5 * float(a1.grad.abs().max()))
 
 
 def test_plane_sweep_init_puts_a_textured_plane_on_its_depth():
