@@ -92,7 +92,7 @@ def main() -> None:
     # reference) and, where the last run had one, the mesh
     every_surface = None
     if "depth" in surface_inputs:
-        every_surface = ReferenceSurfaces.read(surface_inputs, [c.name for c in cams], "mesh" if "mesh" in surface_inputs else "depth")
+        every_surface = ReferenceSurfaces.read(surface_inputs, [c.name for c in cams])
     heldout = list(sfm.iter_views(split.test))
     path = fly_through_cameras(cache.load("path", keys["path"]), 20)
     background = np.full(3, 0.5, np.float32)

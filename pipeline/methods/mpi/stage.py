@@ -105,11 +105,11 @@ class ReferenceSurfaces:
     """the mesh stage's fused mesh as an Open3D RaycastingScene, or None"""
 
     @classmethod
-    def read(cls, inputs: dict[str, Artifact], names: list[str], source: str) -> "ReferenceSurfaces":
-        """The named views' depth maps (the depth artifact) and, where `source` is "mesh",
-        the mesh artifact's mesh."""
+    def read(cls, inputs: dict[str, Artifact], names: list[str]) -> "ReferenceSurfaces":
+        """The named views' depth maps (the depth artifact) and, where `inputs` hold a mesh
+        artifact, its mesh (the stage's inputs hold what surface_needs names)."""
         depth = read_depth(inputs["depth"], names=names)
-        if source != "mesh":
+        if "mesh" not in inputs:
             return cls(depth)
         from ...geometry.raycast import raycasting_scene
         from ..mesh.stage import read_mesh
@@ -214,7 +214,8 @@ def run(ctx: StageContext) -> dict:
         )
     background = background_rgb(p.background, read_manifest(ctx.inputs["ingest"]).background)
     references = spread_cameras(cams, p.references)
-    surfaces = ReferenceSurfaces.read(ctx.inputs, [cams[r].name for r in references], p.surface) if p.surface_alpha > 0 else None
+    # the surfaces come from the inputs surface_needs plans, where it plans any
+    surfaces = ReferenceSurfaces.read(ctx.inputs, [cams[r].name for r in references]) if "depth" in ctx.inputs else None
     info = {"mpis": [], "direction_spread_deg": spread, "background": background.tolist()}
     for k, r in enumerate(ctx.progress.track(references, "fitting multiplane images")):
         task = ctx.progress.task(f"MPI {k + 1}: {p.iterations} steps", p.iterations)
