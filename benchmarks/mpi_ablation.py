@@ -122,11 +122,11 @@ def main() -> None:
         renderer = MpiRenderer(mpis, sfm.radius, background=background)
         scores = []
         for cam, img in heldout:
-            rgb = np.clip(renderer.render(cam).rgb, 0, 1).astype(np.float64)
-            scores.append(score(rgb, img.astype(np.float64)))
+            result = renderer.render(cam)
+            scores.append(score(np.clip(result.rgb, 0, 1).astype(np.float64), img.astype(np.float64)))
             if a.renders is not None:
                 (a.renders / name).mkdir(parents=True, exist_ok=True)
-                iio.imwrite(a.renders / name / Path(cam.name).with_suffix(".png").name, np.round(rgb * 255).astype(np.uint8))
+                iio.imwrite(a.renders / name / Path(cam.name).with_suffix(".png").name, result.to_uint8())
         fps = frames_per_second(renderer, path)
         row = {"config": name, "overrides": config.partition(":")[2], "mpis": len(mpis), "fit_s": round(fit_s, 1),
                "heldout_psnr": float(np.mean([s[0] for s in scores])), "heldout_ssim": float(np.mean([s[1] for s in scores])),
