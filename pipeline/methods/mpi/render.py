@@ -91,10 +91,11 @@ def render_planes(planes, occupancy, homographies, num, den_coeffs, confidence, 
     is num[i] / (den_coeffs . (u, v, 1)). Adds the composite to the accumulators, weighted
     by `weight` (where use_confidence, times CONF_FLOOR plus the planes' confidence (D,
     PH, PW) uint8 averaged by their weights in the pixel's composite; where use_gate,
-    times the pixel of `gate` (H, W), and pixels whose gate is 0 are not drawn): rgb (H, W, 3) the premultiplied colour, cover (H, W)
-    the coverage, depth (H, W) coverage times the expected depth and wsum (H, W) the
-    weights (finish_composite turns them into an image); where use_surest, surest (H, W)
-    keeps each drawn pixel's largest confidence (plus CONF_FLOOR; 1 without confidence).
+    times the pixel of `gate` (H, W), and pixels whose gate is 0 are not drawn): rgb (H, W,
+    3) the premultiplied colour, cover (H, W) the coverage, depth (H, W) coverage times the
+    expected depth and wsum (H, W) the weights (finish_composite turns them into an
+    image); where use_surest, surest (H, W) keeps each drawn pixel's largest confidence
+    (plus CONF_FLOOR; 1 without confidence).
     Sampling is bilinear with transparent black outside the planes; the skipping changes
     no pixel."""
     D, PH, PW, _ = planes.shape
