@@ -551,18 +551,20 @@ def test_references_spread_and_direction_spread():
     assert direction_spread_deg(turned) > 60
 
 
-def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colour():
+def test_seed_surface_shares_the_surface_between_the_planes_either_side_with_the_photo_colour():
     """A depth map at half the reference's size (the depth stage's own resolution) of a
-    surface at plane 6's depth on the left half, none on the right: on the left, the
-    planes in front turn transparent and plane 6 takes the photo's colour at `alpha`;
-    the right half and the pad keep the sweep."""
+    surface a quarter of the way from plane 6 to plane 7 in inverse depth on the left
+    half, none on the right: on the left, the planes in front turn transparent, planes 6
+    and 7 take the photo's colour with front-to-back weights 0.75 and 0.25 of `alpha`;
+    the planes behind, the right half and the pad keep the sweep."""
     grid = PlaneGrid.around(REF, 2.0, 20.0, 10, pad=6)
     rng = np.random.default_rng(2)
     sweep = rng.uniform(0.2, 0.8, (10, 4, grid.camera.height, grid.camera.width)).astype(np.float32)
     photo = rng.uniform(0, 1, (H, W, 3)).astype(np.float32)
     half = REF.scaled(W // 2, H // 2)
+    inv = 1.0 / grid.depths
     depth = np.zeros((H // 2, W // 2), np.float32)
-    depth[:, : W // 4] = grid.depths[6] * 1.01  # nearer plane 6 than any other in inverse depth
+    depth[:, : W // 4] = 1.0 / (0.75 * inv[6] + 0.25 * inv[7])
     rgba = sweep.copy()
     on_grid = depth_on_grid(grid, half, depth)
     assert on_grid.shape == (grid.camera.height, grid.camera.width) and not on_grid[:6].any()
@@ -570,11 +572,43 @@ def test_seed_surface_puts_the_reference_depth_on_its_plane_with_the_photo_colou
     left = (slice(6, 6 + H), slice(6, 6 + W // 2 - 2))  # inside the frame, clear of the edge
     assert known[left].all() and not known[6:6 + H, 6 + W // 2 + 2:6 + W].any() and not known[:, :6].any()
     assert (rgba[:6, 3][(slice(None),) + left] == 0).all()
-    np.testing.assert_allclose(rgba[6, 3][left], 0.9)
-    np.testing.assert_allclose(rgba[6, :3].transpose(1, 2, 0)[left], photo[:, : W // 2 - 2], atol=1e-5)
-    np.testing.assert_array_equal(rgba[7:][(slice(None), slice(None)) + left], sweep[7:][(slice(None), slice(None)) + left])
+    a6, a7 = rgba[6, 3][left], rgba[7, 3][left]
+    np.testing.assert_allclose(a6, 0.9 * 0.75, atol=1e-4)
+    np.testing.assert_allclose((1 - a6) * a7, 0.9 * 0.25, atol=1e-4)
+    for i in (6, 7):
+        np.testing.assert_allclose(rgba[i, :3].transpose(1, 2, 0)[left], photo[:, : W // 2 - 2], atol=1e-5)
+    np.testing.assert_array_equal(rgba[8:][(slice(None), slice(None)) + left], sweep[8:][(slice(None), slice(None)) + left])
     right = (slice(6, 6 + H), slice(6 + W // 2 + 2, 6 + W))
     np.testing.assert_array_equal(rgba[(slice(None), slice(None)) + right], sweep[(slice(None), slice(None)) + right])
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(0.0, 1.0), st.floats(0.05, 0.99))
+@example(0.0, 0.9).via("a surface on the nearest plane")
+@example(1.0, 0.9).via("a surface on the farthest plane")
+def test_a_seeded_surface_weighs_its_planes_to_its_own_inverse_depth(t, alpha):
+    """For a surface anywhere from the nearest plane to the farthest (t in [0, 1] of the
+    inverse-depth range), the front-to-back weights of the seeded planes sum to `alpha`
+    and their mean inverse depth is the surface's: the planes show it at its own parallax
+    (to first order) in views beside the reference. Surfaces beyond either bound take the
+    bound's plane."""
+    grid = PlaneGrid.around(REF, 2.0, 20.0, 8, pad=0)
+    inv = 1.0 / grid.depths
+    s = np.array([inv[0] + t * (inv[-1] - inv[0]), inv[0] * 1.5, inv[-1] * 0.5])
+    shape = (1, 3)
+    rgba = np.zeros((8, 4) + shape, np.float32)
+    rgba[:, 3] = 1.0  # the sweep's planes, told apart from the seeded ones (alpha < 1)
+    depth = (1.0 / s).reshape(shape).astype(np.float32)
+    seed_surface(rgba, grid, depth, np.ones(shape, bool), np.zeros(shape + (3,), np.float32), alpha)
+    a = rgba[:, 3, 0].astype(np.float64)  # (8, 3)
+    trans = np.cumprod(np.vstack([np.ones((1, 3)), 1 - a[:-1]]), axis=0)
+    w = a * trans
+    # the seeded surface's planes: the weights in front of the first sweep plane left
+    surface_planes = w * (np.cumsum(a == 1.0, axis=0) == 0)
+    np.testing.assert_allclose(surface_planes.sum(0), alpha, atol=1e-5)
+    mean_inv = (surface_planes * inv[:, None]).sum(0) / surface_planes.sum(0)
+    np.testing.assert_allclose(mean_inv[0], 1.0 / depth[0, 0], rtol=1e-5)
+    np.testing.assert_allclose(mean_inv[1:], [inv[0], inv[-1]], rtol=1e-6)
 
 
 def test_snap_moves_a_depth_jump_onto_the_photos_edge_and_leaves_the_rest():

@@ -19,9 +19,13 @@ plane's colour is the mean of the photos warped onto it, and its alpha follows t
 agreement (the variance across photos, a softmax over the planes). Where the surface the
 reference view sees is known (its depth on the grid: the stage takes it from the fused mesh
 or the multi-view stereo), it replaces the sweep in front (seed_surface): the planes before
-it transparent, the plane at it mostly opaque (the stage's surface_alpha, soft enough for
-the fit to clear it where the depth is wrong) with the reference photo's colour; the planes
-behind keep the sweep, for the views that see past the surface's edges.
+it transparent, the two planes either side of it mostly opaque together (the stage's
+surface_alpha, soft enough for the fit to clear it where the depth is wrong) with the
+reference photo's colour; the planes behind keep the sweep, for the views that see past the
+surface's edges. The surface's opacity is shared between the two planes in proportion to
+its nearness to each in inverse depth, so that a surface between planes (a slanted floor)
+is drawn at its own parallax in the other views, not at the nearest plane's, which shifts
+each band of plane pixels by up to half a plane's parallax and tears the texture.
 """
 
 from __future__ import annotations
@@ -259,20 +263,36 @@ def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, seen: np.
                  alpha: float) -> np.ndarray:
     """The initial (D, 4, H, W) straight RGBA `rgba` (plane_sweep_init's) with the reference's
     surface put in, in place: where depth (H, W), the z-depth of the surface on the grid's
-    pixels (0 = none), is known, the planes in front of the plane nearest it in inverse
-    depth get alpha 0 and that plane alpha `alpha`, with the colour of `photo` (H, W, 3),
-    the reference photo on the grid's pixels (photo_on_grid), where it sees the pixel
-    (`seen` (H, W) bool); the pad keeps the sweep's colour. Returns the (H, W) bool plane
-    pixels that took a surface."""
+    pixels (0 = none), is known, the planes in front of the surface get alpha 0 and the two
+    planes either side of it together `alpha` of the pixel (front-to-back weights
+    alpha (1 - f) and alpha f, f in [0, 1) the surface's position from the front plane to
+    the back one in inverse depth; a surface nearer than the first plane or farther than
+    the last takes that plane alone), with the colour of `photo` (H, W, 3), the reference
+    photo on the grid's pixels (photo_on_grid), where it sees the pixel (`seen` (H, W)
+    bool); the pad keeps the sweep's colour. Returns the (H, W) bool plane pixels that
+    took a surface."""
     known = depth > 0
-    inv = 1.0 / grid.depths
-    at = np.abs(inv[:, None, None] - 1.0 / np.where(known, depth, 1.0)[None]).argmin(0)
-    planes = np.arange(len(inv))[:, None, None]
-    rgba[:, 3][(planes < at) & known] = 0.0
-    on = (planes == at) & known
-    rgba[:, 3][on] = alpha
+    inv = 1.0 / grid.depths  # decreasing: plane 0 is the nearest
+    D = len(inv)
+    s = 1.0 / np.where(known, depth, 1.0)
+    # the front plane: the last one at or in front of the surface (the first, for a surface
+    # in front of every plane); the back one behind it
+    front = np.clip(np.searchsorted(-inv, -s, side="right") - 1, 0, D - 1)
+    back = np.minimum(front + 1, D - 1)
+    gap = inv[front] - inv[back]
+    f = np.where((gap > 0) & (s < inv[0]), (inv[front] - s) / np.where(gap > 0, gap, 1.0), 0.0)
+    f = np.clip(f, 0.0, 1.0).astype(np.float32)
+    a_front = alpha * (1.0 - f)
+    # over-compositing: the back plane's alpha that leaves it the weight alpha f
+    a_back = alpha * f / np.maximum(1.0 - a_front, 1e-6)
+    planes = np.arange(D)[:, None, None]
+    rgba[:, 3][(planes < front) & known] = 0.0
+    on_front = (planes == front) & known
+    on_back = (planes == back) & known & (back > front) & (f > 0)
+    rgba[:, 3][on_front] = np.broadcast_to(a_front, on_front.shape)[on_front]
+    rgba[:, 3][on_back] = np.broadcast_to(a_back, on_back.shape)[on_back]
     # the photo shares the grid camera's pose: every plane takes it alike
-    on &= seen
+    on = (on_front | on_back) & seen
     for c in range(3):
         rgba[:, c][on] = np.broadcast_to(photo[..., c], on.shape)[on]
     return known

@@ -59,7 +59,7 @@ class MpiParams(Params):
     neighbors: int = param(8, "training views each MPI is fitted to (its nearest)", ge=1)
     surface: Literal["mesh", "depth"] = param("mesh", "where each reference's surface comes from: mesh, the fused mesh (the mesh stage) ray-cast through the MPI's grid (the pad too), its depth map where the mesh misses; depth, its depth map (the depth stage) alone")
     surface_snap: int = param(7, "where the reference's surface jumps in depth, its pixels near the jump take the weighted median of the inverse depths within this many pixels, weighted by colour likeness in the reference photo: the outline moved onto the photo's edge (0: the surface as it is)", ge=0)
-    surface_alpha: float = param(0.9, "where the reference's surface is known (`surface`), the plane at it starts at this alpha with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
+    surface_alpha: float = param(0.9, "where the reference's surface is known (`surface`), the two planes either side of it start at this alpha together (shared by the surface's nearness to each in inverse depth) with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
     iterations: int = param(60, "gradient steps per MPI after its initialisation, one training view each", ge=0)
     lr: float = param(0.05, "Adam learning rate of the logits (decays to a tenth)", gt=0)
     colour_sweeps: int = param(2, "least-squares sweeps over the plane colours after the gradient steps, the alphas held (0: none)", ge=0)
@@ -268,7 +268,7 @@ def surface_needs(p: MpiParams) -> tuple[str, ...]:
 
 STAGE = Stage(
     name="mpi",
-    version="8",
+    version="9",
     params=MpiParams,
     needs=("sfm", "split", "ingest", "depth", "mesh"),
     run=run,
