@@ -56,7 +56,7 @@ class MpiParams(Params):
     max_size: int = param(480, "MPI image size: the reference camera's at most this many pixels on its longest side", ge=32)
     pad: float = param(0.15, "the planes reach this share of the image beyond the reference's frame on every side", ge=0, le=1)
     depth_margin: float = param(0.15, "near and far bounds widened by this share of the inverse-depth range of the SfM points", ge=0)
-    neighbors: int = param(8, "training views each MPI is fitted to (its nearest)", ge=1)
+    neighbors: int = param(10, "training views each MPI is fitted to (its nearest)", ge=1)
     surface: Literal["mesh", "depth"] = param("mesh", "where each reference's surface comes from: mesh, the fused mesh (the mesh stage) ray-cast through the MPI's grid (the pad too), its depth map where the mesh misses; depth, its depth map (the depth stage) alone")
     surface_snap: int = param(7, "where the reference's surface jumps in depth, its pixels near the jump take the weighted median of the inverse depths within this many pixels, weighted by colour likeness in the reference photo: the outline moved onto the photo's edge (0: the surface as it is)", ge=0)
     surface_alpha: float = param(0.9, "where the reference's surface is known (`surface`), the two planes either side of it start at this alpha together (shared by the surface's nearness to each in inverse depth) with the photo's colour and those in front of it transparent, soft enough for the fit to undo where the depth is wrong (0: the plane sweep alone)", ge=0, lt=1)
