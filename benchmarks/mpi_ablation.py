@@ -121,11 +121,12 @@ def main() -> None:
                            for cam, img in sfm.iter_views(names)]
         renderer = MpiRenderer(mpis, sfm.radius, background=background)
         scores = []
+        if a.renders is not None:
+            (a.renders / name).mkdir(parents=True, exist_ok=True)
         for cam, img in heldout:
             result = renderer.render(cam)
             scores.append(score(np.clip(result.rgb, 0, 1).astype(np.float64), img.astype(np.float64)))
             if a.renders is not None:
-                (a.renders / name).mkdir(parents=True, exist_ok=True)
                 iio.imwrite(a.renders / name / Path(cam.name).with_suffix(".png").name, result.to_uint8())
         fps = frames_per_second(renderer, path)
         row = {"config": name, "overrides": config.partition(":")[2], "mpis": len(mpis), "fit_s": round(fit_s, 1),

@@ -276,19 +276,19 @@ def seed_surface(rgba: np.ndarray, grid: PlaneGrid, depth: np.ndarray, seen: np.
     D = len(inv)
     s = 1.0 / np.where(known, depth, 1.0)
     # the front plane: the last one at or in front of the surface (the first, for a surface
-    # in front of every plane); the back one behind it
+    # in front of every plane); the back one behind it (the last plane has none: gap 0)
     front = np.clip(np.searchsorted(-inv, -s, side="right") - 1, 0, D - 1)
     back = np.minimum(front + 1, D - 1)
     gap = inv[front] - inv[back]
-    f = np.where((gap > 0) & (s < inv[0]), (inv[front] - s) / np.where(gap > 0, gap, 1.0), 0.0)
-    f = np.clip(f, 0.0, 1.0).astype(np.float32)
+    # the clip puts a surface in front of the first plane on it (f < 0 there)
+    f = np.clip((inv[front] - s) / np.where(gap > 0, gap, np.inf), 0.0, 1.0).astype(np.float32)
     a_front = alpha * (1.0 - f)
     # over-compositing: the back plane's alpha that leaves it the weight alpha f
     a_back = alpha * f / np.maximum(1.0 - a_front, 1e-6)
     planes = np.arange(D)[:, None, None]
     rgba[:, 3][(planes < front) & known] = 0.0
     on_front = (planes == front) & known
-    on_back = (planes == back) & known & (back > front) & (f > 0)
+    on_back = (planes == back) & known & (f > 0)
     rgba[:, 3][on_front] = np.broadcast_to(a_front, on_front.shape)[on_front]
     rgba[:, 3][on_back] = np.broadcast_to(a_back, on_back.shape)[on_back]
     # the photo shares the grid camera's pose: every plane takes it alike
